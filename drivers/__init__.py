@@ -1,0 +1,1 @@
+"""Master-side CAN device drivers, one module per device profile."""

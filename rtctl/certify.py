@@ -1,0 +1,305 @@
+"""Checks of a state-feedback gain that need no solver: numpy (and scipy's expm) only.
+
+A gain is judged on three things, each a list of named checks with a margin:
+- the LMI certificate of Theorem 1 / Corollary 1 (eqs. 8, 10, 32), recomputed from
+  (K, P, τ1⁻¹, ε̂) by eigenvalues at every vertex and disturbance corner;
+- the discrete-time loop the daemon really runs: ZOH at the loop rate, the finite-difference
+  velocity estimator, and the one-cycle actuation delay of the RPDO applied at the next SYNC;
+- saturation: the largest |Kx| on the certified set {xᵀPx ≤ 1}, √(K Q Kᵀ), against the
+  drive's torque limit (reported, not required).
+
+Every strict inequality "v < 0" is checked as v ≤ −tol: a solver's "optimal" is never
+trusted on its own, and a certificate that only holds to the solver's tolerance fails.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.linalg import expm
+
+from rtctl.plant import Polytope
+
+DEFAULT_TOL = 1e-7
+# The scan for the lowest stable rate, Hz; above the top the continuous loop decides.
+RATE_SCAN_HZ = (10.0, 100_000.0)
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """The Lyapunov certificate of Theorem 1: ellipsoids {xᵀPx ≤ c}, c = 1 and c = τ1⁻¹."""
+
+    P: np.ndarray
+    tau_inv: float
+    eps: float
+    gamma0: float
+
+
+@dataclass(frozen=True)
+class Check:
+    """One named inequality `value ≤ −tol`; `margin` = −value, positive when it holds."""
+
+    name: str
+    value: float
+    tol: float
+    detail: str = ""
+    slack: float = 0.0  # allowance for the printed rounding of a published certificate
+
+    @property
+    def margin(self) -> float:
+        return -self.value
+
+    @property
+    def passed(self) -> bool:
+        return math.isfinite(self.value) and self.value <= self.slack - self.tol
+
+
+@dataclass
+class Report:
+    checks: list[Check] = field(default_factory=list)
+    rate_hz: float = 0.0
+    spectral_radius: list[float] = field(default_factory=list)
+    min_stable_rate_hz: float | None = None
+    saturation_Nm: list[float] = field(default_factory=list)
+    torque_limit_Nm: float | None = None
+
+    @property
+    def passed(self) -> bool:
+        return all(c.passed for c in self.checks)
+
+    def failed(self) -> list[Check]:
+        return [c for c in self.checks if not c.passed]
+
+
+def disturbance_corners(w_upper: np.ndarray, w_lower: np.ndarray) -> list[np.ndarray]:
+    """The 2^p vectors [I − Π_l] w̄ + Π_l w̲ of eq. (10)."""
+    return [
+        np.where(np.array(bits, dtype=bool), w_lower, w_upper)
+        for bits in itertools.product((0, 1), repeat=len(w_upper))
+    ]
+
+
+def lmi10_matrix(
+    A: np.ndarray, Bu: np.ndarray, Bw: np.ndarray, Q: np.ndarray, Y: np.ndarray,
+    w: np.ndarray, tau_inv: float, eps: float,
+) -> np.ndarray:
+    """The block matrix of eq. (10) for one vertex and one disturbance corner."""
+    n = Q.shape[0]
+    G = A @ Q + Q @ A.T + Bu @ Y + Y.T @ Bu.T
+    k = (Bw @ w).reshape(n, 1)
+    return np.block([
+        [G, k, Q],
+        [k.T, -eps * np.ones((1, 1)), np.zeros((1, n))],
+        [Q, np.zeros((n, 1)), -tau_inv * np.eye(n)],
+    ])
+
+
+def _certificate_values(
+    model: Polytope, K: np.ndarray, cert: Certificate
+) -> list[tuple[str, float, str]]:
+    """(name, value, detail) of every inequality of (8), (10), (32); each holds when < 0."""
+    P = 0.5 * (cert.P + cert.P.T)
+    Q = np.linalg.inv(P)
+    Y = K @ Q
+    eigQ = np.linalg.eigvalsh(Q)
+    out = [
+        ("(8) P > 0", -float(np.linalg.eigvalsh(P)[0]), "minus the smallest eigenvalue of P"),
+        ("(8) eps > 0", -cert.eps, "minus eps"),
+        ("(8) Q >= eps I", cert.eps - float(eigQ[0]), "eps minus the smallest eigenvalue of Q"),
+        ("(8) tau_inv > 0", -cert.tau_inv, "minus tau_inv"),
+        ("(8) tau_inv < 1", cert.tau_inv - 1.0, "tau_inv minus 1"),
+        (
+            "(8) tau_inv + lmax(Q) < 2 gamma0",
+            cert.tau_inv + float(eigQ[-1]) - 2 * cert.gamma0,
+            f"major semi-axis bound, gamma0 = {cert.gamma0:g} m",
+        ),
+    ]
+    corners = disturbance_corners(model.w_upper, model.w_lower)
+    for j in range(model.q):
+        for l_, w in enumerate(corners, start=1):
+            M = lmi10_matrix(model.A[j], model.Bu[j], model.Bw[j], Q, Y, w, cert.tau_inv, cert.eps)
+            out.append((
+                f"(10) vertex {j + 1} corner {l_}",
+                float(np.linalg.eigvalsh(0.5 * (M + M.T))[-1]),
+                f"largest eigenvalue, zdd_p = {model.zdd_vertices_mps2[j]:+.4f} m/s^2, w = {w}",
+            ))
+    phi = model.track_half_length_m
+    semi = math.sqrt(max(Q[0, 0], 0.0))
+    out.append((
+        "(32) certified set inside the track",
+        float(Q[0, 0]) - phi**2,
+        f"x_c semi-axis of {{x'Px <= 1}} = {semi:.4f} m vs track +/-{phi:.3f} m (value in m^2)",
+    ))
+    return out
+
+
+def certificate_checks(
+    model: Polytope, K: np.ndarray, cert: Certificate, tol: float = DEFAULT_TOL,
+    rounding: dict[str, float] | None = None,
+) -> list[Check]:
+    """Every LMI of Corollary 1 for (K, cert) as a named check.
+
+    `rounding` gives the half-unit of the last printed digit of a published certificate
+    (keys K, P, tau_inv, eps). Each check then gets a first-order allowance: the sum over
+    printed numbers of |∂value/∂number| × half-unit, the most the value can move while the
+    numbers stay within their printed rounding. It answers "is the printed certificate
+    refuted by its own digits?", not "is it proven"; a fixed-K certificate search proves.
+    """
+    values = _certificate_values(model, K, cert)
+    slack = (
+        _rounding_slack(model, K, cert, rounding) if rounding else np.zeros(len(values))
+    )
+    return [
+        Check(name, value, tol, detail, float(s))
+        for (name, value, detail), s in zip(values, slack, strict=True)
+    ]
+
+
+def _rounding_slack(
+    model: Polytope, K: np.ndarray, cert: Certificate, rounding: dict[str, float]
+) -> np.ndarray:
+    def values(K_: np.ndarray, P_: np.ndarray, tau_inv: float, eps: float) -> np.ndarray:
+        c = Certificate(P_, tau_inv, eps, cert.gamma0)
+        return np.array([v for _, v, _ in _certificate_values(model, K_, c)])
+
+    base = (K, cert.P, cert.tau_inv, cert.eps)
+    perturbations: list[Callable[[float], tuple]] = []
+    for idx in np.ndindex(K.shape):
+        def bump_K(d: float, idx: tuple = idx) -> tuple:
+            K2 = K.copy()
+            K2[idx] += d
+            return (K2, *base[1:])
+        perturbations.append((bump_K, rounding.get("K", 0.0)))
+    n = cert.P.shape[0]
+    for i in range(n):
+        for j in range(i, n):
+            def bump_P(d: float, i: int = i, j: int = j) -> tuple:
+                P2 = cert.P.copy()
+                P2[i, j] += d
+                if i != j:
+                    P2[j, i] += d
+                return (K, P2, *base[2:])
+            perturbations.append((bump_P, rounding.get("P", 0.0)))
+    perturbations.append((lambda d: (K, cert.P, cert.tau_inv + d, cert.eps),
+                          rounding.get("tau_inv", 0.0)))
+    perturbations.append((lambda d: (K, cert.P, cert.tau_inv, cert.eps + d),
+                          rounding.get("eps", 0.0)))
+    slack = np.zeros(len(_certificate_values(model, K, cert)))
+    for bump, half_unit in perturbations:
+        if half_unit <= 0:
+            continue
+        h = half_unit * 1e-3
+        grad = (values(*bump(h)) - values(*bump(-h))) / (2 * h)
+        slack += np.abs(grad) * half_unit
+    return slack
+
+
+def discretize(A: np.ndarray, B: np.ndarray, period_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-order-hold discretization of ẋ = Ax + Bu over one period."""
+    n, m = B.shape
+    M = np.zeros((n + m, n + m))
+    M[:n, :n] = A
+    M[:n, n:] = B
+    E = expm(M * period_s)
+    return E[:n, :n], E[:n, n:]
+
+
+def finite_difference_estimator(period_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """x̂_k = Mx x_k + My y_{k-1}: positions as measured, velocities as backward differences.
+
+    y = [x_c, θ], the two encoder readings; this is the paper's estimator.
+    """
+    inv_T = 1.0 / period_s
+    Mx = np.array([[1, 0, 0, 0], [inv_T, 0, 0, 0], [0, 0, 1, 0], [0, 0, inv_T, 0]], float)
+    My = np.array([[0, 0], [-inv_T, 0], [0, 0], [0, -inv_T]], float)
+    return Mx, My
+
+
+MEASURED = np.array([[1, 0, 0, 0], [0, 0, 1, 0]], float)
+
+
+def closed_loop_matrix(A: np.ndarray, Bu: np.ndarray, K: np.ndarray, rate_hz: float) -> np.ndarray:
+    """The sampled loop the daemon runs, on z_k = [x_k, y_{k-1}, u_{k-1}].
+
+    At SYNC k the encoders read y_k = C x_k; the estimator forms x̂_k from y_k and y_{k-1};
+    u_k = K x̂_k goes out in the RPDO and the drive applies it from SYNC k+1 on, so the
+    plant is driven by u_{k-1} during period k: x_{k+1} = Ad x_k + Bd u_{k-1}.
+    """
+    T = 1.0 / rate_hz
+    Ad, Bd = discretize(A, Bu, T)
+    Mx, My = finite_difference_estimator(T)
+    n, m = Bu.shape
+    ny = MEASURED.shape[0]
+    Z = np.zeros((n + ny + m, n + ny + m))
+    Z[:n, :n] = Ad
+    Z[:n, n + ny:] = Bd
+    Z[n:n + ny, :n] = MEASURED
+    Z[n + ny:, :n] = K @ Mx
+    Z[n + ny:, n:n + ny] = K @ My
+    return Z
+
+
+def spectral_radii(model: Polytope, K: np.ndarray, rate_hz: float) -> list[float]:
+    return [
+        float(np.max(np.abs(np.linalg.eigvals(closed_loop_matrix(model.A[j], model.Bu[j], K,
+                                                                  rate_hz)))))
+        for j in range(model.q)
+    ]
+
+
+def _stable_at(model: Polytope, K: np.ndarray, rate_hz: float) -> bool:
+    return max(spectral_radii(model, K, rate_hz)) < 1.0
+
+
+def min_stable_rate(model: Polytope, K: np.ndarray, scan: Sequence[float] = RATE_SCAN_HZ,
+                    rel_tol: float = 1e-3) -> float | None:
+    """The lowest loop rate (Hz) from which every faster rate up to the scan's top is stable.
+
+    `None` when K is not stable even at the top of the scan. Scans a geometric grid from
+    the top down to the first unstable rate, then bisects between it and the stable one
+    above it.
+    """
+    lo, hi = scan
+    grid = np.geomspace(hi, lo, 240)
+    if not _stable_at(model, K, grid[0]):
+        return None
+    prev = grid[0]
+    for rate in grid[1:]:
+        if not _stable_at(model, K, rate):
+            a, b = rate, prev  # a unstable, b stable
+            while (b - a) / b > rel_tol:
+                mid = math.sqrt(a * b)
+                a, b = (a, mid) if _stable_at(model, K, mid) else (mid, b)
+            return float(b)
+        prev = rate
+    return float(lo)
+
+
+def saturation(K: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """max |K_i x| over {xᵀPx ≤ 1}, per input: √(K Q Kᵀ)_ii, in the input's unit."""
+    Q = np.linalg.inv(0.5 * (P + P.T))
+    return np.sqrt(np.maximum(np.diag(K @ Q @ K.T), 0.0))
+
+
+def verify(
+    model: Polytope, K: np.ndarray, cert: Certificate, rate_hz: float,
+    torque_limit_Nm: float | None = None, tol: float = DEFAULT_TOL,
+    rounding: dict[str, float] | None = None,
+) -> Report:
+    """All installability checks of DESIGN.md §6 for one gain at one loop rate."""
+    K = np.atleast_2d(np.asarray(K, float))
+    report = Report(rate_hz=rate_hz, torque_limit_Nm=torque_limit_Nm)
+    report.checks.extend(certificate_checks(model, K, cert, tol, rounding))
+    report.spectral_radius = spectral_radii(model, K, rate_hz)
+    for j, rho in enumerate(report.spectral_radius):
+        report.checks.append(Check(
+            f"discrete loop at {rate_hz:g} Hz, vertex {j + 1}", rho - 1.0, 1e-9,
+            f"spectral radius {rho:.6f} (ZOH, finite-difference velocities, one-cycle delay)",
+        ))
+    report.min_stable_rate_hz = min_stable_rate(model, K)
+    report.saturation_Nm = [float(s) for s in saturation(K, cert.P)]
+    return report

@@ -1,0 +1,156 @@
+"""TOML configuration → frozen dataclasses.
+
+This is the one module that knows the config file format. Every key carries its unit in
+its name; unknown keys, wrong types and out-of-range values are refused with the file,
+the table and the key named, so a typo never silently falls back to a default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, get_type_hints
+
+from rtctl.errors import RtctlError
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "rig.toml"
+
+
+class ConfigError(RtctlError, ValueError):
+    """A configuration file or value that cannot be used; the message names where."""
+
+
+@dataclass(frozen=True)
+class RigInfo:
+    name: str = "pendulum"
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """Physical parameters of the rig (paper Table 1)."""
+
+    stick_half_length_m: float = 0.16
+    stick_mass_kg: float = 0.48
+    cart_mass_kg: float = 5.73
+    ballscrew_pitch_m_per_rev: float = 0.02
+    ballscrew_efficiency: float = 0.9
+    gravity_mps2: float = 9.8
+    track_half_length_m: float = 0.15
+    deadzone_Nm: float = 0.0228
+
+    def __post_init__(self) -> None:
+        _require_positive(self, "plant")
+        if not self.ballscrew_efficiency <= 1.0:
+            raise ConfigError("[plant] ballscrew_efficiency must be in (0, 1]")
+
+
+@dataclass(frozen=True)
+class PlatformMotion:
+    """Translational platform motion: x_p = a sin(2πt/T), z_p = z0 + a sin(2πt/T)."""
+
+    x_amplitude_m: float = 0.1
+    x_period_s: float = 10.0
+    z_offset_m: float = 0.8
+    z_amplitude_m: float = 0.1
+    z_period_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        for name in ("x_period_s", "z_period_s"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"[platform] {name} must be > 0, got {getattr(self, name)}")
+        for name in ("x_amplitude_m", "z_amplitude_m"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"[platform] {name} must be >= 0, got {getattr(self, name)}")
+
+    @property
+    def x_accel_bound_mps2(self) -> float:
+        return self.x_amplitude_m * (2 * math.pi / self.x_period_s) ** 2
+
+    @property
+    def z_accel_bound_mps2(self) -> float:
+        return self.z_amplitude_m * (2 * math.pi / self.z_period_s) ** 2
+
+
+@dataclass(frozen=True)
+class ControlParams:
+    rate_hz: float = 1000.0
+    torque_limit_Nm: float = 8.0
+
+    def __post_init__(self) -> None:
+        _require_positive(self, "control")
+
+
+@dataclass(frozen=True)
+class DesignParams:
+    """Inputs of the offline gain design (problem (33) and its variants)."""
+
+    gamma0: float = 20.0
+    weight_tau_inv: float = 50.0
+    weight_Y: float = 1.0
+    lmi_margin: float = 1e-6
+
+    def __post_init__(self) -> None:
+        _require_positive(self, "design")
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    rig: RigInfo = field(default_factory=RigInfo)
+    plant: PlantParams = field(default_factory=PlantParams)
+    platform: PlatformMotion = field(default_factory=PlatformMotion)
+    control: ControlParams = field(default_factory=ControlParams)
+    design: DesignParams = field(default_factory=DesignParams)
+
+
+def _require_positive(obj: Any, table: str) -> None:
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if isinstance(value, float) and not (math.isfinite(value) and value > 0):
+            raise ConfigError(f"[{table}] {f.name} must be a finite number > 0, got {value}")
+
+
+def _build(cls: type, table: dict[str, Any], where: str) -> Any:
+    """Build dataclass `cls` from a TOML table, refusing unknown keys and wrong types."""
+    hints = get_type_hints(cls)
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(table) - known)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")
+    kwargs: dict[str, Any] = {}
+    for name, value in table.items():
+        expected = hints[name]
+        if dataclasses.is_dataclass(expected):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{where}: [{name}] must be a table")
+            kwargs[name] = _build(expected, value, f"{where} [{name}]")
+        elif expected is float:
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ConfigError(f"{where}: {name} must be a number, got {value!r}")
+            kwargs[name] = float(value)
+        elif not isinstance(value, expected):
+            raise ConfigError(
+                f"{where}: {name} must be {expected.__name__}, got {type(value).__name__}"
+            )
+        else:
+            kwargs[name] = value
+    try:
+        return cls(**kwargs)
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+def load_config(path: str | Path | None = None) -> RigConfig:
+    """Read a rig config; `None` reads the packaged `configs/rig.toml` (the paper's rig)."""
+    path = Path(path) if path is not None else DEFAULT_CONFIG
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read config: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    return _build(RigConfig, data, str(path))

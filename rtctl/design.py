@@ -1,0 +1,146 @@
+"""Offline gain workflow shared by the CLI and the tools: synthesize → certify → gain file.
+
+Kept apart from `synth` (the LMIs) and `certify` (the checks) so that each of those stays
+one job; this module knows how a design becomes a `GainFile` and how a gain file is judged
+against a rig.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from rtctl import certify
+from rtctl.config import RigConfig
+from rtctl.errors import RtctlError
+from rtctl.gains import GainFile
+from rtctl.plant import Polytope
+
+
+class SynthUnavailableError(RtctlError):
+    """cvxpy/clarabel are not installed; the message says how to get them."""
+
+
+def load_synth():
+    try:
+        from rtctl import synth
+    except ImportError as exc:
+        raise SynthUnavailableError(
+            f"this needs the LMI solver ({exc.name} is not installed): "
+            "pip install 'rtctl[synth]'"
+        ) from None
+    return synth
+
+
+@dataclass
+class Judgement:
+    """A gain file judged against a rig at one loop rate."""
+
+    report: certify.Report
+    cert: certify.Certificate
+    searched_certificate: bool
+    alpha: float | None
+    alpha_note: str
+
+
+class GainShapeError(RtctlError):
+    """A gain whose shape does not fit the rig."""
+
+
+def check_shape(model: Polytope, K: np.ndarray, source: str) -> None:
+    if K.shape != (model.m, model.n):
+        raise GainShapeError(f"{source}: K has shape {K.shape}; this rig needs "
+                             f"({model.m}, {model.n}) (inputs x states)")
+
+
+def judge(model: Polytope, gain: GainFile, rate_hz: float, torque_limit_Nm: float,
+          tol: float, with_margin: bool = True) -> Judgement:
+    """All checks of a gain at a rate; a bare K first gets the best certificate we can find."""
+    check_shape(model, gain.K, gain.name or "gain")
+    searched = gain.cert is None
+    cert = gain.cert
+    if cert is None:
+        cert = load_synth().certificate_for_gain(model, gain.K).cert
+    report = certify.verify(model, gain.K, cert, rate_hz, torque_limit_Nm, tol, gain.rounding)
+    alpha, note = None, ""
+    if with_margin:
+        try:
+            alpha = load_synth().disturbance_margin(model, K=gain.K).alpha
+        except SynthUnavailableError as exc:
+            note = str(exc)
+        except Exception as exc:  # a solver that cannot say is reported, not fatal
+            note = f"not computed: {exc}"
+    return Judgement(report, cert, searched, alpha, note)
+
+
+def design_record(cfg: RigConfig, model: Polytope, problem: str, opts: object,
+                  w_upper: np.ndarray, w_lower: np.ndarray) -> dict:
+    """What a gain was designed from, as stored in the gain file's `design` object."""
+    return {
+        "problem": problem,
+        "plant": dataclasses.asdict(cfg.plant),
+        "platform": dataclasses.asdict(cfg.platform),
+        "zdd_vertices_mps2": list(model.zdd_vertices_mps2),
+        "A": model.A.tolist(),
+        "Bu": model.Bu.tolist(),
+        "Bw": model.Bw.tolist(),
+        "w_upper": [float(x) for x in w_upper],
+        "w_lower": [float(x) for x in w_lower],
+        "options": dataclasses.asdict(opts),
+    }
+
+
+def checks_record(j: Judgement) -> dict:
+    r = j.report
+    return {
+        "passed": r.passed,
+        "rates_hz": [r.rate_hz],
+        "min_margin": min(c.margin for c in r.checks),
+        "min_stable_rate_hz": r.min_stable_rate_hz,
+        "saturation_Nm": r.saturation_Nm,
+        "torque_limit_Nm": r.torque_limit_Nm,
+        "disturbance_margin": j.alpha,
+    }
+
+
+def format_judgement(j: Judgement) -> str:
+    """A report a person reads: each check with its margin, then the rate and the margins."""
+    r = j.report
+    lines = []
+    if j.searched_certificate:
+        lines.append(f"no certificate in the file: searched one for this fixed K "
+                     f"(tau_inv = {j.cert.tau_inv:.4g}, eps = {j.cert.eps:.4g})")
+    width = max(len(c.name) for c in r.checks)
+    for c in r.checks:
+        verdict = "pass" if c.passed else "FAIL"
+        within = " (within printed rounding)" if c.passed and c.value > -c.tol else ""
+        slack = f"  rounding allowance {c.slack:.3g}" if c.slack else ""
+        lines.append(f"  {verdict}  {c.name:<{width}}  margin {c.margin:+.3e}{slack}{within}")
+        if not c.passed:
+            lines.append(f"        {c.detail}")
+    radii = ", ".join(f"{x:.6f}" for x in r.spectral_radius)
+    lines.append(f"discrete loop at {r.rate_hz:g} Hz: spectral radius per vertex {radii}")
+    if r.min_stable_rate_hz is None:
+        lines.append("minimum safe loop rate: none (unstable at every rate scanned)")
+    else:
+        lines.append(f"minimum safe loop rate: {r.min_stable_rate_hz:.0f} Hz")
+    sat = ", ".join(f"{s:.3f}" for s in r.saturation_Nm)
+    limit = r.torque_limit_Nm
+    verdict = ""
+    if limit is not None:
+        fits = "within" if max(r.saturation_Nm) <= limit else "EXCEEDS"
+        verdict = f" (torque limit {limit:g} N*m: {fits})"
+    lines.append(f"max |Kx| on the certified set x'Px <= 1: {sat} N*m{verdict}")
+    lines.append(f"ultimate bound: x'Px <= tau_inv = {j.cert.tau_inv:.4g}")
+    if j.alpha is not None:
+        lines.append(f"disturbance margin: alpha = {j.alpha:.3f} (the design bounds times alpha"
+                     " are still certified for this K)")
+    elif j.alpha_note:
+        lines.append(f"disturbance margin: {j.alpha_note}")
+    failed = r.failed()
+    lines.append("VERIFIED" if not failed else
+                 f"NOT VERIFIED: {len(failed)} check(s) failed: "
+                 + "; ".join(c.name for c in failed))
+    return "\n".join(lines)

@@ -1,0 +1,122 @@
+"""Rig parameters → the paper's linear polytope (eqs. 25–30) and nonlinear dynamics (21–22).
+
+State x = [x_c, ẋ_c, θ, θ̇] (m, m/s, rad, rad/s); input u = τ, motor torque (N·m).
+Disturbance w = [Δu, ẍ_p]: the actuator band (N·m) and the platform's horizontal
+acceleration (m/s²). The platform's vertical acceleration z̈_p makes A uncertain; its two
+extreme values give the q = 2 vertices of eq. (30).
+
+Eq. (28) as printed has (m_s + 4m_c) where (25) has (m_s + m_c) in row 4 of A; (25) is
+the derivation's result and reproduces (30), so that is what is built here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from rtctl.config import PlantParams, PlatformMotion
+
+STATE_NAMES = ("x_c", "xdot_c", "theta", "thetadot")
+STATE_UNITS = ("m", "m/s", "rad", "rad/s")
+INPUT_NAMES = ("tau",)
+INPUT_UNITS = ("N*m",)
+DISTURBANCE_NAMES = ("actuator_band", "xddot_p")
+DISTURBANCE_UNITS = ("N*m", "m/s^2")
+
+
+@dataclass(frozen=True)
+class Polytope:
+    """[A(t) B_u(t) B_w(t)] ∈ Co{[A_j B_uj B_wj]} with bounded w (eq. 7 with eq. 4)."""
+
+    A: np.ndarray  # (q, n, n)
+    Bu: np.ndarray  # (q, n, m)
+    Bw: np.ndarray  # (q, n, p)
+    w_upper: np.ndarray  # (p,)
+    w_lower: np.ndarray  # (p,)
+    zdd_vertices_mps2: tuple[float, ...]  # the z̈_p value behind each vertex
+    track_half_length_m: float
+
+    @property
+    def n(self) -> int:
+        return self.A.shape[1]
+
+    @property
+    def m(self) -> int:
+        return self.Bu.shape[2]
+
+    @property
+    def p(self) -> int:
+        return self.Bw.shape[2]
+
+    @property
+    def q(self) -> int:
+        return self.A.shape[0]
+
+    def with_disturbance(self, w_upper: np.ndarray, w_lower: np.ndarray) -> Polytope:
+        return Polytope(
+            self.A, self.Bu, self.Bw, np.asarray(w_upper, float), np.asarray(w_lower, float),
+            self.zdd_vertices_mps2, self.track_half_length_m,
+        )
+
+
+def force_per_torque(plant: PlantParams) -> float:
+    """Ballscrew conversion of eq. (26): f = η_b·2π/p_d·τ, in N per N·m."""
+    return plant.ballscrew_efficiency * 2 * math.pi / plant.ballscrew_pitch_m_per_rev
+
+
+def state_matrix(plant: PlantParams, zdd_p_mps2: float) -> np.ndarray:
+    """A of eq. (25) for one value of the platform's vertical acceleration."""
+    ms, mc, ls = plant.stick_mass_kg, plant.cart_mass_kg, plant.stick_half_length_m
+    g_eff = plant.gravity_mps2 - zdd_p_mps2
+    den = ms + 4 * mc
+    A = np.zeros((4, 4))
+    A[0, 1] = 1.0
+    A[2, 3] = 1.0
+    A[1, 2] = -3 * ms * g_eff / den
+    A[3, 2] = 3 * (ms + mc) * g_eff / (den * ls)
+    return A
+
+
+def input_matrix(plant: PlantParams) -> np.ndarray:
+    """B_u of eq. (27), torque in."""
+    ms, mc, ls = plant.stick_mass_kg, plant.cart_mass_kg, plant.stick_half_length_m
+    den = ms + 4 * mc
+    return force_per_torque(plant) * np.array([[0.0], [4 / den], [0.0], [-3 / (den * ls)]])
+
+
+def disturbance_matrix(plant: PlantParams) -> np.ndarray:
+    """B_w = [B_u, e_2] of eq. (28): the actuator band enters like torque, ẍ_p like ẍ_c."""
+    return np.hstack([input_matrix(plant), np.array([[0.0], [1.0], [0.0], [0.0]])])
+
+
+def polytope(plant: PlantParams, platform: PlatformMotion) -> Polytope:
+    """The q = 2 vertex polytope of eq. (30) and the disturbance bounds of eq. (29)."""
+    zb = platform.z_accel_bound_mps2
+    zdd = (-zb, zb)
+    A = np.stack([state_matrix(plant, z) for z in zdd])
+    Bu = np.stack([input_matrix(plant)] * len(zdd))
+    Bw = np.stack([disturbance_matrix(plant)] * len(zdd))
+    w_upper = np.array([plant.deadzone_Nm, platform.x_accel_bound_mps2])
+    return Polytope(A, Bu, Bw, w_upper, -w_upper, zdd, plant.track_half_length_m)
+
+
+def nonlinear_derivative(
+    plant: PlantParams, x: np.ndarray, tau_Nm: float, xdd_p_mps2: float, zdd_p_mps2: float
+) -> np.ndarray:
+    """ẋ of eqs. (21)–(22): the frictionless cart–stick dynamics, torque and platform in."""
+    ms, mc, ls = plant.stick_mass_kg, plant.cart_mass_kg, plant.stick_half_length_m
+    g = plant.gravity_mps2
+    _, xc_dot, th, th_dot = x
+    s, c = math.sin(th), math.cos(th)
+    f = force_per_torque(plant) * tau_Nm
+    # [[m_c + m_s, m_s l_s cos θ], [3/4 m_s cos θ, m_s l_s]] [ẍ_c, θ̈]ᵀ = rhs
+    a11, a12 = mc + ms, ms * ls * c
+    a21, a22 = 0.75 * ms * c, ms * ls
+    r1 = f + (mc + ms) * xdd_p_mps2 + ms * ls * s * th_dot**2
+    r2 = 0.75 * ms * ((g - zdd_p_mps2) * s + xdd_p_mps2 * c)
+    det = a11 * a22 - a12 * a21
+    xc_dd = (r1 * a22 - a12 * r2) / det
+    th_dd = (a11 * r2 - a21 * r1) / det
+    return np.array([xc_dot, xc_dd, th_dot, th_dd])

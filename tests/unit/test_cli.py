@@ -1,0 +1,77 @@
+"""`rtctl gains synth` and `rtctl gains verify` as a user runs them, in a subprocess."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from ..conftest import PAPER_GAINS, ROOT
+
+pytest.importorskip("rtctl.synth")
+
+
+def rtctl(*args: str, cwd=None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rtctl.cli", *args], capture_output=True,
+                          text=True, cwd=cwd or ROOT, timeout=120)
+
+
+def test_synth_then_verify(tmp_path):
+    out = tmp_path / "K.json"
+    r = rtctl("gains", "synth", "-o", str(out))
+    assert r.returncode == 0, r.stderr
+    assert "synthesis time" in r.stdout and "problem (33)" in r.stdout
+    doc = json.loads(out.read_text())
+    assert doc["schema"] == "rtctl.gains/1" and doc["checks"]["passed"] is True
+    assert doc["checks"]["rates_hz"] == [1000.0]
+    v = rtctl("gains", "verify", str(out))
+    assert v.returncode == 0, v.stdout + v.stderr
+    assert "VERIFIED" in v.stdout and "minimum safe loop rate: 393 Hz" in v.stdout
+    assert "disturbance margin: alpha = 1.27" in v.stdout
+
+
+def test_verify_refuses_the_paper_gain_at_500_Hz():
+    r = rtctl("gains", "verify", str(PAPER_GAINS), "--rate", "500", "--no-margin")
+    assert r.returncode == 1
+    assert "FAIL  discrete loop at 500 Hz, vertex 1" in r.stdout
+    assert "NOT VERIFIED" in r.stdout
+    assert "minimum safe loop rate: 564 Hz" in r.stdout
+
+
+def test_verify_bare_K_searches_a_certificate(tmp_path):
+    bare = tmp_path / "bare.json"
+    bare.write_text('{"K": [[4.78, 11.38, 21.39, 4.44]]}')
+    r = rtctl("gains", "verify", str(bare), "--no-margin")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "searched one for this fixed K" in r.stdout
+
+
+def test_verify_bad_file_is_one_clear_line(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"K": [[1, 2, 3]]}')
+    r = rtctl("gains", "verify", str(bad))
+    assert r.returncode == 2
+    assert r.stderr.strip().startswith("rtctl:") and "shape (1, 3)" in r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_bad_config_is_named(tmp_path):
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text("[plant]\ncart_mass_kg = -1\n")
+    r = rtctl("gains", "verify", str(PAPER_GAINS), "--config", str(cfg))
+    assert r.returncode == 2 and "[plant] cart_mass_kg must be a finite number > 0" in r.stderr
+    cfg.write_text("[plant]\ncart_mass = 5\n")
+    r = rtctl("gains", "verify", str(PAPER_GAINS), "--config", str(cfg))
+    assert r.returncode == 2 and "unknown key(s) ['cart_mass']" in r.stderr
+
+
+def test_synth_with_torque_limit_and_free_disturbance(tmp_path):
+    r = rtctl("gains", "synth", "--torque-limit", "3", "-o", str(tmp_path / "K3.json"))
+    assert r.returncode == 0, r.stderr
+    v = rtctl("gains", "verify", str(tmp_path / "K3.json"), "--torque-limit", "3", "--no-margin")
+    assert "torque limit 3 N*m: within" in v.stdout
+    r = rtctl("gains", "synth", "--free-disturbance", "-o", str(tmp_path / "K15.json"))
+    assert r.returncode == 0, r.stderr
+    assert "problem (15)" in r.stdout
