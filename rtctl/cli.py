@@ -84,6 +84,12 @@ def cmd_gains_verify(args: argparse.Namespace) -> int:
     return 0 if j.report.passed else 1
 
 
+def cmd_sim(args: argparse.Namespace) -> int:
+    from rtctl.sim.service import run_simulator
+
+    return run_simulator(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rtctl",
@@ -129,6 +135,31 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--no-margin", action="store_true",
                    help="skip the disturbance-margin solve")
     v.set_defaults(func=cmd_gains_verify)
+
+    m = sub.add_parser(
+        "sim", help="run the simulated rig (CiA 402 drive + CiA 406 encoder) on a CAN bus",
+        description="The paper's pendulum physics behind simulated CANopen devices, until "
+                    "SIGINT/SIGTERM. Faults come from --scenario (TOML [[step]] tables) or "
+                    "--fault FAULT@AT_S[:name=value,...], e.g. drop@2.0:node=encoder,count=3. "
+                    "Faults: drop, freeze, jump, delay, drive_fault, drive_silent, bus_silence, "
+                    "platform_scale, parameter.",
+    )
+    m.add_argument("--config", type=Path, default=None, metavar="F",
+                   help="simulated rig config TOML (default: configs/sim.toml)")
+    m.add_argument("--interface", help="python-can interface (default: config [bus])")
+    m.add_argument("--channel", help="CAN channel, e.g. vcan0 (default: config [bus])")
+    m.add_argument("--scenario", type=Path, metavar="F", help="fault scenario TOML")
+    m.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="a fault step FAULT@AT_S[:name=value,...]; repeatable")
+    m.add_argument("--lockstep", action="store_true",
+                   help="advance one loop period per SYNC instead of following the wall clock")
+    m.add_argument("--rate", type=float, metavar="HZ",
+                   help="loop rate the lockstep period and physics thread use (default: config)")
+    m.add_argument("--slowdown", type=float, default=1.0, metavar="F",
+                   help="stretch simulated time: F wall seconds per plant second (slow VMs)")
+    m.add_argument("--seconds", type=float, metavar="S",
+                   help="stop after S seconds of simulated time (default: run until signalled)")
+    m.set_defaults(func=cmd_sim)
     return parser
 
 

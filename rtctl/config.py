@@ -97,19 +97,105 @@ class DesignParams:
 
 
 @dataclass(frozen=True)
+class BusParams:
+    """The CAN bus and the CANopen network on it (DESIGN.md §4)."""
+
+    interface: str = "virtual"
+    channel: str = "rtctl"
+    bitrate: int = 1_000_000
+    master_node_id: int = 127
+    drive_node_id: int = 1
+    encoder_node_id: int = 2
+    heartbeat_ms: int = 100
+    # A device that misses the master's heartbeat this long stops the torque (0x1016).
+    heartbeat_timeout_ms: int = 300
+    # The drive stops the torque when no RPDO/SYNC arrives this long (0x1400:05).
+    rpdo_timeout_ms: int = 20
+
+    def __post_init__(self) -> None:
+        for name in ("master_node_id", "drive_node_id", "encoder_node_id"):
+            if not 1 <= getattr(self, name) <= 127:
+                raise ConfigError(f"[bus] {name} must be a CANopen node id 1..127")
+        ids = {self.master_node_id, self.drive_node_id, self.encoder_node_id}
+        if len(ids) != 3:
+            raise ConfigError("[bus] master, drive and encoder node ids must differ")
+        _require_positive(self, "bus")
+
+
+@dataclass(frozen=True)
+class SensorParams:
+    """Counts ↔ SI units of the two encoders and the drive's torque unit."""
+
+    cart_counts_per_rev: int = 10000
+    stick_counts_per_rev: int = 10000
+    cart_sign: int = 1
+    stick_sign: int = 1
+    cart_zero_counts: int = 0
+    stick_zero_counts: int = 0
+    # 0x6076: 0x6071/0x6077 are in per mille of this.
+    rated_torque_mNm: int = 2000
+
+    def __post_init__(self) -> None:
+        for name in ("cart_sign", "stick_sign"):
+            if getattr(self, name) not in (-1, 1):
+                raise ConfigError(f"[sensors] {name} must be +1 or -1")
+        for name in ("cart_counts_per_rev", "stick_counts_per_rev", "rated_torque_mNm"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"[sensors] {name} must be > 0")
+
+
+ACTUATOR_BANDS = ("deadzone", "hysteresis", "backlash", "quantization", "none")
+
+
+@dataclass(frozen=True)
+class SimParams:
+    """The simulated rig: integration, initial state, actuator band, sensor noise."""
+
+    rk4_substeps: int = 10
+    x0: tuple[float, ...] = (-0.117, 0.0, -0.014, 0.128)
+    # Figure 1's band of width ±deadzone_Nm: which nonlinearity fills it.
+    actuator_band: str = "deadzone"
+    # "sinusoid" (the paper's motion, [platform]) or a CSV file of t_s, x_p_m, z_p_m.
+    platform_profile: str = "sinusoid"
+    platform_scale: float = 1.0
+    encoder_noise_counts: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.rk4_substeps < 1:
+            raise ConfigError("[sim] rk4_substeps must be >= 1")
+        if len(self.x0) != 4:
+            raise ConfigError("[sim] x0 must have 4 entries: x_c m, xdot_c m/s, theta rad, "
+                              "thetadot rad/s")
+        if self.actuator_band not in ACTUATOR_BANDS:
+            raise ConfigError(f"[sim] actuator_band must be one of {ACTUATOR_BANDS}")
+        if self.platform_scale < 0 or self.encoder_noise_counts < 0:
+            raise ConfigError("[sim] platform_scale and encoder_noise_counts must be >= 0")
+
+
+@dataclass(frozen=True)
 class RigConfig:
     rig: RigInfo = field(default_factory=RigInfo)
     plant: PlantParams = field(default_factory=PlantParams)
     platform: PlatformMotion = field(default_factory=PlatformMotion)
     control: ControlParams = field(default_factory=ControlParams)
     design: DesignParams = field(default_factory=DesignParams)
+    bus: BusParams = field(default_factory=BusParams)
+    sensors: SensorParams = field(default_factory=SensorParams)
+    sim: SimParams = field(default_factory=SimParams)
 
 
 def _require_positive(obj: Any, table: str) -> None:
     for f in dataclasses.fields(obj):
         value = getattr(obj, f.name)
-        if isinstance(value, float) and not (math.isfinite(value) and value > 0):
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            continue
+        if not (math.isfinite(value) and value > 0):
             raise ConfigError(f"[{table}] {f.name} must be a finite number > 0, got {value}")
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
 
 
 def _build(cls: type, table: dict[str, Any], where: str) -> Any:
@@ -127,9 +213,17 @@ def _build(cls: type, table: dict[str, Any], where: str) -> Any:
                 raise ConfigError(f"{where}: [{name}] must be a table")
             kwargs[name] = _build(expected, value, f"{where} [{name}]")
         elif expected is float:
-            if isinstance(value, bool) or not isinstance(value, int | float):
+            if not _is_number(value):
                 raise ConfigError(f"{where}: {name} must be a number, got {value!r}")
             kwargs[name] = float(value)
+        elif expected is int:
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ConfigError(f"{where}: {name} must be an integer, got {value!r}")
+            kwargs[name] = value
+        elif expected == tuple[float, ...]:
+            if not isinstance(value, list) or not all(_is_number(v) for v in value):
+                raise ConfigError(f"{where}: {name} must be a list of numbers, got {value!r}")
+            kwargs[name] = tuple(float(v) for v in value)
         elif not isinstance(value, expected):
             raise ConfigError(
                 f"{where}: {name} must be {expected.__name__}, got {type(value).__name__}"

@@ -12,6 +12,7 @@ the derivation's result and reproduces (30), so that is what is built here.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -103,9 +104,13 @@ def polytope(plant: PlantParams, platform: PlatformMotion) -> Polytope:
 
 
 def nonlinear_derivative(
-    plant: PlantParams, x: np.ndarray, tau_Nm: float, xdd_p_mps2: float, zdd_p_mps2: float
-) -> np.ndarray:
-    """ẋ of eqs. (21)–(22): the frictionless cart–stick dynamics, torque and platform in."""
+    plant: PlantParams, x: Sequence[float], tau_Nm: float, xdd_p_mps2: float,
+    zdd_p_mps2: float,
+) -> tuple[float, float, float, float]:
+    """ẋ of eqs. (21)–(22): the frictionless cart–stick dynamics, torque and platform in.
+
+    Plain floats in and out: the simulator calls this 40 times per loop period.
+    """
     ms, mc, ls = plant.stick_mass_kg, plant.cart_mass_kg, plant.stick_half_length_m
     g = plant.gravity_mps2
     _, xc_dot, th, th_dot = x
@@ -119,4 +124,4 @@ def nonlinear_derivative(
     det = a11 * a22 - a12 * a21
     xc_dd = (r1 * a22 - a12 * r2) / det
     th_dd = (a11 * r2 - a21 * r1) / det
-    return np.array([xc_dot, xc_dd, th_dot, th_dd])
+    return (xc_dot, xc_dd, th_dot, th_dd)

@@ -55,19 +55,16 @@ def test_nonlinear_model_linearizes_to_eq25(zdd):
     plant = PlantParams()
     A = state_matrix(plant, zdd)
     h = 1e-6
-    J = np.column_stack([
-        (nonlinear_derivative(plant, h * e, 0.0, 0.0, zdd)
-         - nonlinear_derivative(plant, -h * e, 0.0, 0.0, zdd)) / (2 * h)
-        for e in np.eye(4)
-    ])
+    def f(x, tau=0.0, xdd=0.0):
+        return np.array(nonlinear_derivative(plant, x, tau, xdd, zdd))
+
+    J = np.column_stack([(f(h * e) - f(-h * e)) / (2 * h) for e in np.eye(4)])
     assert J == pytest.approx(A, abs=1e-6)
     # Torque and horizontal platform acceleration enter as B_u and e_2 (eq. 27).
     from rtctl.plant import input_matrix
-    Bu = (nonlinear_derivative(plant, np.zeros(4), h, 0.0, zdd)
-          - nonlinear_derivative(plant, np.zeros(4), -h, 0.0, zdd)) / (2 * h)
+    Bu = (f(np.zeros(4), tau=h) - f(np.zeros(4), tau=-h)) / (2 * h)
     assert Bu == pytest.approx(input_matrix(plant).ravel(), rel=1e-6)
-    e2 = (nonlinear_derivative(plant, np.zeros(4), 0.0, h, zdd)
-          - nonlinear_derivative(plant, np.zeros(4), 0.0, -h, zdd)) / (2 * h)
+    e2 = (f(np.zeros(4), xdd=h) - f(np.zeros(4), xdd=-h)) / (2 * h)
     assert e2 == pytest.approx([0, 1, 0, 0], abs=1e-6)
 
 

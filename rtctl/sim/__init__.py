@@ -1,0 +1,1 @@
+"""The simulated rig: physics, simulated CANopen devices, fault injection."""

@@ -1,0 +1,217 @@
+"""The simulated servo drive: CiA 402 power state machine, cyclic synchronous torque.
+
+Mode 10 only. The RPDO (controlword + target torque) received after SYNC k is applied at
+SYNC k+1, as a real drive in synchronous mode does; the TPDO carries the statusword, the
+ballscrew position 0x6064 and the torque actual 0x6077 sampled at SYNC. The drive protects
+the rig on its own: when the master's heartbeat, the RPDOs or SYNC stop for their
+configured time it executes 0x6007 (default 3: quick stop, torque to zero at once).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+
+import canopen
+from canopen.sdo import SdoAbortedError
+
+from rtctl.sim.node import (
+    EMCY_RPDO_TIMEOUT,
+    EMCY_SYNC_LOST,
+    OPERATIONAL,
+    SimNode,
+)
+
+log = logging.getLogger("rtctl.sim")
+
+NOT_READY, SWITCH_ON_DISABLED, READY, SWITCHED_ON = "NOT READY TO SWITCH ON", \
+    "SWITCH ON DISABLED", "READY TO SWITCH ON", "SWITCHED ON"
+ENABLED, QUICK_STOP, FAULT_REACTION, FAULT = "OPERATION ENABLED", "QUICK STOP ACTIVE", \
+    "FAULT REACTION ACTIVE", "FAULT"
+
+# Statusword bits 0–6 of each state (CiA 402 table), with bit 4 voltage enabled where the
+# power stage is on; bit 9 remote is always set, bits 11 and 12 are added when they hold.
+STATUS_BITS = {
+    NOT_READY: 0x0000, SWITCH_ON_DISABLED: 0x0040, READY: 0x0031, SWITCHED_ON: 0x0033,
+    ENABLED: 0x0037, QUICK_STOP: 0x0017, FAULT_REACTION: 0x001F, FAULT: 0x0018,
+}
+SW_REMOTE, SW_INTERNAL_LIMIT, SW_TARGET_FOLLOWED = 0x0200, 0x0800, 0x1000
+MODE_CST = 10
+
+# Abort connection option code 0x6007.
+ABORT_NONE, ABORT_FAULT, ABORT_DISABLE_VOLTAGE, ABORT_QUICK_STOP = 0, 1, 2, 3
+ERR_REG_GENERIC, ERR_REG_CURRENT, ERR_REG_COMMUNICATION = 0x01, 0x02, 0x10
+
+
+def command_of(cw: int) -> str:
+    """Decode a controlword into its CiA 402 device-control command."""
+    if cw & 0x0080:
+        return "fault reset"
+    if cw & 0x0002 == 0:
+        return "disable voltage"
+    if cw & 0x0006 == 0x0002:
+        return "quick stop"
+    if cw & 0x000F == 0x0006:
+        return "shutdown"
+    if cw & 0x000F == 0x0007:
+        return "switch on"  # also "disable operation" from OPERATION ENABLED
+    if cw & 0x000F == 0x000F:
+        return "enable operation"
+    return "none"
+
+
+class SimDrive(SimNode):
+    def __init__(self, network: canopen.Network, node_id: int, master_id: int,
+                 clock: Callable[[], float], position_counts: Callable[[], int]) -> None:
+        super().__init__(network, node_id, "cia402_drive.eds", master_id, clock, "drive")
+        self.position_counts = position_counts
+        self.network.subscribe(0x200 + node_id, self._on_rpdo)
+        self.on_reset(True)
+
+    def on_reset(self, application: bool) -> None:
+        if application:
+            self.power = SWITCH_ON_DISABLED  # NOT READY passes at once (transition 1)
+            self._last_cw = 0
+            self._target_pm = 0
+            self.fault_cause_active = False
+            self.clamped = False
+        self._pending: dict[int, int] | None = None
+        self._last_rpdo: float | None = None
+        self._last_sync: float | None = None
+        self._lost_reported = False
+
+    # -- what the drive does ---------------------------------------------------------------
+    def rated_Nm(self) -> float:
+        return self.get(0x6076) / 1000.0
+
+    def torque_Nm(self) -> float:
+        """The torque the drive applies now: target clamped to 0x6072, zero unless enabled."""
+        if self.power != ENABLED or self.get(0x6060) != MODE_CST:
+            self.clamped = False
+            return 0.0
+        limit = self.get(0x6072)
+        pm = max(-limit, min(limit, self._target_pm))
+        self.clamped = pm != self._target_pm
+        return pm * self.rated_Nm() / 1000.0
+
+    def statusword(self) -> int:
+        sw = STATUS_BITS[self.power] | SW_REMOTE
+        if self.power == ENABLED:
+            sw |= SW_TARGET_FOLLOWED
+            if self.clamped:
+                sw |= SW_INTERNAL_LIMIT
+        return sw
+
+    def live_value(self, index: int, sub: int) -> int | None:
+        if index == 0x6041:
+            return self.statusword()
+        if index == 0x6064:
+            return self.position_counts()
+        if index == 0x6077:
+            return round(self.torque_Nm() * 1000.0 / self.rated_Nm())
+        if index == 0x6061:
+            return self.get(0x6060)
+        if index == 0x6071:
+            return self._target_pm
+        return None
+
+    def _set_power(self, state: str, why: str) -> None:
+        if state != self.power:
+            log.info("drive node %d CiA 402 %s -> %s (%s)", self.id, self.power, state, why)
+            self.power = state
+            if state == ENABLED:  # a fresh enable re-arms the connection watch
+                self._lost_reported = False
+
+    def controlword(self, cw: int) -> None:
+        """Apply a controlword (from the RPDO at SYNC, or at once from an SDO write)."""
+        cmd = command_of(cw)
+        rising_reset = bool(cw & 0x80) and not self._last_cw & 0x80
+        self._last_cw = cw
+        p = self.power
+        if p == FAULT:
+            if rising_reset and not self.fault_cause_active:
+                self.set(0x603F, 0, 0)
+                self.send_emcy(0x0000, 0)
+                self._set_power(SWITCH_ON_DISABLED, "fault reset")
+            return
+        if p == FAULT_REACTION:
+            return
+        if cmd == "disable voltage" and p in (READY, SWITCHED_ON, ENABLED, QUICK_STOP):
+            self._set_power(SWITCH_ON_DISABLED, "disable voltage")
+        elif cmd == "quick stop":
+            if p == ENABLED:
+                self._set_power(QUICK_STOP, "quick stop")
+            elif p in (READY, SWITCHED_ON):
+                self._set_power(SWITCH_ON_DISABLED, "quick stop")
+        elif cmd == "shutdown" and p in (SWITCH_ON_DISABLED, SWITCHED_ON, ENABLED):
+            self._set_power(READY, "shutdown")
+        elif cmd == "switch on" and p in (READY, ENABLED):
+            self._set_power(SWITCHED_ON, "switch on" if p == READY else "disable operation")
+        elif cmd == "enable operation" and p == SWITCHED_ON:
+            self._set_power(ENABLED, "enable operation")
+
+    def on_sdo_write(self, index: int, sub: int, value: int) -> None:
+        if index == 0x6060 and value not in (0, MODE_CST):
+            raise SdoAbortedError(0x06090030)  # value range exceeded: mode 10 only
+        if index == 0x6040:
+            self.controlword(value)
+        elif index == 0x6071:
+            self._target_pm = value
+
+    # -- bus events ------------------------------------------------------------------------
+    def _on_rpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if self.deaf or self.state != OPERATIONAL:
+            return
+        self._pending = self.unpack_pdo(0x1600, bytes(data))
+        self._last_rpdo = self.clock()
+
+    def on_sync(self) -> bytes | None:
+        """SYNC: latch the last RPDO, then the TPDO payload (None when none is due)."""
+        self._last_sync = self.clock()
+        if self.state != OPERATIONAL:
+            return None
+        if self._pending is not None:
+            values, self._pending = self._pending, None
+            if 0x6071 in values:
+                self._target_pm = values[0x6071]
+            if 0x6040 in values:
+                self.controlword(values[0x6040])
+        return super().on_sync()
+
+    def tick(self) -> None:
+        super().tick()
+        now = self.clock()
+        if self.power == QUICK_STOP and self.get(0x605A) in (0, 1, 2, 3, 4):
+            self._set_power(SWITCH_ON_DISABLED, "quick stop complete, torque zero")
+        if self.power == FAULT_REACTION:
+            self._set_power(FAULT, "fault reaction complete, torque zero")
+        deadline_ms = self.get(0x1400, 5)
+        if (deadline_ms and self.state == OPERATIONAL and not self._lost_reported
+                and self.power in (SWITCHED_ON, ENABLED)):
+            limit = deadline_ms / 1000.0
+            if self._last_sync is not None and now - self._last_sync > limit:
+                self.on_connection_lost("SYNC", EMCY_SYNC_LOST)
+            elif self._last_rpdo is not None and now - self._last_rpdo > limit:
+                self.on_connection_lost("RPDO", EMCY_RPDO_TIMEOUT)
+
+    def on_connection_lost(self, what: str, emcy_code: int) -> None:
+        self._lost_reported = True
+        option = self.get(0x6007)
+        log.warning("drive node %d: %s lost; 0x6007 = %d", self.id, what, option)
+        self.send_emcy(emcy_code, ERR_REG_GENERIC | ERR_REG_COMMUNICATION)
+        if option == ABORT_FAULT:
+            self.fault(emcy_code, send=False)
+        elif option == ABORT_DISABLE_VOLTAGE and self.power != SWITCH_ON_DISABLED:
+            self._set_power(SWITCH_ON_DISABLED, f"{what} lost: disable voltage")
+        elif option == ABORT_QUICK_STOP and self.power == ENABLED:
+            self._set_power(QUICK_STOP, f"{what} lost: quick stop")
+        elif option == ABORT_QUICK_STOP and self.power in (READY, SWITCHED_ON):
+            self._set_power(SWITCH_ON_DISABLED, f"{what} lost")
+
+    def fault(self, code: int, register: int = ERR_REG_GENERIC, send: bool = True) -> None:
+        """A drive fault: FAULT REACTION ACTIVE → FAULT, 0x603F = code, EMCY."""
+        self.set(0x603F, 0, code)
+        if send:
+            self.send_emcy(code, register)
+        if self.power not in (FAULT, FAULT_REACTION):
+            self._set_power(FAULT_REACTION, f"fault 0x{code:04X}")

@@ -1,0 +1,118 @@
+"""Fault injection: timed steps from a scenario file (TOML) or the command line.
+
+A scenario is a list of `[[step]]` tables, each with `at_s` (simulated seconds from start),
+`fault` (one of FAULTS) and that fault's parameters:
+
+    [[step]]
+    at_s = 2.0
+    fault = "drop"        # the encoder's TPDOs
+    node = "encoder"
+    count = 3             # 1: a single frame, n: a burst, -1: forever
+
+On the command line the same step is `drop@2.0:node=encoder,count=3`.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rtctl.config import ConfigError
+
+NODES = ("encoder", "drive")
+PARAMETERS = ("cart_mass_kg", "stick_mass_kg", "stick_half_length_m", "deadzone_Nm")
+
+# fault → {parameter: (type, default)}; a default of None means required.
+FAULTS: dict[str, dict[str, tuple[type, Any]]] = {
+    "drop": {"node": (str, "encoder"), "count": (int, 1)},
+    "freeze": {"node": (str, "encoder"), "duration_s": (float, -1.0)},
+    "jump": {"node": (str, "encoder"), "counts": (int, None)},
+    "delay": {"node": (str, "encoder"), "delay_ms": (float, None), "duration_s": (float, -1.0)},
+    "drive_fault": {"code": (int, 0x2310), "duration_s": (float, 0.0)},
+    "drive_silent": {"duration_s": (float, -1.0)},
+    "bus_silence": {"duration_s": (float, -1.0)},
+    "platform_scale": {"scale": (float, None)},
+    "parameter": {"name": (str, None), "value": (float, None)},
+}
+
+
+@dataclass(frozen=True)
+class Step:
+    at_s: float
+    fault: str
+    params: dict[str, Any] = field(default_factory=dict)
+
+    def describe(self) -> str:
+        args = ", ".join(f"{k}={v}" for k, v in self.params.items())
+        return f"{self.fault}({args})"
+
+
+def make_step(at_s: Any, fault: Any, params: dict[str, Any], where: str) -> Step:
+    if fault not in FAULTS:
+        raise ConfigError(f"{where}: unknown fault {fault!r}; known: {sorted(FAULTS)}")
+    if isinstance(at_s, bool) or not isinstance(at_s, int | float) or at_s < 0:
+        raise ConfigError(f"{where}: at_s must be a time >= 0 s, got {at_s!r}")
+    spec = FAULTS[fault]
+    unknown = sorted(set(params) - set(spec))
+    if unknown:
+        raise ConfigError(f"{where}: {fault} takes {sorted(spec)}, not {unknown}")
+    out: dict[str, Any] = {}
+    for name, (kind, default) in spec.items():
+        value = params.get(name, default)
+        if value is None:
+            raise ConfigError(f"{where}: {fault} needs {name}")
+        if kind is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise ConfigError(f"{where}: {fault}.{name} must be {kind.__name__}, got {value!r}")
+        out[name] = value
+    if "node" in out and out["node"] not in NODES:
+        raise ConfigError(f"{where}: node must be one of {NODES}, got {out['node']!r}")
+    if fault == "parameter" and out["name"] not in PARAMETERS:
+        raise ConfigError(f"{where}: parameter name must be one of {PARAMETERS}")
+    return Step(float(at_s), fault, out)
+
+
+def load_scenario(path: str | Path) -> list[Step]:
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read scenario: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    unknown = sorted(set(data) - {"step"})
+    if unknown:
+        raise ConfigError(f"{path}: a scenario holds only [[step]] tables, not {unknown}")
+    steps = []
+    for i, table in enumerate(data.get("step", [])):
+        table = dict(table)
+        where = f"{path} step {i + 1}"
+        steps.append(make_step(table.pop("at_s", None), table.pop("fault", None), table, where))
+    return sorted(steps, key=lambda s: s.at_s)
+
+
+def parse_step(text: str) -> Step:
+    """`FAULT@AT_S[:name=value,...]`, e.g. `drive_fault@1.5:code=0x2310`."""
+    where = f"--fault {text!r}"
+    head, _, args = text.partition(":")
+    fault, sep, at = head.partition("@")
+    if not sep:
+        raise ConfigError(f"{where}: expected FAULT@AT_S[:name=value,...]")
+    params: dict[str, Any] = {}
+    for item in filter(None, args.split(",")):
+        name, eq, value = item.partition("=")
+        if not eq:
+            raise ConfigError(f"{where}: {item!r} is not name=value")
+        params[name.strip()] = _value(value.strip())
+    return make_step(_value(at), fault.strip(), params, where)
+
+
+def _value(text: str) -> Any:
+    for convert in (lambda s: int(s, 0), float):
+        try:
+            return convert(text)
+        except ValueError:
+            continue
+    return text

@@ -1,0 +1,226 @@
+"""A simulated CANopen device: NMT, heartbeat, SDO server and PDOs, built from its EDS.
+
+canopen's `LocalNode` gives the object dictionary and the SDO server; NMT is done here,
+because its `NmtSlave` neither restores the object dictionary nor sends a boot-up message
+on reset node / reset communication, and its heartbeat runs on the wall clock where the
+simulator's lockstep mode needs simulated time. PDO frames are packed from the mapping
+objects (0x1600/0x1A00) as the device holds them, so a master that remaps sees the change.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from pathlib import Path
+
+import canopen
+from canopen.sdo import SdoAbortedError
+
+log = logging.getLogger("rtctl.sim")
+
+EDS_DIR = Path(__file__).resolve().parent.parent.parent / "drivers" / "eds"
+
+# NMT states as the heartbeat carries them, and the commands (CiA 301).
+INITIALISING, STOPPED, OPERATIONAL, PRE_OPERATIONAL = 0x00, 0x04, 0x05, 0x7F
+STATE_NAMES = {INITIALISING: "INITIALISING", STOPPED: "STOPPED", OPERATIONAL: "OPERATIONAL",
+               PRE_OPERATIONAL: "PRE-OPERATIONAL"}
+CMD_START, CMD_STOP, CMD_PRE_OP, CMD_RESET_NODE, CMD_RESET_COMM = 0x01, 0x02, 0x80, 0x81, 0x82
+
+EMCY_HEARTBEAT = 0x8130  # life guard / heartbeat error
+EMCY_RPDO_TIMEOUT = 0x8250
+EMCY_SYNC_LOST = 0x8700  # sync controller
+
+
+class SimNode:
+    """One device on the bus; the simulator calls `on_sync` and `tick` with its own clock."""
+
+    def __init__(self, network: canopen.Network, node_id: int, eds: str, master_id: int,
+                 clock: Callable[[], float], label: str) -> None:
+        self.network = network
+        self.id = node_id
+        self.master_id = master_id
+        self.clock = clock
+        self.label = label
+        self.od_node = canopen.LocalNode(node_id, str(EDS_DIR / eds))
+        network.add_node(self.od_node)
+        # NMT and the heartbeat are ours (see the module docstring): canopen's NmtSlave
+        # would start a second, wall-clock heartbeat of its own on every write to 0x1017.
+        network.unsubscribe(0, self.od_node.nmt.on_command)
+        self.od_node._write_callbacks.remove(self.od_node.nmt.on_write)
+        network.subscribe(0, self._on_nmt)
+        network.subscribe(0x700 + master_id, self._on_master_heartbeat)
+        self.od_node.add_read_callback(self._on_sdo_read)
+        self.od_node.add_write_callback(self._on_sdo_write)
+        self.state = INITIALISING
+        self.silent = False  # transmits nothing (fault injection)
+        self.deaf = False  # receives nothing (fault injection: bus silence)
+        self._next_heartbeat = 0.0
+        self._master_seen: float | None = None
+        self._heartbeat_lost = False
+        self._sync_count = 0
+
+    # -- object dictionary ---------------------------------------------------------------
+    def get(self, index: int, sub: int = 0) -> int:
+        """Read an object as the device itself does (no SDO, so no NMT-state check)."""
+        live = self.live_value(index, sub)
+        if live is not None:
+            return live
+        var = self._var(index, sub)
+        raw = self.od_node.data_store.get(index, {}).get(sub)
+        if raw is not None:
+            return var.decode_raw(raw)
+        return var.value if var.value is not None else (var.default or 0)
+
+    def set(self, index: int, sub: int, value: int) -> None:
+        """Write an object as the device itself does (no SDO, no access check)."""
+        var = self._var(index, sub)
+        self.od_node.data_store.setdefault(index, {})[sub] = var.encode_raw(value)
+
+    def _var(self, index: int, sub: int):
+        obj = self.od_node.object_dictionary[index]
+        return obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[sub]
+
+    def live_value(self, index: int, sub: int) -> int | None:
+        """Values the device computes (statusword, positions); None: the stored value."""
+        return None
+
+    def _on_sdo_read(self, index: int, subindex: int, od) -> int | None:
+        if self.state == STOPPED:
+            raise SdoAbortedError(0x08000022)  # SDO is not served in STOPPED
+        return self.live_value(index, subindex)
+
+    def _on_sdo_write(self, index: int, subindex: int, od, data: bytes) -> None:
+        if self.state == STOPPED:
+            raise SdoAbortedError(0x08000022)  # not in this device state
+        self.on_sdo_write(index, subindex, od.decode_raw(data))
+
+    def on_sdo_write(self, index: int, sub: int, value: int) -> None:
+        """Device-specific checks and effects of an SDO write; raise SdoAbortedError to refuse."""
+
+    # -- NMT -------------------------------------------------------------------------------
+    def boot(self, reset_application: bool = True) -> None:
+        """Power-on / reset: defaults back into the object dictionary, boot-up, PRE-OP."""
+        store = self.od_node.data_store
+        if reset_application:
+            store.clear()
+        else:  # reset communication: only the communication profile area 0x1000–0x1FFF
+            for index in [i for i in store if 0x1000 <= i <= 0x1FFF]:
+                del store[index]
+        self.state = INITIALISING
+        self._sync_count = 0
+        self.on_reset(reset_application)
+        self.send(0x700 + self.id, b"\x00")  # boot-up
+        self._set_state(PRE_OPERATIONAL)
+        self._next_heartbeat = self.clock()
+        self._master_seen = None
+        self._heartbeat_lost = False
+
+    def on_reset(self, application: bool) -> None:
+        """Device-specific state to reset with the object dictionary."""
+
+    def _set_state(self, state: int) -> None:
+        if state != self.state:
+            log.info("%s node %d NMT %s -> %s", self.label, self.id,
+                     STATE_NAMES.get(self.state, self.state), STATE_NAMES[state])
+        self.state = state
+
+    def _on_nmt(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if self.deaf or len(data) < 2 or data[1] not in (0, self.id):
+            return
+        cmd = data[0]
+        if cmd == CMD_START:
+            self._set_state(OPERATIONAL)
+        elif cmd == CMD_STOP:
+            self._set_state(STOPPED)
+        elif cmd == CMD_PRE_OP:
+            self._set_state(PRE_OPERATIONAL)
+        elif cmd in (CMD_RESET_NODE, CMD_RESET_COMM):
+            self.boot(reset_application=cmd == CMD_RESET_NODE)
+
+    # -- heartbeat -------------------------------------------------------------------------
+    def _on_master_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if not self.deaf:
+            self._master_seen = self.clock()
+            self._heartbeat_lost = False
+
+    def heartbeat_timeout_s(self) -> float | None:
+        """From 0x1016:01 when it watches the master (node id in bits 16–23), else None."""
+        if 0x1016 not in self.od_node.object_dictionary:
+            return None
+        entry = self.get(0x1016, 1)
+        ms = entry & 0xFFFF
+        if ms == 0 or (entry >> 16) & 0xFF != self.master_id:
+            return None
+        return ms / 1000.0
+
+    def tick(self) -> None:
+        """Time-driven duties: produce the heartbeat, watch the master's."""
+        now = self.clock()
+        period_ms = self.get(0x1017)
+        if period_ms and now >= self._next_heartbeat and self.state != INITIALISING:
+            self.send(0x700 + self.id, bytes([self.state]))
+            self._next_heartbeat = max(self._next_heartbeat + period_ms / 1000.0, now)
+        timeout = self.heartbeat_timeout_s()
+        if (timeout is not None and self._master_seen is not None and not self._heartbeat_lost
+                and now - self._master_seen > timeout):
+            self._heartbeat_lost = True
+            log.warning("%s node %d: master heartbeat lost (%.0f ms)", self.label, self.id,
+                        1000 * (now - self._master_seen))
+            self.on_connection_lost("heartbeat", EMCY_HEARTBEAT)
+
+    def on_connection_lost(self, what: str, emcy_code: int) -> None:
+        """The master went quiet (heartbeat, RPDO or SYNC): the device's own protection."""
+
+    # -- PDOs and EMCY ---------------------------------------------------------------------
+    def on_sync(self) -> bytes | None:
+        """SYNC: the TPDO1 payload when one is due (transmission type n: every n-th SYNC)."""
+        if self.state != OPERATIONAL:
+            return None
+        self._sync_count += 1
+        kind = self.get(0x1800, 2)
+        if not 1 <= kind <= 240 or self._sync_count % kind:
+            return None
+        return self.pack_pdo(0x1A00)
+
+    def tpdo_cob_id(self) -> int | None:
+        """TPDO1's COB-ID from 0x1800:01; None while its bit 31 (invalid) is set."""
+        cob = self.get(0x1800, 1)
+        return None if cob & 0x80000000 else cob & 0x7FF
+
+    def mapped(self, map_index: int) -> list[tuple[int, int]]:
+        """(index, subindex) of each object a PDO maps, from its mapping parameter."""
+        count = self.get(map_index, 0)
+        return [((e >> 16) & 0xFFFF, (e >> 8) & 0xFF)
+                for e in (self.get(map_index, i) for i in range(1, count + 1))]
+
+    def pack_pdo(self, map_index: int) -> bytes:
+        return b"".join(self._var(index, sub).encode_raw(self.get(index, sub))
+                        for index, sub in self.mapped(map_index))
+
+    def unpack_pdo(self, map_index: int, data: bytes) -> dict[int, int]:
+        values, offset = {}, 0
+        for index, sub in self.mapped(map_index):
+            var = self._var(index, sub)
+            size = len(var) // 8
+            values[index] = var.decode_raw(data[offset:offset + size])
+            offset += size
+        return values
+
+    def send_emcy(self, code: int, register: int) -> None:
+        self.set(0x1001, 0, register)
+        self.send(0x80 + self.id, code.to_bytes(2, "little") + bytes([register]) + bytes(5))
+
+    def send(self, cob_id: int, data: bytes) -> None:
+        if not self.silent:
+            self.network.send_message(cob_id, data)
+
+    def set_silent(self, silent: bool) -> None:
+        """No frames out at all, SDO answers included."""
+        if silent == self.silent:
+            return
+        self.silent = silent
+        sdo = self.od_node.sdo
+        if silent:
+            self.network.unsubscribe(sdo.rx_cobid, sdo.on_request)
+        else:
+            self.network.subscribe(sdo.rx_cobid, sdo.on_request)

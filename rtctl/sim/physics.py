@@ -1,0 +1,168 @@
+"""The simulated rig's physics: eqs. (21)–(22) under RK4, the actuator band, the track ends.
+
+Time is whatever the caller says it is: the simulator advances the physics by whole loop
+periods in lockstep, or to the wall clock in real time; nothing here reads a clock.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from rtctl.config import ConfigError, PlantParams, PlatformMotion
+from rtctl.plant import nonlinear_derivative
+
+FALLEN_RAD = math.pi / 2  # the stick lies on the cart
+State = tuple[float, float, float, float]
+
+
+class PlatformProfile:
+    """Platform translation x_p(t), z_p(t) and its accelerations (m, m/s²)."""
+
+    def accel(self, t_s: float) -> tuple[float, float]:
+        raise NotImplementedError
+
+
+@dataclass
+class Sinusoid(PlatformProfile):
+    """The paper's motion: x_p = a sin(2πt/T), z_p = z0 + a sin(2πt/T), times `scale`."""
+
+    motion: PlatformMotion
+    scale: float = 1.0
+
+    def accel(self, t_s: float) -> tuple[float, float]:
+        m = self.motion
+        wx, wz = 2 * math.pi / m.x_period_s, 2 * math.pi / m.z_period_s
+        return (-self.scale * m.x_amplitude_m * wx * wx * math.sin(wx * t_s),
+                -self.scale * m.z_amplitude_m * wz * wz * math.sin(wz * t_s))
+
+
+class CsvProfile(PlatformProfile):
+    """Any recorded motion: rows of t_s, x_p_m, z_p_m, differentiated twice."""
+
+    def __init__(self, path: str | Path, scale: float = 1.0) -> None:
+        try:
+            with open(path, newline="") as f:
+                rows = [r for r in csv.reader(f) if r and not r[0].lstrip().startswith("#")]
+            if rows and not _is_float(rows[0][0]):
+                rows = rows[1:]  # header
+            data = np.array([[float(v) for v in r[:3]] for r in rows])
+        except (OSError, ValueError, IndexError) as exc:
+            raise ConfigError(f"{path}: platform profile must be CSV rows t_s,x_p_m,z_p_m: "
+                              f"{exc}") from None
+        if data.ndim != 2 or len(data) < 3 or np.any(np.diff(data[:, 0]) <= 0):
+            raise ConfigError(f"{path}: platform profile needs >= 3 rows with increasing t_s")
+        self.t = data[:, 0]
+        self.xdd = scale * np.gradient(np.gradient(data[:, 1], self.t), self.t)
+        self.zdd = scale * np.gradient(np.gradient(data[:, 2], self.t), self.t)
+
+    def accel(self, t_s: float) -> tuple[float, float]:
+        return float(np.interp(t_s, self.t, self.xdd)), float(np.interp(t_s, self.t, self.zdd))
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def platform_profile(name: str, motion: PlatformMotion, scale: float) -> PlatformProfile:
+    return Sinusoid(motion, scale) if name == "sinusoid" else CsvProfile(name, scale)
+
+
+@dataclass
+class ActuatorBand:
+    """Figure 1: the torque out stays within ±δ of the torque asked for, whatever fills it.
+
+    deadzone: nothing until |u| > δ; hysteresis: u ∓ δ by the direction u last moved;
+    backlash: the output only moves once the input has taken up ±δ of play;
+    quantization: steps of 2δ; none: u.
+    """
+
+    kind: str
+    delta_Nm: float
+    _out: float = 0.0
+    _last_in: float = 0.0
+
+    def __call__(self, u: float) -> float:
+        d = self.delta_Nm
+        if self.kind == "deadzone":
+            out = 0.0 if abs(u) <= d else u - math.copysign(d, u)
+        elif self.kind == "hysteresis":
+            if u > self._last_in:
+                out = u - d
+            elif u < self._last_in:
+                out = u + d
+            else:
+                out = self._out
+        elif self.kind == "backlash":
+            out = min(max(self._out, u - d), u + d)
+        elif self.kind == "quantization":
+            out = 2 * d * round(u / (2 * d)) if d > 0 else u
+        else:
+            out = u
+        self._out, self._last_in = out, u
+        return out
+
+
+@dataclass
+class Physics:
+    """The cart and stick on the moving platform, integrated with fixed-step RK4."""
+
+    plant: PlantParams
+    profile: PlatformProfile
+    band: ActuatorBand
+    x: np.ndarray
+    t_s: float = 0.0
+    substeps: int = 10
+    crashed: bool = False  # the cart hit an end stop
+    fallen: bool = False  # the stick fell over
+    events: list[tuple[float, str]] = field(default_factory=list)
+
+    def step(self, dt_s: float, tau_Nm: float) -> None:
+        """Advance by dt_s with the drive's torque held at tau_Nm (through the band)."""
+        tau = self.band(tau_Nm)
+        h = dt_s / self.substeps
+        x, t = tuple(float(v) for v in self.x), self.t_s
+        for _ in range(self.substeps):
+            x = self._rk4(x, t, h, tau)
+            t += h
+            x = self._constrain(x, t)
+        self.x, self.t_s = np.array(x), t
+
+    def _f(self, x: State, t: float, tau: float) -> State:
+        xdd, zdd = self.profile.accel(t)
+        d = nonlinear_derivative(self.plant, x, tau, xdd, zdd)
+        return (d[0], d[1], 0.0, 0.0) if self.fallen else d
+
+    def _rk4(self, x: State, t: float, h: float, tau: float) -> State:
+        def at(k: State, a: float) -> State:
+            return (x[0] + a * k[0], x[1] + a * k[1], x[2] + a * k[2], x[3] + a * k[3])
+
+        k1 = self._f(x, t, tau)
+        k2 = self._f(at(k1, 0.5 * h), t + 0.5 * h, tau)
+        k3 = self._f(at(k2, 0.5 * h), t + 0.5 * h, tau)
+        k4 = self._f(at(k3, h), t + h, tau)
+        return tuple(x[i] + (h / 6.0) * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i])
+                     for i in range(4))
+
+    def _constrain(self, x: State, t: float) -> State:
+        end = self.plant.track_half_length_m
+        if abs(x[0]) >= end:
+            if not self.crashed:
+                self.events.append((t, f"crash: cart hit the end stop at x_c = {x[0]:+.4f} m "
+                                       f"({x[1]:+.3f} m/s)"))
+            self.crashed = True
+            x = (math.copysign(end, x[0]), 0.0, x[2], x[3])  # inelastic stop
+        if abs(x[2]) >= FALLEN_RAD and not self.fallen:
+            self.fallen = True
+            self.events.append((t, f"fallen: the stick fell over (theta = {x[2]:+.3f} rad)"))
+        if self.fallen:
+            x = (x[0], x[1], math.copysign(FALLEN_RAD, x[2]), 0.0)
+        return x

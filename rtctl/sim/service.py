@@ -1,0 +1,56 @@
+"""`rtctl sim`: the simulated rig as a process of its own, until SIGINT/SIGTERM."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+from pathlib import Path
+
+import can
+
+from rtctl.config import load_config
+from rtctl.errors import RtctlError
+from rtctl.sim.faults import load_scenario, parse_step
+from rtctl.sim.simulator import Simulator
+
+SIM_CONFIG = Path(__file__).resolve().parent.parent.parent / "configs" / "sim.toml"
+log = logging.getLogger("rtctl.sim")
+
+
+class BusOpenError(RtctlError):
+    """The CAN interface could not be opened."""
+
+
+def run_simulator(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s rtctl-sim %(message)s")
+    logging.getLogger("canopen").setLevel(logging.WARNING)  # one line per SDO otherwise
+    cfg = load_config(args.config or SIM_CONFIG)
+    steps = load_scenario(args.scenario) if args.scenario else []
+    steps += [parse_step(s) for s in args.fault]
+    interface = args.interface or cfg.bus.interface
+    channel = args.channel or cfg.bus.channel
+    try:
+        bus = can.Bus(interface=interface, channel=channel)
+    except (can.CanError, OSError, ValueError) as exc:
+        raise BusOpenError(f"cannot open CAN {interface} {channel}: {exc}") from None
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    sim = Simulator(cfg, bus, lockstep=args.lockstep, rate_hz=args.rate, scenario=steps,
+                    slowdown=args.slowdown)
+    mode = "lockstep" if args.lockstep else f"real time, slowdown {args.slowdown:g}"
+    log.info("simulating rig '%s' on %s %s (%s, %d fault step(s)); drive node %d, "
+             "encoder node %d", cfg.rig.name, interface, channel, mode, len(steps),
+             cfg.bus.drive_node_id, cfg.bus.encoder_node_id)
+    with sim:
+        while not stop.wait(0.05):
+            if args.seconds is not None and sim.now() >= args.seconds:
+                break
+        with sim.lock:
+            t, x, syncs = sim.now(), sim.physics.x.copy(), sim.sync_count
+    log.info("stopped at t=%.3f s after %d SYNC(s): x_c=%+.4f m theta=%+.4f rad%s%s",
+             t, syncs, x[0], x[2], " CRASHED" if sim.crashed else "",
+             " FALLEN" if sim.fallen else "")
+    return 0

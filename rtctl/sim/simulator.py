@@ -1,0 +1,321 @@
+"""The simulated rig on a python-can bus: physics + the CiA 402 drive + the CiA 406 encoder.
+
+Two ways to keep time:
+- lockstep: every SYNC on the bus advances the plant by exactly one loop period and
+  nothing reads the wall clock, so a closed-loop run is deterministic and as fast as the
+  two sides can exchange frames;
+- real time: the physics follows the wall clock (stretched by `slowdown` for slow VMs), a
+  thread advances it between SYNCs, and each SYNC samples it at the moment it arrives.
+
+At SYNC k the devices sample x(t_k) into their TPDOs and the drive latches the RPDO sent
+after SYNC k−1, so the torque that acts over [t_k, t_k+1) was computed from y_k−1: the
+one-cycle delay that `rtctl.certify` models.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import threading
+import time
+from collections.abc import Iterable
+
+import can
+import canopen
+import numpy as np
+
+from rtctl.config import RigConfig
+from rtctl.sim.drive import SimDrive
+from rtctl.sim.encoder import SimEncoder
+from rtctl.sim.faults import Step
+from rtctl.sim.physics import ActuatorBand, Physics, platform_profile
+
+log = logging.getLogger("rtctl.sim")
+
+SYNC_COB_ID = 0x080
+
+
+class _LockedNetwork(canopen.Network):
+    """Dispatches every received frame under the simulator's lock.
+
+    When deaf (bus silence) the devices hear nothing; SYNC still reaches the simulator,
+    whose clock it is in lockstep, but not the devices.
+    """
+
+    # canopen polls with a 1 s cycle by default, and shutting down waits for it.
+    NOTIFIER_CYCLE = 0.05
+
+    def __init__(self, bus: can.BusABC, lock: threading.RLock) -> None:
+        super().__init__(bus)
+        self._lock = lock
+        self.deaf = False
+
+    def notify(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if self.deaf and can_id != SYNC_COB_ID:
+            return
+        with self._lock:
+            super().notify(can_id, data, timestamp)
+
+
+@dataclasses.dataclass
+class _Channel:
+    """Per-encoder fault state: dropped, frozen, shifted or delayed readings."""
+
+    drop_left: int = 0  # -1: forever
+    frozen_counts: int | None = None
+    frozen_until: float = math.inf
+    jump_counts: int = 0
+    delay_s: float = 0.0
+    delay_until: float = math.inf
+
+
+class Simulator:
+    def __init__(self, cfg: RigConfig, bus: can.BusABC, *, lockstep: bool = False,
+                 rate_hz: float | None = None, scenario: Iterable[Step] = (),
+                 slowdown: float = 1.0, x0: Iterable[float] | None = None) -> None:
+        self.cfg = cfg
+        self.lockstep = lockstep
+        self.period_s = 1.0 / (rate_hz or cfg.control.rate_hz)
+        self.slowdown = slowdown
+        self.lock = threading.RLock()
+        self.rng = np.random.default_rng(cfg.sim.seed)
+        s = cfg.sim
+        self.physics = Physics(
+            plant=cfg.plant,
+            profile=platform_profile(s.platform_profile, cfg.platform, s.platform_scale),
+            band=ActuatorBand(s.actuator_band, cfg.plant.deadzone_Nm),
+            x=np.array(tuple(x0) if x0 is not None else s.x0, float),
+            substeps=s.rk4_substeps,
+        )
+        self.scenario = sorted(scenario, key=lambda st: st.at_s)
+        self.events: list[tuple[float, str]] = []
+        self.channels = {"encoder": _Channel(), "drive": _Channel()}
+        self.sync_count = 0
+        self._t_lockstep = 0.0
+        self._t0 = time.monotonic()
+        self._timed_ends: list[tuple[float, str]] = []
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._timers: list[threading.Timer] = []
+        self._late: list[tuple[int, bytes, object]] = []  # delayed frames, lockstep
+
+        self.network = _LockedNetwork(bus, self.lock)
+        b = cfg.bus
+        self.drive = SimDrive(self.network, b.drive_node_id, b.master_node_id, self.now,
+                              self._cart_counts)
+        self.encoder = SimEncoder(self.network, b.encoder_node_id, b.master_node_id, self.now,
+                                  self._stick_counts)
+        self._configure_devices()
+        self.network.subscribe(SYNC_COB_ID, self._on_sync)
+
+    def _configure_devices(self) -> None:
+        """The simulated rig's own settings, as the devices' factory defaults would be."""
+        sn = self.cfg.sensors
+        self.drive.od_node.object_dictionary[0x6076].default = sn.rated_torque_mNm
+        self.drive.od_node.object_dictionary[0x608F][1].default = sn.cart_counts_per_rev
+        self.encoder.od_node.object_dictionary[0x6001].default = sn.stick_counts_per_rev
+
+    # -- time ------------------------------------------------------------------------------
+    def now(self) -> float:
+        """Simulated time, s: SYNCs × period in lockstep, (wall time / slowdown) otherwise."""
+        if self.lockstep:
+            return self._t_lockstep
+        return (time.monotonic() - self._t0) / self.slowdown
+
+    # -- sensors ---------------------------------------------------------------------------
+    def _reading(self, key: str, exact_counts: float) -> int:
+        ch = self.channels[key]
+        noise = self.cfg.sim.encoder_noise_counts
+        counts = round(exact_counts + (self.rng.normal(0.0, noise) if noise else 0.0))
+        counts += ch.jump_counts
+        if ch.frozen_counts is not None:
+            if self.now() < ch.frozen_until:
+                return ch.frozen_counts
+            ch.frozen_counts = None
+        return counts
+
+    def _cart_counts(self) -> int:
+        sn, p = self.cfg.sensors, self.cfg.plant
+        turns = self.physics.x[0] / p.ballscrew_pitch_m_per_rev
+        exact = sn.cart_sign * turns * self.drive.get(0x608F, 1) + sn.cart_zero_counts
+        return self._reading("drive", exact)
+
+    def _stick_counts(self, counts_per_rev: int) -> int:
+        sn = self.cfg.sensors
+        exact = sn.stick_sign * self.physics.x[2] / (2 * math.pi) * counts_per_rev
+        return self._reading("encoder", exact + sn.stick_zero_counts)
+
+    # -- lifecycle -------------------------------------------------------------------------
+    def start(self) -> Simulator:
+        """Power on both devices (boot-up, PRE-OPERATIONAL) and start listening."""
+        with self.lock:
+            self.drive.boot()
+            self.encoder.boot()
+        self.network.connect()
+        if not self.lockstep:
+            self._thread = threading.Thread(target=self._run_real_time, name="rtctl-sim",
+                                            daemon=True)
+            self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        for t in self._timers:
+            t.cancel()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        self.network.disconnect()
+
+    def __enter__(self) -> Simulator:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def _run_real_time(self) -> None:
+        """Physics on the wall clock between SYNCs, and the devices' timers."""
+        period = self.period_s * self.slowdown
+        deadline = time.monotonic()
+        while not self._stop.is_set():
+            deadline += period
+            delay = deadline - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                deadline = time.monotonic()  # behind (a stalled VM): do not try to catch up
+            with self.lock:
+                self._advance_to(self.now())
+                self._housekeeping()
+
+    def _advance_to(self, t: float) -> None:
+        dt = t - self.physics.t_s
+        if dt > 0:
+            self.physics.step(dt, self.drive.torque_Nm())
+            self._take_physics_events()
+
+    def _housekeeping(self) -> None:
+        self._apply_due_steps()
+        self.drive.tick()
+        self.encoder.tick()
+
+    # -- SYNC: sample, send, advance -------------------------------------------------------
+    def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        self.sync_count += 1
+        if not self.lockstep:
+            self._advance_to(self.now())
+        self._housekeeping()
+        for key, node in (("drive", self.drive), ("encoder", self.encoder)):
+            if self.network.deaf:
+                break
+            payload = node.on_sync()
+            cob = node.tpdo_cob_id()
+            if payload is not None and cob is not None:
+                self._emit(key, node, cob, payload)
+        if self.lockstep:
+            self.physics.step(self.period_s, self.drive.torque_Nm())
+            self._take_physics_events()
+            self._t_lockstep += self.period_s
+
+    def _emit(self, key: str, node, cob: int, payload: bytes) -> None:
+        ch = self.channels[key]
+        if ch.drop_left:
+            if ch.drop_left > 0:
+                ch.drop_left -= 1
+            return
+        if ch.delay_s and self.now() < ch.delay_until:
+            if self.lockstep:
+                # No wall clock here: a delayed frame arrives after the next SYNC instead.
+                self._late.append((cob, payload, node))
+            else:
+                timer = threading.Timer(ch.delay_s * self.slowdown, node.send, (cob, payload))
+                timer.daemon = True
+                self._timers.append(timer)
+                timer.start()
+            return
+        node.send(cob, payload)
+
+    # -- faults ----------------------------------------------------------------------------
+    def _apply_due_steps(self) -> None:
+        now = self.now()
+        if self.lockstep and self._late:
+            late, self._late = self._late, []
+            for cob, payload, node in late:
+                node.send(cob, payload)
+        while self.scenario and self.scenario[0].at_s <= now:
+            self.inject(self.scenario.pop(0))
+        for end, what in [e for e in self._timed_ends if e[0] <= now]:
+            self._timed_ends.remove((end, what))
+            self._end(what)
+
+    def inject(self, step: Step) -> None:
+        """Apply one fault now (scenario steps arrive here when their time comes)."""
+        with self.lock:
+            now = self.now()
+            p = step.params
+            self._event(f"inject {step.describe()}")
+            duration = p.get("duration_s", -1.0)
+            ends_at = now + duration if duration >= 0 else math.inf
+            ch = self.channels.get(p.get("node", ""))
+            if step.fault == "drop":
+                ch.drop_left = p["count"]
+            elif step.fault == "freeze":
+                ch.frozen_counts = (self._cart_counts() if p["node"] == "drive"
+                                    else self._stick_counts(self.encoder.get(0x6001)))
+                ch.frozen_until = ends_at
+            elif step.fault == "jump":
+                ch.jump_counts += p["counts"]
+            elif step.fault == "delay":
+                ch.delay_s, ch.delay_until = p["delay_ms"] / 1000.0, ends_at
+            elif step.fault == "drive_fault":
+                self.drive.fault_cause_active = True
+                self.drive.fault(p["code"])
+                self._timed_ends.append((now + p["duration_s"], "drive_fault"))
+            elif step.fault == "drive_silent":
+                self.drive.set_silent(True)
+                self._timed_ends.append((ends_at, "drive_silent"))
+            elif step.fault == "bus_silence":
+                for node in (self.drive, self.encoder):
+                    node.set_silent(True)
+                self.network.deaf = True
+                self._timed_ends.append((ends_at, "bus_silence"))
+            elif step.fault == "platform_scale":
+                self.physics.profile.scale = p["scale"]
+            elif step.fault == "parameter":
+                self._set_parameter(p["name"], p["value"])
+
+    def _end(self, what: str) -> None:
+        self._event(f"end {what}")
+        if what == "drive_fault":
+            self.drive.fault_cause_active = False
+        elif what == "drive_silent":
+            self.drive.set_silent(False)
+        elif what == "bus_silence":
+            for node in (self.drive, self.encoder):
+                node.set_silent(False)
+            self.network.deaf = False
+
+    def _set_parameter(self, name: str, value: float) -> None:
+        if name == "deadzone_Nm":
+            self.physics.band.delta_Nm = value
+        self.physics.plant = dataclasses.replace(self.physics.plant, **{name: value})
+
+    # -- events ----------------------------------------------------------------------------
+    def _event(self, text: str) -> None:
+        t = self.now()
+        self.events.append((t, text))
+        log.info("t=%.3f s %s", t, text)
+
+    def _take_physics_events(self) -> None:
+        while self.physics.events:
+            t, text = self.physics.events.pop(0)
+            self.events.append((t, text))
+            log.warning("t=%.3f s %s", t, text)
+
+    @property
+    def crashed(self) -> bool:
+        return self.physics.crashed
+
+    @property
+    def fallen(self) -> bool:
+        return self.physics.fallen

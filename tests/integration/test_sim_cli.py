@@ -1,0 +1,47 @@
+"""`rtctl sim` as a process: its log lines, its faults, a clean exit on SIGTERM."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+
+from ..conftest import ROOT
+
+
+def start(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "rtctl.cli", "sim", "--interface", "virtual",
+                             "--channel", "cli-test", *args], cwd=ROOT, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+
+
+def test_sim_runs_logs_and_injects(tmp_path):
+    scenario = tmp_path / "s.toml"
+    scenario.write_text("[[step]]\nat_s = 0.1\nfault = 'drive_fault'\ncode = 0x2310\n")
+    p = start("--seconds", "0.4", "--scenario", str(scenario), "--fault",
+              "platform_scale@0.2:scale=2")
+    out, _ = p.communicate(timeout=60)
+    assert p.returncode == 0, out
+    assert "NMT INITIALISING -> PRE-OPERATIONAL" in out
+    assert "inject drive_fault(code=8976, duration_s=0.0)" in out
+    assert "CiA 402 FAULT REACTION ACTIVE -> FAULT" in out
+    assert "inject platform_scale(scale=2.0)" in out
+    assert "stopped at t=0.4" in out
+    assert "Traceback" not in out
+
+
+def test_sim_exits_cleanly_on_sigterm():
+    p = start()
+    time.sleep(1.5)
+    p.send_signal(signal.SIGTERM)
+    out, _ = p.communicate(timeout=30)
+    assert p.returncode == 0, out
+    assert "stopped at t=" in out and "Traceback" not in out
+
+
+def test_sim_bad_fault_is_one_line():
+    p = start("--fault", "explode@1")
+    out, _ = p.communicate(timeout=30)
+    assert p.returncode == 2
+    assert "unknown fault 'explode'" in out and "Traceback" not in out
