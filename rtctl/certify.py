@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import expm
 
+from rtctl.estimator import linear_estimator
 from rtctl.plant import Polytope
 
 DEFAULT_TOL = 1e-7
@@ -208,54 +209,60 @@ def discretize(A: np.ndarray, B: np.ndarray, period_s: float) -> tuple[np.ndarra
     return E[:n, :n], E[:n, n:]
 
 
-def finite_difference_estimator(period_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """x̂_k = Mx x_k + My y_{k-1}: positions as measured, velocities as backward differences.
-
-    y = [x_c, θ], the two encoder readings; this is the paper's estimator.
-    """
-    inv_T = 1.0 / period_s
-    Mx = np.array([[1, 0, 0, 0], [inv_T, 0, 0, 0], [0, 0, 1, 0], [0, 0, inv_T, 0]], float)
-    My = np.array([[0, 0], [-inv_T, 0], [0, 0], [0, -inv_T]], float)
-    return Mx, My
+MEASURED = np.array([[1, 0, 0, 0], [0, 0, 1, 0]], float)  # y = [x_c, θ], the encoders
 
 
-MEASURED = np.array([[1, 0, 0, 0], [0, 0, 1, 0]], float)
+@dataclass(frozen=True)
+class EstimatorSpec:
+    """Which estimator the daemon runs (rtctl.estimator), for the sampled-loop check."""
+
+    kind: str = "finite_difference"
+    cutoff_hz: float = 50.0
 
 
-def closed_loop_matrix(A: np.ndarray, Bu: np.ndarray, K: np.ndarray, rate_hz: float) -> np.ndarray:
-    """The sampled loop the daemon runs, on z_k = [x_k, y_{k-1}, u_{k-1}].
+PAPER_ESTIMATOR = EstimatorSpec()
 
-    At SYNC k the encoders read y_k = C x_k; the estimator forms x̂_k from y_k and y_{k-1};
-    u_k = K x̂_k goes out in the RPDO and the drive applies it from SYNC k+1 on, so the
-    plant is driven by u_{k-1} during period k: x_{k+1} = Ad x_k + Bd u_{k-1}.
+
+def closed_loop_matrix(A: np.ndarray, Bu: np.ndarray, K: np.ndarray, rate_hz: float,
+                       est: EstimatorSpec = PAPER_ESTIMATOR) -> np.ndarray:
+    """The sampled loop the daemon runs, on z_k = [x_k, e_k, u_{k-1}].
+
+    At SYNC k the encoders read y_k = C x_k; the estimator forms x̂_k from y_k and its
+    state e_k (y_{k-1} for finite differences); u_k = K x̂_k goes out in the RPDO and the
+    drive applies it from SYNC k+1 on, so the plant is driven by u_{k-1} during period k:
+    x_{k+1} = Ad x_k + Bd u_{k-1}.
     """
     T = 1.0 / rate_hz
     Ad, Bd = discretize(A, Bu, T)
-    Mx, My = finite_difference_estimator(T)
+    e = linear_estimator(est.kind, T, est.cutoff_hz)
     n, m = Bu.shape
-    ny = MEASURED.shape[0]
-    Z = np.zeros((n + ny + m, n + ny + m))
+    ne = e.Ae.shape[0]
+    C = MEASURED
+    Z = np.zeros((n + ne + m, n + ne + m))
     Z[:n, :n] = Ad
-    Z[:n, n + ny:] = Bd
-    Z[n:n + ny, :n] = MEASURED
-    Z[n + ny:, :n] = K @ Mx
-    Z[n + ny:, n:n + ny] = K @ My
+    Z[:n, n + ne:] = Bd
+    Z[n:n + ne, :n] = e.Be @ C
+    Z[n:n + ne, n:n + ne] = e.Ae
+    Z[n + ne:, :n] = K @ e.De @ C
+    Z[n + ne:, n:n + ne] = K @ e.Ce
     return Z
 
 
-def spectral_radii(model: Polytope, K: np.ndarray, rate_hz: float) -> list[float]:
+def spectral_radii(model: Polytope, K: np.ndarray, rate_hz: float,
+                   est: EstimatorSpec = PAPER_ESTIMATOR) -> list[float]:
     return [
-        float(np.max(np.abs(np.linalg.eigvals(closed_loop_matrix(model.A[j], model.Bu[j], K,
-                                                                  rate_hz)))))
+        float(np.max(np.abs(np.linalg.eigvals(
+            closed_loop_matrix(model.A[j], model.Bu[j], K, rate_hz, est)))))
         for j in range(model.q)
     ]
 
 
-def _stable_at(model: Polytope, K: np.ndarray, rate_hz: float) -> bool:
-    return max(spectral_radii(model, K, rate_hz)) < 1.0
+def _stable_at(model: Polytope, K: np.ndarray, rate_hz: float, est: EstimatorSpec) -> bool:
+    return max(spectral_radii(model, K, rate_hz, est)) < 1.0
 
 
-def min_stable_rate(model: Polytope, K: np.ndarray, scan: Sequence[float] = RATE_SCAN_HZ,
+def min_stable_rate(model: Polytope, K: np.ndarray, est: EstimatorSpec = PAPER_ESTIMATOR,
+                    scan: Sequence[float] = RATE_SCAN_HZ,
                     rel_tol: float = 1e-3) -> float | None:
     """The lowest loop rate (Hz) from which every faster rate up to the scan's top is stable.
 
@@ -265,15 +272,15 @@ def min_stable_rate(model: Polytope, K: np.ndarray, scan: Sequence[float] = RATE
     """
     lo, hi = scan
     grid = np.geomspace(hi, lo, 240)
-    if not _stable_at(model, K, grid[0]):
+    if not _stable_at(model, K, grid[0], est):
         return None
     prev = grid[0]
     for rate in grid[1:]:
-        if not _stable_at(model, K, rate):
+        if not _stable_at(model, K, rate, est):
             a, b = rate, prev  # a unstable, b stable
             while (b - a) / b > rel_tol:
                 mid = math.sqrt(a * b)
-                a, b = (a, mid) if _stable_at(model, K, mid) else (mid, b)
+                a, b = (a, mid) if _stable_at(model, K, mid, est) else (mid, b)
             return float(b)
         prev = rate
     return float(lo)
@@ -288,18 +295,18 @@ def saturation(K: np.ndarray, P: np.ndarray) -> np.ndarray:
 def verify(
     model: Polytope, K: np.ndarray, cert: Certificate, rate_hz: float,
     torque_limit_Nm: float | None = None, tol: float = DEFAULT_TOL,
-    rounding: dict[str, float] | None = None,
+    rounding: dict[str, float] | None = None, est: EstimatorSpec = PAPER_ESTIMATOR,
 ) -> Report:
     """All installability checks of DESIGN.md §6 for one gain at one loop rate."""
     K = np.atleast_2d(np.asarray(K, float))
     report = Report(rate_hz=rate_hz, torque_limit_Nm=torque_limit_Nm)
     report.checks.extend(certificate_checks(model, K, cert, tol, rounding))
-    report.spectral_radius = spectral_radii(model, K, rate_hz)
+    report.spectral_radius = spectral_radii(model, K, rate_hz, est)
     for j, rho in enumerate(report.spectral_radius):
         report.checks.append(Check(
             f"discrete loop at {rate_hz:g} Hz, vertex {j + 1}", rho - 1.0, 1e-9,
-            f"spectral radius {rho:.6f} (ZOH, finite-difference velocities, one-cycle delay)",
+            f"spectral radius {rho:.6f} (ZOH, {est.kind} velocities, one-cycle delay)",
         ))
-    report.min_stable_rate_hz = min_stable_rate(model, K)
+    report.min_stable_rate_hz = min_stable_rate(model, K, est)
     report.saturation_Nm = [float(s) for s in saturation(K, cert.P)]
     return report

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from rtctl import __version__, gains
+from rtctl import __version__, control, gains
+from rtctl.certify import EstimatorSpec
 from rtctl.config import DEFAULT_CONFIG, load_config
 from rtctl.design import checks_record, design_record, format_judgement, judge, load_synth
 from rtctl.errors import RtctlError
@@ -21,6 +23,11 @@ def _floats(text: str) -> list[float]:
     except ValueError:
         raise argparse.ArgumentTypeError(
             f"expected comma-separated numbers, got {text!r}") from None
+
+
+def _add_socket(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--socket", type=Path, default=None, metavar="PATH",
+                   help="the daemon's control socket (default: [paths] control_socket)")
 
 
 def _add_config(p: argparse.ArgumentParser) -> None:
@@ -75,13 +82,142 @@ def cmd_gains_synth(args: argparse.Namespace) -> int:
 def cmd_gains_verify(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     model = polytope(cfg.plant, cfg.platform)
-    gain = gains.load(args.file)
+    source = str(args.file)
+    gain = gains.parse(sys.stdin.read(), "<stdin>") if source == "-" else gains.load(args.file)
     rate = args.rate if args.rate is not None else cfg.control.rate_hz
     torque = args.torque_limit if args.torque_limit is not None else cfg.control.torque_limit_Nm
-    print(f"{args.file}: {gain.id}  K = " + str(np.round(gain.K, 4).tolist()))
-    j = judge(model, gain, rate, torque, cfg.design.lmi_margin / 10, with_margin=not args.no_margin)
-    print(format_judgement(j))
+    est = EstimatorSpec(cfg.estimator.kind, cfg.estimator.cutoff_hz)
+    if not args.json:
+        print(f"{source}: {gain.id}  K = " + str(np.round(gain.K, 4).tolist()))
+    j = judge(model, gain, rate, torque, cfg.design.lmi_margin / 10,
+              with_margin=not args.no_margin, est=est)
+    if args.json:
+        print(json.dumps({"passed": j.report.passed,
+                          "failed": [c.name for c in j.report.failed()],
+                          "min_stable_rate_hz": j.report.min_stable_rate_hz,
+                          "report": format_judgement(j)}))
+    else:
+        print(format_judgement(j))
     return 0 if j.report.passed else 1
+
+
+def _socket(args: argparse.Namespace) -> Path:
+    if args.socket is not None:
+        return args.socket
+    return Path(load_config(args.config).paths.control_socket)
+
+
+def _print_reply(reply: dict) -> int:
+    if not reply.get("ok"):
+        print(f"rtctl: {reply.get('error', 'refused')}", file=sys.stderr)
+        if reply.get("report"):
+            print(reply["report"], file=sys.stderr)
+        return 1
+    for key in ("message",):
+        if key in reply:
+            print(reply[key])
+    return 0
+
+
+def cmd_control(args: argparse.Namespace) -> int:
+    """status / arm / stop / reset over the control socket."""
+    reply = control.call(_socket(args), {"cmd": args.command})
+    if args.command == "status" and reply.get("ok"):
+        if args.json:
+            print(json.dumps(reply, indent=2))
+            return 0
+        print(format_status(reply))
+        return 0
+    return _print_reply(reply)
+
+
+def format_status(r: dict) -> str:
+    s = r["state"]
+    lp = r["loop"]
+    wake = lp.get("wake_error_us") or {}
+    lines = [
+        f"mode {r['mode']}" + (f"  fault {r['cause']}: {r['cause_text']}"
+                               if r["cause"] != "NONE" else ""),
+        f"gains {r['gains']} (version {r['gains_version']}), {r['rate_hz']:g} Hz, "
+        f"cycle {r['cycle']}",
+        f"x_c {s['x_c_m']:+.4f} m  xdot_c {s['xdot_c_mps']:+.4f} m/s  theta "
+        f"{s['theta_rad']:+.4f} rad  thetadot {s['thetadot_radps']:+.4f} rad/s",
+        f"x'Px {r['xPx']:.3f} (capture <= 1, ultimate bound {r['tau_inv']:.3g}); torque "
+        f"{r['torque_cmd_Nm']:+.3f} N*m; drive {r['drive_state']} ({r['statusword']})",
+        f"loop: {lp['cycles']} cycles, {lp['late']} late, TPDOs missing "
+        f"{lp['drive_tpdo_missing']}/{lp['encoder_tpdo_missing']}"
+        + (f"; wake error p50 {wake['p50']:.0f} us p99 {wake['p99']:.0f} us max "
+           f"{wake['max']:.0f} us" if wake else ""),
+        f"saturated cycles {r['saturated_cycles']}, left the certified set "
+        f"{r['left_set_events']} time(s)",
+    ]
+    if r.get("realtime"):
+        lines.append(f"realtime: {r['realtime']}")
+    return "\n".join(lines)
+
+
+def cmd_gains_install(args: argparse.Namespace) -> int:
+    if args.offline:
+        return install_offline(args)
+    text = args.file.read_text() if str(args.file) != "-" else sys.stdin.read()
+    reply = control.call(_socket(args), {"cmd": "gains_install", "file": text,
+                                         "name": str(args.file)}, timeout=180)
+    if reply.get("ok"):
+        print(f"installed as version {reply['version']}: {reply['message']}")
+        return 0
+    return _print_reply(reply)
+
+
+def install_offline(args: argparse.Namespace) -> int:
+    """Provisioning a stopped rig: verify here, write the store directly."""
+    from rtctl.gain_store import GainStore
+
+    cfg = load_config(args.config)
+    model = polytope(cfg.plant, cfg.platform)
+    gain = gains.load(args.file)
+    est = EstimatorSpec(cfg.estimator.kind, cfg.estimator.cutoff_hz)
+    j = judge(model, gain, cfg.control.rate_hz, cfg.control.torque_limit_Nm,
+              cfg.design.lmi_margin / 10, with_margin=False, est=est)
+    if not j.report.passed:
+        print(format_judgement(j), file=sys.stderr)
+        print(f"rtctl: {args.file} refused at {cfg.control.rate_hz:g} Hz; the store is "
+              "unchanged", file=sys.stderr)
+        return 1
+    store = GainStore(Path(args.state_dir or cfg.paths.state_dir) / "gains")
+    version = store.add(gain)
+    store.activate(version)
+    print(f"installed {gain.id} as version {version} in {store.root} (offline)")
+    return 0
+
+
+def cmd_gains_list(args: argparse.Namespace) -> int:
+    reply = control.call(_socket(args), {"cmd": "gains_list"})
+    if not reply.get("ok"):
+        return _print_reply(reply)
+    for v in reply["versions"]:
+        mark = "*" if v["version"] == reply["current"] else " "
+        print(f"{mark} {v['version']:4d}  {v['file']}")
+    return 0
+
+
+def cmd_gains_rollback(args: argparse.Namespace) -> int:
+    reply = control.call(_socket(args), {"cmd": "gains_rollback"}, timeout=180)
+    if reply.get("ok"):
+        print(f"rolled back to version {reply['version']}: {reply['message']}")
+        return 0
+    return _print_reply(reply)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from rtctl.service import run_daemon
+
+    return run_daemon(args)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from rtctl.demo import run_demo
+
+    return run_demo(args.seconds, args.gains, args.realtime, quiet=args.quiet)
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -128,21 +264,93 @@ def build_parser() -> argparse.ArgumentParser:
                     "certificate a solver finds for that fixed K.",
     )
     _add_config(v)
-    v.add_argument("file", type=Path, metavar="K.json")
+    v.add_argument("file", type=Path, metavar="K.json", help="the gain file; - reads stdin")
     v.add_argument("--rate", type=float, metavar="HZ", help="loop rate to check (default: config)")
     v.add_argument("--torque-limit", type=float, metavar="N_M",
                    help="torque limit to report saturation against (default: config)")
     v.add_argument("--no-margin", action="store_true",
                    help="skip the disturbance-margin solve")
+    v.add_argument("--json", action="store_true", help="machine-readable verdict on stdout")
     v.set_defaults(func=cmd_gains_verify)
+
+    i = gsub.add_parser(
+        "install", help="hand a K.json to the running daemon (verified, then swapped)",
+        description="The daemon re-verifies the file at its own rate and torque limit, refuses "
+                    "it with the failing check named (the running gains stay), or stores it "
+                    "and swaps at a cycle boundary. --offline writes the store of a stopped rig.",
+    )
+    _add_config(i)
+    _add_socket(i)
+    i.add_argument("file", type=Path, metavar="K.json")
+    i.add_argument("--offline", action="store_true",
+                   help="no daemon: verify here and write the gain store directly")
+    i.add_argument("--state-dir", type=Path, metavar="DIR",
+                   help="with --offline: the state directory (default: [paths] state_dir)")
+    i.set_defaults(func=cmd_gains_install)
+    li = gsub.add_parser("list", help="the gain store's versions; * marks the running one")
+    _add_config(li)
+    _add_socket(li)
+    li.set_defaults(func=cmd_gains_list)
+    rb = gsub.add_parser("rollback", help="re-verify and swap back to the previous version")
+    _add_config(rb)
+    _add_socket(rb)
+    rb.set_defaults(func=cmd_gains_rollback)
+
+    for name, text in (("status", "mode, fault, gains, state and loop figures of the daemon"),
+                       ("arm", "enable the drive at zero torque; balance once x'Px <= 1"),
+                       ("stop", "controlled stop: zero torque, drive disabled, IDLE"),
+                       ("reset", "clear a latched fault (refused while its cause persists)")):
+        c = sub.add_parser(name, help=text, description=text)
+        _add_config(c)
+        _add_socket(c)
+        if name == "status":
+            c.add_argument("--json", action="store_true", help="the raw status object")
+        c.set_defaults(func=cmd_control)
+
+    r = sub.add_parser(
+        "run", help="the control daemon (systemd runs this)",
+        description="Configure the drive and encoder, then run the fixed-rate loop until "
+                    "SIGTERM/SIGINT, which stops the pendulum under control first.",
+    )
+    _add_config(r)
+    r.add_argument("--gains", type=Path, metavar="K.json",
+                   help="install this file at start (default: the store's current version)")
+    r.add_argument("--state-dir", type=Path, metavar="DIR", help="default: [paths] state_dir")
+    _add_socket(r)
+    r.add_argument("--lockstep", action="store_true",
+                   help="for tests against `rtctl sim --lockstep`: no clock, no sleeping")
+    r.add_argument("--arm", action="store_true", help="arm as soon as the loop runs")
+    r.add_argument("--no-realtime", action="store_true",
+                   help="do not try SCHED_FIFO, mlockall or cpu_dma_latency")
+    r.set_defaults(func=cmd_run)
+
+    d = sub.add_parser(
+        "demo", help="the simulated rig and the daemon in one process: the paper's scenario",
+        description="Runs the simulator and the daemon on python-can's virtual bus, arms, "
+                    "balances from the paper's x0 under the paper's platform motion, prints a "
+                    "live status line and a summary; exit status 0 only if it balanced without "
+                    "a fault, a fall or an end-stop hit. By default in lockstep (the simulator "
+                    "advances one period per SYNC): deterministic, and faster than real time. "
+                    "--realtime runs the 1 kHz loop on the clock; simulator and daemon then "
+                    "share one interpreter, and on a busy machine the supervisor may rightly "
+                    "stop the run for late or missing frames (the HIL suite runs them as "
+                    "separate processes).",
+    )
+    d.add_argument("--seconds", type=float, default=20.0, help="plant time to run (default 20)")
+    d.add_argument("--gains", type=Path, metavar="K.json",
+                   help="gain file (default: configs/gains/paper.json, the paper's K*)")
+    d.add_argument("--realtime", action="store_true",
+                   help="the loop on the wall clock at the configured rate, not lockstep")
+    d.add_argument("--quiet", action="store_true", help="no live status line")
+    d.set_defaults(func=cmd_demo)
 
     m = sub.add_parser(
         "sim", help="run the simulated rig (CiA 402 drive + CiA 406 encoder) on a CAN bus",
         description="The paper's pendulum physics behind simulated CANopen devices, until "
                     "SIGINT/SIGTERM. Faults come from --scenario (TOML [[step]] tables) or "
                     "--fault FAULT@AT_S[:name=value,...], e.g. drop@2.0:node=encoder,count=3. "
-                    "Faults: drop, freeze, jump, delay, drive_fault, drive_silent, bus_silence, "
-                    "platform_scale, parameter.",
+                    "Faults: drop, freeze, jump, delay, drive_fault, drive_silent, emcy, "
+                    "bus_silence, platform_scale, parameter.",
     )
     m.add_argument("--config", type=Path, default=None, metavar="F",
                    help="simulated rig config TOML (default: configs/sim.toml)")

@@ -144,6 +144,73 @@ class SensorParams:
                 raise ConfigError(f"[sensors] {name} must be > 0")
 
 
+@dataclass(frozen=True)
+class SupervisorParams:
+    """Thresholds of the interlocks of DESIGN.md §5."""
+
+    soft_track_m: float = 0.13
+    hard_track_m: float = 0.145
+    # The soft limit also trips when the cart, braking at this deceleration from its
+    # current speed, would stop past it: x_c + xdot_c |xdot_c| / (2 a).
+    soft_track_decel_mps2: float = 5.0
+    stick_angle_rad: float = 0.35
+    # Leaving the certified set x'Px <= 1: an event beyond 1 + margin, a fault after streak.
+    certified_set_margin: float = 0.5
+    certified_set_streak: int = 200
+    stale_cycles: int = 3
+    # A jump no physical motion makes in one period: these speeds are impossible on the rig.
+    max_cart_speed_mps: float = 3.0
+    max_stick_rate_radps: float = 30.0
+    overrun_streak: int = 5
+    heartbeat_timeout_ms: int = 300
+
+    def __post_init__(self) -> None:
+        _require_positive(self, "supervisor")
+        if not self.soft_track_m < self.hard_track_m:
+            raise ConfigError("[supervisor] soft_track_m must be below hard_track_m")
+
+
+@dataclass(frozen=True)
+class LoopParams:
+    """How the cycle keeps time (DESIGN.md §3)."""
+
+    # "loop": the loop sends SYNC; "bcm": the kernel's broadcast manager (SocketCAN only).
+    sync_source: str = "loop"
+    # Wait for the TPDOs this fraction of the period after SYNC; then count them missing.
+    read_budget_fraction: float = 0.6
+    # Sleep to this long before the deadline, then spin: steadier wake-ups, ~20 % of a core.
+    spin_us: float = 200.0
+    realtime_priority: int = 80
+    # CPU to pin the loop to; -1 leaves it to the scheduler.
+    cpu: int = -1
+
+    def __post_init__(self) -> None:
+        if self.sync_source not in ("loop", "bcm"):
+            raise ConfigError("[loop] sync_source must be 'loop' or 'bcm'")
+        if not 0.05 <= self.read_budget_fraction <= 0.95:
+            raise ConfigError("[loop] read_budget_fraction must be in [0.05, 0.95]")
+        if self.spin_us < 0 or not 1 <= self.realtime_priority <= 99:
+            raise ConfigError("[loop] spin_us must be >= 0 and realtime_priority in 1..99")
+
+
+@dataclass(frozen=True)
+class EstimatorParams:
+    # "finite_difference" (the paper's) or "filtered" (a first-order filtered derivative).
+    kind: str = "finite_difference"
+    cutoff_hz: float = 50.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("finite_difference", "filtered"):
+            raise ConfigError("[estimator] kind must be 'finite_difference' or 'filtered'")
+        _require_positive(self, "estimator")
+
+
+@dataclass(frozen=True)
+class PathParams:
+    state_dir: str = "/var/lib/rtctl"
+    control_socket: str = "/run/rtctl/control.sock"
+
+
 ACTUATOR_BANDS = ("deadzone", "hysteresis", "backlash", "quantization", "none")
 
 
@@ -160,6 +227,10 @@ class SimParams:
     platform_scale: float = 1.0
     encoder_noise_counts: float = 0.0
     seed: int = 0
+    # The stick is held at x0 (a hand on the rig) until the drive is first enabled.
+    hold_until_enabled: bool = True
+    # A disabled servo drive shorts its motor (dynamic brake): -b * motor speed, N*m/(rad/s).
+    dynamic_brake_Nm_per_radps: float = 0.002
 
     def __post_init__(self) -> None:
         if self.rk4_substeps < 1:
@@ -183,6 +254,10 @@ class RigConfig:
     bus: BusParams = field(default_factory=BusParams)
     sensors: SensorParams = field(default_factory=SensorParams)
     sim: SimParams = field(default_factory=SimParams)
+    supervisor: SupervisorParams = field(default_factory=SupervisorParams)
+    loop: LoopParams = field(default_factory=LoopParams)
+    estimator: EstimatorParams = field(default_factory=EstimatorParams)
+    paths: PathParams = field(default_factory=PathParams)
 
 
 def _require_positive(obj: Any, table: str) -> None:

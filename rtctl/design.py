@@ -56,14 +56,16 @@ def check_shape(model: Polytope, K: np.ndarray, source: str) -> None:
 
 
 def judge(model: Polytope, gain: GainFile, rate_hz: float, torque_limit_Nm: float,
-          tol: float, with_margin: bool = True) -> Judgement:
+          tol: float, with_margin: bool = True,
+          est: certify.EstimatorSpec = certify.PAPER_ESTIMATOR) -> Judgement:
     """All checks of a gain at a rate; a bare K first gets the best certificate we can find."""
     check_shape(model, gain.K, gain.name or "gain")
     searched = gain.cert is None
     cert = gain.cert
     if cert is None:
         cert = load_synth().certificate_for_gain(model, gain.K).cert
-    report = certify.verify(model, gain.K, cert, rate_hz, torque_limit_Nm, tol, gain.rounding)
+    report = certify.verify(model, gain.K, cert, rate_hz, torque_limit_Nm, tol, gain.rounding,
+                            est)
     alpha, note = None, ""
     if with_margin:
         try:

@@ -22,7 +22,8 @@ from typing import Any
 from rtctl.config import ConfigError
 
 NODES = ("encoder", "drive")
-PARAMETERS = ("cart_mass_kg", "stick_mass_kg", "stick_half_length_m", "deadzone_Nm")
+PARAMETERS = ("cart_mass_kg", "stick_mass_kg", "stick_half_length_m", "deadzone_Nm",
+              "encoder_noise_counts")
 
 # fault → {parameter: (type, default)}; a default of None means required.
 FAULTS: dict[str, dict[str, tuple[type, Any]]] = {
@@ -31,7 +32,8 @@ FAULTS: dict[str, dict[str, tuple[type, Any]]] = {
     "jump": {"node": (str, "encoder"), "counts": (int, None)},
     "delay": {"node": (str, "encoder"), "delay_ms": (float, None), "duration_s": (float, -1.0)},
     "drive_fault": {"code": (int, 0x2310), "duration_s": (float, 0.0)},
-    "drive_silent": {"duration_s": (float, -1.0)},
+    "drive_silent": {"duration_s": (float, -1.0), "frames": (str, "all")},
+    "emcy": {"code": (int, 0x4210), "register": (int, 0x08)},
     "bus_silence": {"duration_s": (float, -1.0)},
     "platform_scale": {"scale": (float, None)},
     "parameter": {"name": (str, None), "value": (float, None)},
@@ -70,6 +72,8 @@ def make_step(at_s: Any, fault: Any, params: dict[str, Any], where: str) -> Step
         out[name] = value
     if "node" in out and out["node"] not in NODES:
         raise ConfigError(f"{where}: node must be one of {NODES}, got {out['node']!r}")
+    if fault == "drive_silent" and out["frames"] not in ("all", "heartbeat"):
+        raise ConfigError(f"{where}: drive_silent frames must be 'all' or 'heartbeat'")
     if fault == "parameter" and out["name"] not in PARAMETERS:
         raise ConfigError(f"{where}: parameter name must be one of {PARAMETERS}")
     return Step(float(at_s), fault, out)

@@ -53,11 +53,17 @@ class SimNode:
         self.od_node.add_write_callback(self._on_sdo_write)
         self.state = INITIALISING
         self.silent = False  # transmits nothing (fault injection)
+        self.heartbeat_silent = False  # transmits everything but its heartbeat
         self.deaf = False  # receives nothing (fault injection: bus silence)
         self._next_heartbeat = 0.0
         self._master_seen: float | None = None
         self._heartbeat_lost = False
         self._sync_count = 0
+        # Decoded values and PDO maps, kept in step with every write: the SYNC path reads
+        # a dozen objects per cycle and decoding them each time cost most of its budget.
+        self._values: dict[tuple[int, int], int] = {}
+        self._vars: dict[tuple[int, int], object] = {}
+        self._maps: dict[int, list[tuple[int, int]]] = {}
 
     # -- object dictionary ---------------------------------------------------------------
     def get(self, index: int, sub: int = 0) -> int:
@@ -65,20 +71,37 @@ class SimNode:
         live = self.live_value(index, sub)
         if live is not None:
             return live
-        var = self._var(index, sub)
-        raw = self.od_node.data_store.get(index, {}).get(sub)
-        if raw is not None:
-            return var.decode_raw(raw)
-        return var.value if var.value is not None else (var.default or 0)
+        key = (index, sub)
+        value = self._values.get(key)
+        if value is None:
+            var = self._var(index, sub)
+            raw = self.od_node.data_store.get(index, {}).get(sub)
+            if raw is not None:
+                value = var.decode_raw(raw)
+            else:
+                value = var.value if var.value is not None else (var.default or 0)
+            self._values[key] = value
+        return value
 
     def set(self, index: int, sub: int, value: int) -> None:
         """Write an object as the device itself does (no SDO, no access check)."""
         var = self._var(index, sub)
         self.od_node.data_store.setdefault(index, {})[sub] = var.encode_raw(value)
+        self._written(index, sub, value)
+
+    def _written(self, index: int, sub: int, value: int) -> None:
+        self._values[(index, sub)] = value
+        if 0x1400 <= index <= 0x1BFF:
+            self._maps.clear()
 
     def _var(self, index: int, sub: int):
-        obj = self.od_node.object_dictionary[index]
-        return obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[sub]
+        key = (index, sub)
+        var = self._vars.get(key)
+        if var is None:
+            obj = self.od_node.object_dictionary[index]
+            var = obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[sub]
+            self._vars[key] = var
+        return var
 
     def live_value(self, index: int, sub: int) -> int | None:
         """Values the device computes (statusword, positions); None: the stored value."""
@@ -92,7 +115,9 @@ class SimNode:
     def _on_sdo_write(self, index: int, subindex: int, od, data: bytes) -> None:
         if self.state == STOPPED:
             raise SdoAbortedError(0x08000022)  # not in this device state
-        self.on_sdo_write(index, subindex, od.decode_raw(data))
+        value = od.decode_raw(data)
+        self.on_sdo_write(index, subindex, value)
+        self._written(index, subindex, value)  # canopen stores the bytes right after this
 
     def on_sdo_write(self, index: int, sub: int, value: int) -> None:
         """Device-specific checks and effects of an SDO write; raise SdoAbortedError to refuse."""
@@ -101,6 +126,8 @@ class SimNode:
     def boot(self, reset_application: bool = True) -> None:
         """Power-on / reset: defaults back into the object dictionary, boot-up, PRE-OP."""
         store = self.od_node.data_store
+        self._values.clear()
+        self._maps.clear()
         if reset_application:
             store.clear()
         else:  # reset communication: only the communication profile area 0x1000–0x1FFF
@@ -157,7 +184,8 @@ class SimNode:
         """Time-driven duties: produce the heartbeat, watch the master's."""
         now = self.clock()
         period_ms = self.get(0x1017)
-        if period_ms and now >= self._next_heartbeat and self.state != INITIALISING:
+        if (period_ms and now >= self._next_heartbeat and self.state != INITIALISING
+                and not self.heartbeat_silent):
             self.send(0x700 + self.id, bytes([self.state]))
             self._next_heartbeat = max(self._next_heartbeat + period_ms / 1000.0, now)
         timeout = self.heartbeat_timeout_s()
@@ -189,9 +217,13 @@ class SimNode:
 
     def mapped(self, map_index: int) -> list[tuple[int, int]]:
         """(index, subindex) of each object a PDO maps, from its mapping parameter."""
-        count = self.get(map_index, 0)
-        return [((e >> 16) & 0xFFFF, (e >> 8) & 0xFF)
-                for e in (self.get(map_index, i) for i in range(1, count + 1))]
+        entries = self._maps.get(map_index)
+        if entries is None:
+            count = self.get(map_index, 0)
+            entries = [((e >> 16) & 0xFFFF, (e >> 8) & 0xFF)
+                       for e in (self.get(map_index, i) for i in range(1, count + 1))]
+            self._maps[map_index] = entries
+        return entries
 
     def pack_pdo(self, map_index: int) -> bytes:
         return b"".join(self._var(index, sub).encode_raw(self.get(index, sub))

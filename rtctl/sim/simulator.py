@@ -73,7 +73,8 @@ class _Channel:
 class Simulator:
     def __init__(self, cfg: RigConfig, bus: can.BusABC, *, lockstep: bool = False,
                  rate_hz: float | None = None, scenario: Iterable[Step] = (),
-                 slowdown: float = 1.0, x0: Iterable[float] | None = None) -> None:
+                 slowdown: float = 1.0, x0: Iterable[float] | None = None,
+                 tick_s: float | None = None, truth_capacity: int = 0) -> None:
         self.cfg = cfg
         self.lockstep = lockstep
         self.period_s = 1.0 / (rate_hz or cfg.control.rate_hz)
@@ -91,13 +92,25 @@ class Simulator:
         self.scenario = sorted(scenario, key=lambda st: st.at_s)
         self.events: list[tuple[float, str]] = []
         self.channels = {"encoder": _Channel(), "drive": _Channel()}
+        self.encoder_noise_counts = cfg.sim.encoder_noise_counts
         self.sync_count = 0
         self._t_lockstep = 0.0
         self._t0 = time.monotonic()
+        self._wall0 = time.time()  # python-can stamps frames with time.time()
+        self._last_sync_t = -math.inf
         self._timed_ends: list[tuple[float, str]] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._timers: list[threading.Timer] = []
+        # Real time: the thread that advances physics between SYNCs and runs the devices'
+        # timers wakes every tick_s (one loop period by default).
+        self.tick_s = tick_s or self.period_s
+        # The stick is held at x0 until the drive is first enabled: physics time starts then.
+        self.held = cfg.sim.hold_until_enabled
+        self._t_release = 0.0
+        # The true plant state at each SYNC: t_s, x (4), torque applied (N·m).
+        self.truth = np.zeros((truth_capacity, 6))
+        self.truth_count = 0
         self._late: list[tuple[int, bytes, object]] = []  # delayed frames, lockstep
 
         self.network = _LockedNetwork(bus, self.lock)
@@ -126,7 +139,7 @@ class Simulator:
     # -- sensors ---------------------------------------------------------------------------
     def _reading(self, key: str, exact_counts: float) -> int:
         ch = self.channels[key]
-        noise = self.cfg.sim.encoder_noise_counts
+        noise = self.encoder_noise_counts
         counts = round(exact_counts + (self.rng.normal(0.0, noise) if noise else 0.0))
         counts += ch.jump_counts
         if ch.frozen_counts is not None:
@@ -175,7 +188,7 @@ class Simulator:
 
     def _run_real_time(self) -> None:
         """Physics on the wall clock between SYNCs, and the devices' timers."""
-        period = self.period_s * self.slowdown
+        period = self.tick_s * self.slowdown
         deadline = time.monotonic()
         while not self._stop.is_set():
             deadline += period
@@ -185,14 +198,36 @@ class Simulator:
             else:
                 deadline = time.monotonic()  # behind (a stalled VM): do not try to catch up
             with self.lock:
-                self._advance_to(self.now())
+                # Between SYNCs the plant moves at the next SYNC (sampled at its timestamp);
+                # only a master gone quiet leaves it to this thread.
+                now = self.now()
+                if now - self._last_sync_t > 2 * self.period_s:
+                    self._advance_to(now)
                 self._housekeeping()
 
     def _advance_to(self, t: float) -> None:
-        dt = t - self.physics.t_s
+        if self._holding(t):
+            return
+        dt = (t - self._t_release) - self.physics.t_s
         if dt > 0:
-            self.physics.step(dt, self.drive.torque_Nm())
+            self.physics.step(dt, self._motor_torque())
             self._take_physics_events()
+
+    def _motor_torque(self) -> float:
+        """The drive's torque when enabled; its dynamic brake when the power stage is off."""
+        if self.drive.power == "OPERATION ENABLED":
+            return self.drive.torque_Nm()
+        p = self.physics.plant
+        motor_radps = self.physics.x[1] * 2 * math.pi / p.ballscrew_pitch_m_per_rev
+        return -self.cfg.sim.dynamic_brake_Nm_per_radps * motor_radps
+
+    def _holding(self, t: float) -> bool:
+        """While held, nothing moves; the first OPERATION ENABLED lets go of the stick."""
+        if self.held and self.drive.power == "OPERATION ENABLED":
+            self.held = False
+            self._t_release = t
+            self._event("stick released: the drive is enabled")
+        return self.held
 
     def _housekeeping(self) -> None:
         self._apply_due_steps()
@@ -203,7 +238,11 @@ class Simulator:
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         self.sync_count += 1
         if not self.lockstep:
-            self._advance_to(self.now())
+            # A device samples at the SYNC edge, not when this thread gets to it: the
+            # frame's timestamp, so the samples are as evenly spaced as the SYNCs are.
+            t = min(self.now(), (timestamp - self._wall0) / self.slowdown)
+            self._last_sync_t = t
+            self._advance_to(t)
         self._housekeeping()
         for key, node in (("drive", self.drive), ("encoder", self.encoder)):
             if self.network.deaf:
@@ -212,9 +251,14 @@ class Simulator:
             cob = node.tpdo_cob_id()
             if payload is not None and cob is not None:
                 self._emit(key, node, cob, payload)
+        if self.truth_count < len(self.truth):
+            self.truth[self.truth_count] = (self.physics.t_s, *self.physics.x,
+                                            self._motor_torque())
+            self.truth_count += 1
         if self.lockstep:
-            self.physics.step(self.period_s, self.drive.torque_Nm())
-            self._take_physics_events()
+            if not self._holding(self._t_lockstep):
+                self.physics.step(self.period_s, self._motor_torque())
+                self._take_physics_events()
             self._t_lockstep += self.period_s
 
     def _emit(self, key: str, node, cob: int, payload: bytes) -> None:
@@ -272,8 +316,13 @@ class Simulator:
                 self.drive.fault(p["code"])
                 self._timed_ends.append((now + p["duration_s"], "drive_fault"))
             elif step.fault == "drive_silent":
-                self.drive.set_silent(True)
+                if p["frames"] == "heartbeat":
+                    self.drive.heartbeat_silent = True
+                else:
+                    self.drive.set_silent(True)
                 self._timed_ends.append((ends_at, "drive_silent"))
+            elif step.fault == "emcy":
+                self.drive.send_emcy(p["code"], p["register"])
             elif step.fault == "bus_silence":
                 for node in (self.drive, self.encoder):
                     node.set_silent(True)
@@ -290,12 +339,16 @@ class Simulator:
             self.drive.fault_cause_active = False
         elif what == "drive_silent":
             self.drive.set_silent(False)
+            self.drive.heartbeat_silent = False
         elif what == "bus_silence":
             for node in (self.drive, self.encoder):
                 node.set_silent(False)
             self.network.deaf = False
 
     def _set_parameter(self, name: str, value: float) -> None:
+        if name == "encoder_noise_counts":
+            self.encoder_noise_counts = value
+            return
         if name == "deadzone_Nm":
             self.physics.band.delta_Nm = value
         self.physics.plant = dataclasses.replace(self.physics.plant, **{name: value})

@@ -99,3 +99,22 @@ def frames(bus: can.BusABC, seconds: float) -> list[can.Message]:
         if msg is not None:
             out.append(msg)
     return out
+
+
+@pytest.fixture
+def rig_factory(channel, tmp_path):
+    """Build a Rig (simulator + daemon) on this test's channel; closed at teardown."""
+    from ..conftest import PAPER_GAINS
+    from .rig import Rig, sim_config
+
+    made = []
+
+    def make(gains=PAPER_GAINS, lockstep=True, faults=(), x0=None, **tables):
+        rig = Rig(sim_config(channel, **tables), tmp_path, gains, lockstep=lockstep,
+                  faults=faults, x0=x0)
+        made.append(rig)
+        return rig
+
+    yield make
+    for rig in made:
+        rig.close()

@@ -1,0 +1,92 @@
+"""Master side of the servo drive: CiA 402, cyclic synchronous torque (mode 10).
+
+Start-up by SDO (DESIGN.md §4): mode 10, SYNC period, heartbeats both ways, what the
+drive does when the master goes quiet (0x6007 = quick stop, 0x1400:05 RPDO deadline),
+the torque limit, and the PDO maps. The hot path is two struct calls: `unpack_tpdo` and
+`pack_rpdo`, on buffers allocated once. The power state machine is driven only by the
+target the supervisor asks for, through `controlword_toward`.
+"""
+
+from __future__ import annotations
+
+import struct
+
+import canopen
+
+from drivers.device import Device, DeviceError
+
+MODE_CST = 10
+RPDO_MAP = [0x60400010, 0x60710010]  # controlword u16, target torque i16
+TPDO_MAP = [0x60410010, 0x60640020, 0x60770010]  # statusword u16, position i32, torque i16
+TPDO = struct.Struct("<Hih")
+RPDO = struct.Struct("<Hh")
+
+CW_DISABLE_VOLTAGE, CW_QUICK_STOP, CW_SHUTDOWN = 0x0000, 0x0002, 0x0006
+CW_SWITCH_ON, CW_ENABLE, CW_FAULT_RESET = 0x0007, 0x000F, 0x0080
+SW_FAULT = 0x0008
+
+# Targets the supervisor can ask for. DISABLED is READY TO SWITCH ON: power stage off.
+DISABLED, ENABLED, QUICK_STOP, DISABLE_NOW, FAULT_RESET = range(5)
+
+
+def power_state(sw: int) -> str:
+    """The CiA 402 state a statusword reports (masks of the standard)."""
+    if sw & 0x4F == 0x08:
+        return "FAULT"
+    if sw & 0x4F == 0x0F:
+        return "FAULT REACTION ACTIVE"
+    if sw & 0x4F == 0x40:
+        return "SWITCH ON DISABLED"
+    if sw & 0x4F == 0x00:
+        return "NOT READY TO SWITCH ON"
+    return {0x21: "READY TO SWITCH ON", 0x23: "SWITCHED ON", 0x27: "OPERATION ENABLED",
+            0x07: "QUICK STOP ACTIVE"}.get(sw & 0x6F, "UNKNOWN")
+
+
+def controlword_toward(sw: int, target: int) -> int:
+    """The controlword that moves the drive one transition toward `target`."""
+    if target == DISABLE_NOW:
+        return CW_DISABLE_VOLTAGE
+    if target == QUICK_STOP:
+        return CW_QUICK_STOP
+    state = power_state(sw)
+    if target == FAULT_RESET:
+        return CW_FAULT_RESET if state == "FAULT" else CW_SHUTDOWN
+    if target == DISABLED:
+        return CW_SHUTDOWN
+    # ENABLED: shutdown → switch on → enable operation (transitions 2, 3, 4).
+    if state in ("SWITCH ON DISABLED", "NOT READY TO SWITCH ON", "FAULT", "QUICK STOP ACTIVE"):
+        return CW_SHUTDOWN
+    if state == "READY TO SWITCH ON":
+        return CW_SWITCH_ON
+    return CW_ENABLE
+
+
+class Cia402Drive(Device):
+    def __init__(self, network: canopen.Network, node_id: int) -> None:
+        super().__init__(network, node_id, "cia402_drive.eds", "drive")
+
+    def configure(self, *, sync_period_us: int, master_id: int, heartbeat_ms: int,
+                  heartbeat_timeout_ms: int, rpdo_timeout_ms: int, torque_limit_Nm: float,
+                  rated_torque_Nm: float, counts_per_rev: int) -> None:
+        """All start-up SDO configuration; raises DeviceError naming what is wrong."""
+        self.expect(0x1000, 0, lambda v: v & 0xFFFF == 402, "a CiA 402 drive (low word 402)")
+        self.expect(0x6502, 0, lambda v: bool(v & (1 << (MODE_CST - 1))),
+                    "bit 9 set: cyclic synchronous torque supported")
+        rated = self.read(0x6076) / 1000.0
+        if abs(rated - rated_torque_Nm) > 1e-9:
+            raise DeviceError(f"{self.where(0x6076)}: motor rated torque is {rated:g} N*m but "
+                              f"[sensors] rated_torque_mNm says {rated_torque_Nm:g} N*m")
+        cpr = self.read(0x608F, 1)
+        if cpr != counts_per_rev:
+            raise DeviceError(f"{self.where(0x608F, 1)}: encoder resolution {cpr} counts/rev, "
+                              f"[sensors] cart_counts_per_rev says {counts_per_rev}")
+        self.ensure(0x6060, 0, MODE_CST)
+        self.ensure(0x1006, 0, sync_period_us)
+        self.ensure(0x6007, 0, 3)  # abort connection: quick stop
+        self.ensure(0x605A, 0, 2)  # quick stop, then SWITCH ON DISABLED
+        self.ensure(0x1400, 5, rpdo_timeout_ms)
+        self.ensure(0x6072, 0, min(0xFFFF, round(torque_limit_Nm / rated * 1000)))
+        self.ensure_pdo(0x1400, 0x1600, 0x200 + self.id, RPDO_MAP)
+        self.ensure_pdo(0x1800, 0x1A00, 0x180 + self.id, TPDO_MAP)
+        self.heartbeats(master_id, heartbeat_ms, heartbeat_timeout_ms)

@@ -1,0 +1,129 @@
+"""What both device drivers share: SDO access with errors that name the node and object,
+PDO map checks, and a watch on the device's heartbeat and EMCY.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import canopen
+from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
+
+from rtctl.errors import RtctlError
+
+EDS_DIR = Path(__file__).resolve().parent / "eds"
+SDO_TIMEOUT_S = 0.5
+
+
+class DeviceError(RtctlError):
+    """A device that is absent or answers wrongly; the message names node, object, value."""
+
+
+@dataclass(frozen=True)
+class Emcy:
+    code: int
+    register: int
+    at: float
+
+
+class DeviceWatch:
+    """Heartbeat and EMCY of one device, written by canopen's thread, read by the loop.
+
+    The loop only reads plain attributes (no locks on its path); `clock` is the loop's
+    own clock (simulated time in lockstep), so heartbeat age means the same in both modes.
+    """
+
+    def __init__(self, node: canopen.RemoteNode, clock: Callable[[], float]) -> None:
+        self.clock = clock
+        self.last_heartbeat: float | None = None
+        self.nmt_state: int | None = None
+        self.emcy_count = 0
+        self.last_emcy: Emcy | None = None
+        self._lock = threading.Lock()
+        node.nmt.add_heartbeat_callback(self._on_heartbeat)
+        node.emcy.add_callback(self._on_emcy)
+
+    def _on_heartbeat(self, state: int) -> None:
+        self.last_heartbeat = self.clock()
+        self.nmt_state = state
+
+    def _on_emcy(self, err: canopen.emcy.EmcyError) -> None:
+        with self._lock:
+            self.last_emcy = Emcy(err.code, err.register, self.clock())
+            if err.code != 0:  # 0x0000 is "error reset", not an error
+                self.emcy_count += 1
+
+
+class Device:
+    """One remote CANopen device, configured by SDO; `label` names it in every error."""
+
+    def __init__(self, network: canopen.Network, node_id: int, eds: str, label: str) -> None:
+        self.label = label
+        self.id = node_id
+        self.node = canopen.RemoteNode(node_id, str(EDS_DIR / eds))
+        self.node.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT_S
+        network.add_node(self.node)
+
+    def where(self, index: int, sub: int = 0) -> str:
+        return f"{self.label} (node {self.id}) 0x{index:04X}:{sub:02X}"
+
+    def _var(self, index: int, sub: int):
+        obj = self.node.sdo[index]
+        return obj[sub] if isinstance(obj, canopen.sdo.base.SdoRecord | canopen.sdo.base.SdoArray) \
+            else obj
+
+    def read(self, index: int, sub: int = 0) -> int:
+        try:
+            return self._var(index, sub).raw
+        except SdoCommunicationError:
+            raise DeviceError(f"{self.where(index, sub)}: no SDO answer within "
+                              f"{SDO_TIMEOUT_S:g} s: is the device powered and on the bus?"
+                              ) from None
+        except SdoAbortedError as exc:
+            raise DeviceError(f"{self.where(index, sub)}: read refused: {exc}") from None
+
+    def write(self, index: int, sub: int, value: int) -> None:
+        try:
+            self._var(index, sub).raw = value
+        except SdoCommunicationError:
+            raise DeviceError(f"{self.where(index, sub)}: no SDO answer to a write of {value}"
+                              ) from None
+        except SdoAbortedError as exc:
+            raise DeviceError(f"{self.where(index, sub)}: write of {value} (0x{value:X}) "
+                              f"refused: {exc}") from None
+
+    def ensure(self, index: int, sub: int, value: int) -> None:
+        """Write the value, then read it back: a device that does not keep it is an error."""
+        self.write(index, sub, value)
+        back = self.read(index, sub)
+        if back != value:
+            raise DeviceError(f"{self.where(index, sub)}: wrote {value} but reads back {back}")
+
+    def expect(self, index: int, sub: int, check: Callable[[int], bool], what: str) -> int:
+        value = self.read(index, sub)
+        if not check(value):
+            raise DeviceError(f"{self.where(index, sub)} is 0x{value:08X}; expected {what}")
+        return value
+
+    def ensure_pdo(self, comm: int, mapping: int, cob_id: int, entries: list[int]) -> None:
+        """Check a PDO's COB-ID, transmission type 1 (every SYNC) and map; write if they
+        differ, by the CiA 301 procedure (invalidate, clear, map, count, validate)."""
+        if (self.read(comm, 1) == cob_id and self.read(comm, 2) == 1
+                and self.read(mapping, 0) == len(entries)
+                and [self.read(mapping, i) for i in range(1, len(entries) + 1)] == entries):
+            return
+        self.write(comm, 1, cob_id | 0x80000000)
+        self.write(mapping, 0, 0)
+        for i, entry in enumerate(entries, start=1):
+            self.write(mapping, i, entry)
+        self.ensure(mapping, 0, len(entries))
+        self.ensure(comm, 2, 1)
+        self.ensure(comm, 1, cob_id)
+
+    def heartbeats(self, master_id: int, heartbeat_ms: int, timeout_ms: int | None) -> None:
+        self.ensure(0x1017, 0, heartbeat_ms)
+        if timeout_ms is not None:
+            self.ensure(0x1016, 1, (master_id << 16) | timeout_ms)

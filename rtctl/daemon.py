@@ -1,0 +1,269 @@
+"""`rtctl run`: the control daemon, assembled (DESIGN.md §3–§6, §8).
+
+Start-up: open two sockets on the bus, one for the loop (kernel-filtered to the two TPDOs)
+and one for canopen's services (SDO answers, heartbeats, EMCY), so that neither thread
+wakes for the other's frames; configure both devices by SDO; NMT start; then the loop.
+Installing gains is verified in a separate process, so a 50 ms numpy job never holds the
+GIL against the loop; the swap itself is one assignment at a cycle boundary.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import can
+import canopen
+
+from drivers.cia402 import Cia402Drive
+from drivers.cia406 import Cia406Encoder
+from drivers.device import DeviceWatch
+from drivers.units import Units
+from rtctl import gains as gainfile
+from rtctl.certify import EstimatorSpec
+from rtctl.config import RigConfig
+from rtctl.control import ControlServer
+from rtctl.design import check_shape, format_judgement, judge
+from rtctl.errors import RtctlError
+from rtctl.estimator import Estimator
+from rtctl.gain_store import GainStore, StoredGain
+from rtctl.loop import ActiveGains, ControlLoop
+from rtctl.plant import polytope
+from rtctl.realtime import RealtimeState, enter_realtime, freeze_heap
+from rtctl.safety import DESCRIPTIONS, Cause, Mode, Supervisor
+from rtctl.telemetry.ring import Ring, RingWriter
+
+log = logging.getLogger("rtctl")
+NMT_START, NMT_PRE_OPERATIONAL = 0x01, 0x80
+
+
+class GainsRefusedError(RtctlError):
+    """A gain file failed verification; the message names the failing checks."""
+
+
+def open_bus(cfg: RigConfig, filters: list[int] | None = None) -> can.BusABC:
+    """A python-can bus from [bus], kernel-filtered to `filters` (COB-IDs) where given."""
+    can_filters = None if filters is None else [
+        {"can_id": cob, "can_mask": 0x7FF, "extended": False} for cob in filters]
+    try:
+        return can.Bus(interface=cfg.bus.interface, channel=cfg.bus.channel,
+                       can_filters=can_filters)
+    except (can.CanError, OSError, ValueError) as exc:
+        raise RtctlError(f"cannot open CAN {cfg.bus.interface} {cfg.bus.channel}: {exc}"
+                         ) from None
+
+
+class Daemon:
+    def __init__(self, cfg: RigConfig, *, config_path: Path | None = None,
+                 gains_file: Path | None = None, lockstep: bool = False,
+                 state_dir: Path | None = None, control_socket: Path | None = None,
+                 realtime: bool = True, ring_capacity: int = 1 << 16) -> None:
+        self.cfg = cfg
+        self.config_path = config_path
+        self.lockstep = lockstep
+        self.realtime_wanted = realtime and not lockstep
+        self.state_dir = Path(state_dir or cfg.paths.state_dir)
+        self.socket_path = Path(control_socket or cfg.paths.control_socket)
+        self.store = GainStore(self.state_dir / "gains")
+        self.model = polytope(cfg.plant, cfg.platform)
+        self.est = EstimatorSpec(cfg.estimator.kind, cfg.estimator.cutoff_hz)
+        self.rate = cfg.control.rate_hz
+        self.gains_file = gains_file
+        self.ring = Ring.create(ring_capacity)
+        self.loop: ControlLoop | None = None
+        self.server: ControlServer | None = None
+        self.rt = RealtimeState()
+        self.events: list[str] = []
+        self._install_lock = threading.Lock()
+        self._network: canopen.Network | None = None
+        self._loop_bus: can.BusABC | None = None
+
+    # -- start-up --------------------------------------------------------------------------
+    def start(self) -> None:
+        """Devices configured, loop built, control socket open; READY after this returns."""
+        stored = self._initial_gains()
+        b = self.cfg.bus
+        self._network = canopen.Network(open_bus(self.cfg, [
+            0x580 + b.drive_node_id, 0x580 + b.encoder_node_id, 0x700 + b.drive_node_id,
+            0x700 + b.encoder_node_id, 0x80 + b.drive_node_id, 0x80 + b.encoder_node_id]))
+        self._network.NOTIFIER_CYCLE = 0.1
+        self._network.connect()
+        drive = Cia402Drive(self._network, b.drive_node_id)
+        encoder = Cia406Encoder(self._network, b.encoder_node_id)
+        self._network.send_message(0, bytes([NMT_PRE_OPERATIONAL, 0]))
+        sn, c = self.cfg.sensors, self.cfg.control
+        drive.configure(sync_period_us=round(1e6 / self.rate), master_id=b.master_node_id,
+                        heartbeat_ms=b.heartbeat_ms, heartbeat_timeout_ms=b.heartbeat_timeout_ms,
+                        rpdo_timeout_ms=b.rpdo_timeout_ms, torque_limit_Nm=c.torque_limit_Nm,
+                        rated_torque_Nm=sn.rated_torque_mNm / 1000,
+                        counts_per_rev=sn.cart_counts_per_rev)
+        encoder.configure(master_id=b.master_node_id, heartbeat_ms=b.heartbeat_ms,
+                          counts_per_rev=sn.stick_counts_per_rev)
+        tpdos = [0x180 + b.drive_node_id, 0x180 + b.encoder_node_id]
+        if self.cfg.loop.sync_source == "bcm":
+            if b.interface != "socketcan":
+                raise RtctlError("[loop] sync_source = 'bcm' needs the socketcan interface")
+            tpdos.append(0x080)
+        self._loop_bus = open_bus(self.cfg, tpdos)
+        period = 1.0 / self.rate
+        self.loop = ControlLoop(
+            bus=self._loop_bus, rate_hz=self.rate,
+            units=Units.from_config(sn, self.cfg.plant), gains=self._active(stored),
+            estimator=Estimator(self.cfg.estimator.kind, period, self.cfg.estimator.cutoff_hz),
+            supervisor=Supervisor(self.cfg.supervisor, period, c.torque_limit_Nm),
+            ring=RingWriter(self.ring), drive_id=b.drive_node_id,
+            encoder_id=b.encoder_node_id, master_id=b.master_node_id,
+            heartbeat_ms=b.heartbeat_ms, read_budget_fraction=self.cfg.loop.read_budget_fraction,
+            spin_us=self.cfg.loop.spin_us, lockstep=self.lockstep,
+            sync_source=self.cfg.loop.sync_source)
+        self.loop.watches = [DeviceWatch(drive.node, self.loop.now),
+                             DeviceWatch(encoder.node, self.loop.now)]
+        self.loop.on_mode_change = self._on_mode_change
+        self._network.send_message(0, bytes([NMT_START, 0]))
+        if self.cfg.loop.sync_source == "bcm":
+            self._bcm = open_bus(self.cfg, [])
+            self._bcm.send_periodic(can.Message(arbitration_id=0x80, data=b"",
+                                                is_extended_id=False), period)
+        self.server = ControlServer(self.socket_path, self.handle).start()
+        self._event(f"ready: drive node {b.drive_node_id} and encoder node "
+                    f"{b.encoder_node_id} configured on {b.interface} {b.channel}; gains "
+                    f"{self.loop.gains.id} at {self.rate:g} Hz; control socket "
+                    f"{self.socket_path}")
+
+    def _initial_gains(self) -> StoredGain:
+        current = self.store.current()
+        if self.gains_file is not None:
+            gain = gainfile.load(self.gains_file)
+            self._verify_in_process(gain)
+            if current is not None and current.gain.sha256 == gain.sha256:
+                return current
+            return self.store.activate(self.store.add(gain))
+        if current is None:
+            raise RtctlError(f"no gains installed in {self.store.root}: install some first "
+                             "with `rtctl gains install --offline K.json`, or pass --gains")
+        self._verify_in_process(current.gain)
+        return current
+
+    def _verify_in_process(self, gain: gainfile.GainFile) -> None:
+        """Start-up only (no loop yet): the same checks the install subprocess runs."""
+        check_shape(self.model, gain.K, gain.name or "gain")
+        j = judge(self.model, gain, self.rate, self.cfg.control.torque_limit_Nm,
+                  self.cfg.design.lmi_margin / 10, with_margin=False, est=self.est)
+        if not j.report.passed:
+            raise GainsRefusedError(f"gains {gain.id} refused at {self.rate:g} Hz: "
+                               + "; ".join(c.name for c in j.report.failed())
+                               + "\n" + format_judgement(j))
+
+    def _active(self, stored: StoredGain) -> ActiveGains:
+        g = stored.gain
+        cert = g.cert
+        if cert is None:
+            raise GainsRefusedError(f"gains {g.id} carry no certificate: run `rtctl gains verify` "
+                               "on the bare K and install the file it certifies")
+        return ActiveGains.of(g.K, cert.P, cert.tau_inv, stored.version, g.id)
+
+    # -- running ---------------------------------------------------------------------------
+    def run(self, stop: threading.Event, cycles: int | None = None) -> None:
+        assert self.loop is not None
+        self.rt = enter_realtime(self.cfg.loop.realtime_priority, self.cfg.loop.cpu,
+                                 self.realtime_wanted)
+        self._event(f"loop at {self.rate:g} Hz ({'lockstep' if self.lockstep else 'real time'})"
+                    f": {self.rt.summary()}")
+        freeze_heap()
+        try:
+            self.loop.run(stop, cycles)
+        finally:
+            self.rt.release()
+        self._event(f"loop stopped after {self.loop.k} cycles in {self.loop.sup.mode.name}")
+
+    def close(self) -> None:
+        if self.server is not None:
+            self.server.stop()
+        if self._network is not None:
+            self._network.disconnect()
+        if self._loop_bus is not None:
+            self._loop_bus.shutdown()
+        if getattr(self, "_bcm", None) is not None:
+            self._bcm.shutdown()
+        self.ring.close()
+
+    def _on_mode_change(self, before: Mode, after: Mode, cause: Cause) -> None:
+        why = f" ({cause.name}: {DESCRIPTIONS[cause]})" if after == Mode.FAULT else ""
+        self._event(f"mode {before.name} -> {after.name}{why}", level=logging.WARNING
+                    if after == Mode.FAULT else logging.INFO)
+
+    def _event(self, text: str, level: int = logging.INFO) -> None:
+        self.events.append(text)
+        log.log(level, text)
+
+    # -- the control socket ----------------------------------------------------------------
+    def handle(self, request: dict[str, Any]) -> dict[str, Any]:
+        assert self.loop is not None
+        cmd = request["cmd"]
+        if cmd in ("status", "arm", "stop", "reset"):
+            reply = self.loop.request(cmd)
+            if cmd == "status" and reply.get("ok"):
+                reply["realtime"] = self.rt.summary()
+            return reply
+        if cmd == "gains_list":
+            cur = self.store.current()
+            return {"ok": True, "current": cur.version if cur else None,
+                    "versions": [{"version": v, "file": self.store.path_of(v).name}
+                                 for v in self.store.versions()]}
+        with self._install_lock:
+            if cmd == "gains_install":
+                text = request.get("file")
+                if not isinstance(text, str):
+                    return {"ok": False, "error": "gains_install needs \"file\": the K.json text"}
+                return self._install(gainfile.parse(text, request.get("name", "K.json")))
+            if cmd == "gains_rollback":
+                version = self.store.previous()
+                stored = self.store.load(version)
+                reply = self._install(stored.gain, version=version)
+                if reply["ok"]:
+                    self.store.rollback()
+                return reply
+        return {"ok": False, "error": f"unknown command {cmd!r}"}
+
+    def _install(self, gain: gainfile.GainFile, version: int | None = None) -> dict[str, Any]:
+        """Verify in a subprocess at the daemon's rate, store, swap at a cycle boundary."""
+        assert self.loop is not None
+        check_shape(self.model, gain.K, gain.name or "gain")
+        verdict = self._verify_subprocess(gain)
+        if not verdict["passed"]:
+            failed = "; ".join(verdict["failed"])
+            self._event(f"gains {gain.id} refused: {failed}", level=logging.WARNING)
+            return {"ok": False, "error": f"refused at {self.rate:g} Hz: {failed}",
+                    "report": verdict["report"]}
+        if version is None:
+            version = self.store.add(gain)
+            self.store.activate(version)
+        stored = self.store.load(version)
+        reply = self.loop.request("swap_gains", gains=self._active(stored))
+        if reply.get("ok"):
+            self._event(f"gains swapped: {reply['message']}")
+        return {**reply, "version": version, "report": verdict["report"]}
+
+    def _verify_subprocess(self, gain: gainfile.GainFile) -> dict[str, Any]:
+        args = [sys.executable, "-m", "rtctl.cli", "gains", "verify", "-", "--json",
+                "--no-margin", "--rate", repr(self.rate),
+                "--torque-limit", repr(self.cfg.control.torque_limit_Nm)]
+        if self.config_path is not None:
+            args += ["--config", str(self.config_path)]
+        t0 = time.monotonic()
+        done = subprocess.run(args, input=gainfile.dumps(gain), capture_output=True, text=True,
+                              timeout=120)
+        try:
+            verdict = json.loads(done.stdout)
+        except json.JSONDecodeError:
+            raise GainsRefusedError(f"verification failed to run: {done.stderr.strip()[-500:]}"
+                               ) from None
+        verdict["seconds"] = time.monotonic() - t0
+        return verdict
+

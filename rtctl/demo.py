@@ -1,0 +1,158 @@
+"""`rtctl demo`: the simulated rig and the daemon on one python-can `virtual` bus.
+
+No set-up: the paper's scenario (x0, the platform's sinusoids, the deadzone, 10000-count
+encoders) against the daemon with the paper's K*, armed at once, a live status line, and
+a summary from the simulator's true state. Exit status 0 only for a run that balanced
+without a fault, a fall or an end-stop hit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+import numpy as np
+
+from rtctl.config import load_config
+from rtctl.daemon import Daemon
+from rtctl.loop import ControlLoop, stats_line
+from rtctl.safety import Mode
+from rtctl.sim.service import SIM_CONFIG
+from rtctl.sim.simulator import Simulator
+
+PAPER_GAINS = Path(__file__).resolve().parent.parent / "configs" / "gains" / "paper.json"
+
+
+@dataclass
+class Summary:
+    seconds: float
+    max_abs_xc_m: float
+    max_abs_theta_rad: float
+    entered_ultimate_bound_s: float | None
+    torque_rms_Nm: float
+    faults: list[str]
+    crashed: bool
+    fallen: bool
+    final_mode: str
+    loop: dict
+
+    @property
+    def balanced(self) -> bool:
+        return not (self.faults or self.crashed or self.fallen) and self.max_abs_theta_rad < 0.35
+
+    def lines(self, tau_inv: float) -> list[str]:
+        entered = ("never" if self.entered_ultimate_bound_s is None
+                   else f"{self.entered_ultimate_bound_s:.2f} s")
+        lp = self.loop
+        out = [
+            f"plant time {self.seconds:.1f} s, final mode {self.final_mode}",
+            f"max |x_c| {self.max_abs_xc_m:.4f} m (track +/-0.15 m), max |theta| "
+            f"{self.max_abs_theta_rad:.4f} rad",
+            f"entered the ultimate bound x'Px <= tau_inv = {tau_inv:.3g} and stayed: {entered}",
+            f"torque RMS {self.torque_rms_Nm:.3f} N*m",
+            f"loop: {lp['cycles']} cycles, {lp['late']} late, TPDOs missing "
+            f"{lp['drive_tpdo_missing']}/{lp['encoder_tpdo_missing']} (drive/encoder)",
+        ]
+        for name in ("wake_error_us", "sync_to_tpdo_us", "compute_us", "send_us"):
+            p = lp.get(name) or {}
+            if p:
+                out.append(f"  {name:16s} p50 {p['p50']:8.1f}  p99 {p['p99']:8.1f}  "
+                           f"p99.9 {p['p99.9']:8.1f}  max {p['max']:8.1f}")
+        out.append("faults: " + ("; ".join(self.faults) if self.faults else "none")
+                   + (", CRASHED into an end stop" if self.crashed else "")
+                   + (", the stick FELL" if self.fallen else ""))
+        return out
+
+
+def summarize(sim: Simulator, loop: ControlLoop, daemon_events: list[str]) -> Summary:
+    truth = sim.truth[:sim.truth_count]
+    released = truth[truth[:, 0] > 0] if len(truth) else truth
+    x = released[:, 1:5] if len(released) else np.zeros((0, 4))
+    P = np.array(loop.gains.P).reshape(4, 4)
+    xPx = np.einsum("ij,jk,ik->i", x, P, x) if len(x) else np.zeros(0)
+    outside = np.nonzero(xPx > loop.gains.tau_inv)[0]
+    if len(x) == 0:
+        entered = None
+    elif len(outside) == 0:
+        entered = float(released[0, 0])
+    elif outside[-1] + 1 < len(x):
+        entered = float(released[outside[-1] + 1, 0])
+    else:
+        entered = None
+    torque = released[:, 5] if len(released) else np.zeros(1)
+    return Summary(
+        seconds=float(released[-1, 0]) if len(released) else 0.0,
+        max_abs_xc_m=float(np.max(np.abs(x[:, 0]))) if len(x) else 0.0,
+        max_abs_theta_rad=float(np.max(np.abs(x[:, 2]))) if len(x) else 0.0,
+        entered_ultimate_bound_s=entered,
+        torque_rms_Nm=float(np.sqrt(np.mean(torque**2))),
+        faults=[e for e in daemon_events if "-> FAULT" in e],
+        crashed=sim.crashed, fallen=sim.fallen, final_mode=loop.sup.mode.name,
+        loop=loop.stats.summary(),
+    )
+
+
+def run_demo(seconds: float, gains: Path | None, realtime: bool, quiet: bool = False) -> int:
+    lockstep = not realtime
+    logging.basicConfig(level=logging.WARNING, format="%(message)s")
+    logging.getLogger("canopen").setLevel(logging.ERROR)
+    cfg = load_config(SIM_CONFIG)
+    channel = f"rtctl-demo-{os.getpid()}"
+    cfg = dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, interface="virtual",
+                                                           channel=channel))
+    rate = cfg.control.rate_hz
+    cycles = round(seconds * rate)
+    # Real time: the simulator's own thread only keeps the devices' timers (10 ms); the
+    # physics advances to each SYNC, so it does not compete with the loop for the GIL.
+    sim = Simulator(cfg, can.Bus(interface="virtual", channel=channel), lockstep=lockstep,
+                    tick_s=0.01, truth_capacity=cycles + 2000)
+    work = Path(tempfile.mkdtemp(prefix="rtctl-demo-"))
+    daemon = Daemon(cfg, config_path=SIM_CONFIG, gains_file=gains or PAPER_GAINS,
+                    lockstep=lockstep, state_dir=work / "state",
+                    control_socket=work / "control.sock", realtime=True)
+    sys.setswitchinterval(2e-4)  # simulator and loop share one interpreter here
+    stop = threading.Event()
+    sim.start()
+    try:
+        daemon.start()
+        loop = daemon.loop
+        assert loop is not None
+        print(f"rtctl demo: {seconds:g} s of the paper's scenario, gains {loop.gains.id}, "
+              f"{rate:g} Hz {'lockstep' if lockstep else 'real time'}; control socket "
+              f"{daemon.socket_path}")
+        runner = threading.Thread(target=daemon.run, args=(stop, cycles + 400), daemon=True)
+        runner.start()
+        print("arm: " + loop.request("arm", timeout=10).get("message", "refused"))
+        tty = sys.stdout.isatty()
+        next_print = time.monotonic()
+        while runner.is_alive() and loop.k < cycles:
+            time.sleep(0.05)
+            if not quiet and time.monotonic() >= next_print:
+                line = stats_line(loop)
+                print("\r" + line if tty else line, end="" if tty else "\n", flush=True)
+                next_print += 0.5 if tty else 2.0
+            if loop.sup.mode == Mode.FAULT or sim.fallen or sim.crashed:
+                break
+        stop.set()
+        runner.join(timeout=10)
+        if tty and not quiet:
+            print()
+        summary = summarize(sim, loop, daemon.events)
+        print("\n".join(summary.lines(loop.gains.tau_inv)))
+        print(f"realtime: {daemon.rt.summary()}")
+        ok = summary.balanced and summary.seconds >= 0.95 * seconds
+        print("BALANCED" if ok else "NOT BALANCED")
+        return 0 if ok else 1
+    finally:
+        stop.set()
+        daemon.close()
+        sim.stop()
+

@@ -1,0 +1,107 @@
+"""Encoder readings → state estimate x̂ = [x_c, ẋ_c, θ, θ̇].
+
+Positions are taken as measured; velocities by the paper's backward finite difference, or
+by a first-order filtered derivative that trades a little phase for much less torque
+chatter from encoder quantization. Each estimator is also a linear system
+(e_{k+1} = Ae e_k + Be y_k, x̂_k = Ce e_k + De y_k) so that `rtctl.certify` checks the
+sampled loop with the estimator the daemon really runs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+KINDS = ("finite_difference", "filtered")
+
+
+@dataclass(frozen=True)
+class LinearEstimator:
+    Ae: np.ndarray
+    Be: np.ndarray
+    Ce: np.ndarray
+    De: np.ndarray
+
+
+def _smoothing(period_s: float, cutoff_hz: float) -> float:
+    return math.exp(-2 * math.pi * cutoff_hz * period_s)
+
+
+def linear_estimator(kind: str, period_s: float, cutoff_hz: float = 50.0) -> LinearEstimator:
+    """The estimator as matrices on y = [x_c, θ]; internal state e (see module doc)."""
+    inv_T = 1.0 / period_s
+    pos = np.array([[1, 0], [0, 0], [0, 1], [0, 0]], float)  # positions into x̂
+    vel = np.array([[0, 0], [1, 0], [0, 0], [0, 1]], float)  # velocities into x̂
+    if kind == "finite_difference":
+        # e = y_{k-1}
+        return LinearEstimator(np.zeros((2, 2)), np.eye(2), -inv_T * vel, pos + inv_T * vel)
+    if kind == "filtered":
+        # e = [y_{k-1}, v_{k-1}]; v_k = a v_{k-1} + (1 - a)(y_k - y_{k-1})/T
+        a = _smoothing(period_s, cutoff_hz)
+        g = (1 - a) * inv_T
+        Ae = np.block([[np.zeros((2, 2)), np.zeros((2, 2))], [-g * np.eye(2), a * np.eye(2)]])
+        Be = np.vstack([np.eye(2), g * np.eye(2)])
+        Ce = np.hstack([-g * vel, a * vel])
+        De = pos + g * vel
+        return LinearEstimator(Ae, Be, Ce, De)
+    raise ValueError(f"estimator kind must be one of {KINDS}, got {kind!r}")
+
+
+class Channel:
+    """One encoder: position as read, velocity by difference over the real elapsed time."""
+
+    __slots__ = ("cutoff_hz", "filtered", "last_t", "last_y", "v", "y")
+
+    def __init__(self, filtered: bool, cutoff_hz: float) -> None:
+        self.filtered = filtered
+        self.cutoff_hz = cutoff_hz
+        self.y = self.v = 0.0
+        self.last_y: float | None = None
+        self.last_t = 0.0
+
+    def update(self, y: float, t: float) -> None:
+        if self.last_y is None or t <= self.last_t:
+            self.y, self.v, self.last_y, self.last_t = y, 0.0, y, t
+            return
+        dt = t - self.last_t
+        v = (y - self.last_y) / dt
+        if self.filtered:
+            a = math.exp(-2 * math.pi * self.cutoff_hz * dt)
+            v = a * self.v + (1 - a) * v
+        self.y, self.v, self.last_y, self.last_t = y, v, y, t
+
+
+class Estimator:
+    """The same recursions in plain floats, for the loop.
+
+    Each reading is differenced against the last one that arrived, over the time between
+    their SYNCs: a missing reading holds the estimate (position and velocity) instead of
+    producing a zero and then a doubled velocity, and a late SYNC does not scale the
+    velocity by the jitter. On even SYNCs with no misses this is exactly
+    `linear_estimator`, which is what certify checks.
+    """
+
+    def __init__(self, kind: str, period_s: float, cutoff_hz: float = 50.0) -> None:
+        linear_estimator(kind, period_s, cutoff_hz)  # validates kind
+        filtered = kind == "filtered"
+        self.cart = Channel(filtered, cutoff_hz)
+        self.stick = Channel(filtered, cutoff_hz)
+        self.x = [0.0, 0.0, 0.0, 0.0]
+
+    def reset(self) -> None:
+        """Forget the past: the next readings start afresh (zero velocity)."""
+        for ch in (self.cart, self.stick):
+            ch.last_y = None
+            ch.v = 0.0
+
+    def update(self, xc: float | None, th: float | None, t: float) -> list[float]:
+        """Readings of this cycle (None: missing, held) taken at SYNC time t (s)."""
+        if xc is not None:
+            self.cart.update(xc, t)
+        if th is not None:
+            self.stick.update(th, t)
+        x = self.x
+        x[0], x[1], x[2], x[3] = self.cart.y, self.cart.v, self.stick.y, self.stick.v
+        return x

@@ -1,0 +1,431 @@
+"""The fixed-rate cycle: read → update → write, on absolute deadlines (DESIGN.md §3).
+
+t_k = t_0 + kT on CLOCK_MONOTONIC: sleep to `spin_us` before the deadline, spin the rest;
+SYNC goes out (or, with the kernel's broadcast manager, comes in); the TPDOs are read
+within a budget, a missing one is held and counted; the estimator, u = Kx and the
+supervisor run on plain floats; the RPDO goes out; the cycle's record goes into the
+telemetry ring. In lockstep (tests, the fast demo) the clock is kT and nothing sleeps.
+
+Commands from the control socket and gain swaps arrive on a queue and are taken at the
+cycle boundary, after the RPDO, so they never delay one.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+import numpy as np
+
+from drivers import cia402, cia406
+from drivers.device import DeviceWatch
+from drivers.units import Units
+from rtctl.estimator import Estimator
+from rtctl.safety import DESCRIPTIONS, Cause, Mode, Request, Slots, Supervisor
+from rtctl.telemetry.ring import (
+    FLAG_DRIVE_MISSING,
+    FLAG_ENCODER_MISSING,
+    FLAG_LATE,
+    FLAG_SATURATED,
+    RingWriter,
+)
+
+SYNC_ID = 0x080
+LOCKSTEP_READ_TIMEOUT_S = 0.5
+STATS_WINDOW = 1 << 16
+
+
+@dataclass(frozen=True)
+class ActiveGains:
+    """What u = Kx and the capture window need, as flat float tuples for the hot path."""
+
+    K: tuple[float, ...]
+    P: tuple[float, ...]
+    tau_inv: float
+    version: int
+    id: str
+
+    @classmethod
+    def of(cls, K: np.ndarray, P: np.ndarray, tau_inv: float, version: int, gid: str
+           ) -> ActiveGains:
+        return cls(tuple(float(v) for v in np.ravel(K)), tuple(float(v) for v in np.ravel(P)),
+                   float(tau_inv), version, gid)
+
+
+@dataclass
+class Command:
+    """A request from another thread, answered by the loop at a cycle boundary."""
+
+    name: str
+    args: dict[str, Any] = field(default_factory=dict)
+    done: threading.Event = field(default_factory=threading.Event)
+    reply: dict[str, Any] = field(default_factory=dict)
+
+    def wait(self, timeout: float) -> dict[str, Any]:
+        if not self.done.wait(timeout):
+            return {"ok": False, "error": f"the loop did not answer within {timeout:g} s"}
+        return self.reply
+
+
+class CycleStats:
+    """Per-cycle timing in preallocated arrays (the last STATS_WINDOW cycles) and counters."""
+
+    NAMES = ("wake_error_us", "sync_to_tpdo_us", "compute_us", "send_us", "react_us")
+
+    def __init__(self) -> None:
+        self.arrays = {n: np.zeros(STATS_WINDOW) for n in self.NAMES}
+        self.cycles = 0
+        self.late = 0
+        self.drive_missing = 0
+        self.encoder_missing = 0
+        self.stale = 0  # TPDOs that arrived after their cycle, discarded
+        self.skipped = 0  # deadlines lost to a stall longer than a period
+
+    def percentiles(self) -> dict[str, dict[str, float]]:
+        n = min(self.cycles, STATS_WINDOW)
+        out = {}
+        for name, arr in self.arrays.items():
+            if n == 0:
+                out[name] = {}
+                continue
+            a = arr[:n]
+            p50, p99, p999 = np.percentile(a, [50, 99, 99.9])
+            out[name] = {"p50": float(p50), "p99": float(p99), "p99.9": float(p999),
+                         "max": float(a.max())}
+        return out
+
+    def summary(self) -> dict[str, Any]:
+        return {"cycles": self.cycles, "late": self.late, "drive_tpdo_missing": self.drive_missing,
+                "encoder_tpdo_missing": self.encoder_missing, "stale_tpdo_discarded": self.stale,
+                "skipped_deadlines": self.skipped, **self.percentiles()}
+
+
+class ControlLoop:
+    def __init__(self, *, bus: can.BusABC, rate_hz: float, units: Units, gains: ActiveGains,
+                 estimator: Estimator, supervisor: Supervisor, ring: RingWriter,
+                 drive_id: int, encoder_id: int, master_id: int, heartbeat_ms: int,
+                 read_budget_fraction: float = 0.6, spin_us: float = 200.0,
+                 lockstep: bool = False, sync_source: str = "loop") -> None:
+        self.bus = bus
+        self.period = 1.0 / rate_hz
+        self.units = units
+        self.gains = gains
+        self.estimator = estimator
+        self.sup = supervisor
+        self.ring = ring
+        self.lockstep = lockstep
+        self.sync_source = sync_source
+        self.budget = read_budget_fraction * self.period
+        self.spin = spin_us * 1e-6
+        self.drive_cob, self.encoder_cob = 0x180 + drive_id, 0x180 + encoder_id
+        self.heartbeat_every = max(1, round(heartbeat_ms / 1000 / self.period))
+        self.commands: queue.SimpleQueue[Command] = queue.SimpleQueue()
+        self.stats = CycleStats()
+        self.slots = Slots()
+        self.k = 0
+        self.t0 = 0.0
+        self.watches: list[DeviceWatch] = []
+        self.stopped = threading.Event()
+        self.on_mode_change: Callable[[Mode, Mode, Cause], None] | None = None
+        self.healthy_until_cycle = 0  # for the systemd watchdog: deadlines being met
+        # Frames built once and reused: only their bytes change.
+        self._sync = can.Message(arbitration_id=SYNC_ID, data=b"", is_extended_id=False)
+        self._rpdo = can.Message(arbitration_id=0x200 + drive_id, data=bytearray(4),
+                                 is_extended_id=False)
+        self._heartbeat = can.Message(arbitration_id=0x700 + master_id, data=bytes([0x05]),
+                                      is_extended_id=False)
+        self._last_cart_counts: int | None = None
+        self._last_stick_counts: int | None = None
+        self._primed = False  # both devices have answered at least once
+        self._cart_t = self._stick_t = 0.0
+        self._xc = self._th = 0.0
+        self._statusword = 0
+        self._torque_actual = 0.0
+        self._late_streak = 0
+        self._last_cw = 0
+
+    # -- clock -----------------------------------------------------------------------------
+    def now(self) -> float:
+        """The loop's clock: k·T in lockstep, CLOCK_MONOTONIC otherwise."""
+        return self.k * self.period if self.lockstep else time.monotonic()
+
+    # -- running ---------------------------------------------------------------------------
+    def run(self, stop: threading.Event, cycles: int | None = None) -> None:
+        """Cycle until `stop` is set (then a controlled stop) or `cycles` have run."""
+        self.stopped.clear()
+        self.t0 = time.monotonic() - self.k * self.period
+        end = None if cycles is None else self.k + cycles
+        stopping_since: int | None = None
+        while end is None or self.k < end:
+            if stop.is_set() and stopping_since is None:
+                stopping_since = self.k
+                self.sup.request(Request.STOP, self.slots)
+            if stopping_since is not None and (
+                    self.sup.mode in (Mode.IDLE, Mode.FAULT) or self.k - stopping_since > 200):
+                break
+            self.cycle()
+        self.stopped.set()
+
+    def cycle(self) -> None:
+        k = self.k
+        deadline = self.t0 + k * self.period
+        wake_error = self._wait(deadline)
+        t_sync = time.monotonic()
+        # Frames carry wall-clock stamps (python-can: time.time(); SocketCAN: the kernel's
+        # receive time): a TPDO stamped before this SYNC answers an earlier one.
+        t_sync_wall = time.time()
+        if self.sync_source == "loop":
+            self.bus.send(self._sync)
+        got_drive, got_encoder, t_last = self._read(t_sync, t_sync_wall)
+        t_read = time.monotonic()
+        torque_cmd, cw = self._update(got_drive, got_encoder,
+                                      k * self.period if self.lockstep else t_sync)
+        t_update = time.monotonic()
+        self._write(cw, torque_cmd, k)
+        t_sent = time.monotonic()
+        self._record(k, wake_error, t_sync, t_last, t_read, t_update, t_sent, got_drive,
+                     got_encoder, torque_cmd, cw)
+        self._take_commands()
+        self.k = k + 1
+
+    def _wait(self, deadline: float) -> float:
+        """Sleep, then spin, to the deadline; returns how late we woke (s)."""
+        if self.lockstep:
+            return 0.0
+        if self.sync_source == "bcm":
+            return self._wait_for_sync(deadline)
+        now = time.monotonic()
+        if now - deadline > self.period:
+            # Stalled past whole periods: those SYNCs are lost. Do not replay them back to
+            # back (the drive would see a burst); count them, and go on from the next one.
+            missed = int((now - deadline) / self.period)
+            self.t0 += missed * self.period
+            self.stats.skipped += missed
+            self._late_streak += missed
+            deadline += missed * self.period
+        if deadline - now > self.spin:
+            time.sleep(deadline - now - self.spin)
+        while (now := time.monotonic()) < deadline:
+            pass
+        return now - deadline
+
+    def _wait_for_sync(self, deadline: float) -> float:
+        """With the kernel broadcast manager producing SYNC, the cycle starts when it comes."""
+        limit = deadline + self.period
+        while (left := limit - time.monotonic()) > 0:
+            msg = self.bus.recv(timeout=left)
+            if msg is not None and msg.arbitration_id == SYNC_ID:
+                return time.monotonic() - deadline
+        return time.monotonic() - deadline
+
+    # -- read ------------------------------------------------------------------------------
+    def _read(self, t_sync: float, t_sync_wall: float) -> tuple[bool, bool, float]:
+        t_sample = self.k * self.period if self.lockstep else t_sync
+        got_drive = got_encoder = False
+        t_last = t_sync
+        limit = t_sync + (LOCKSTEP_READ_TIMEOUT_S if self.lockstep else self.budget)
+        u, bus = self.units, self.bus
+        while not (got_drive and got_encoder):
+            left = limit - time.monotonic()
+            if left <= 0:
+                break
+            msg = bus.recv(timeout=left)
+            if msg is None:
+                break
+            cob = msg.arbitration_id
+            if msg.timestamp < t_sync_wall:
+                self.stats.stale += 1  # it missed its own cycle; its data is old now
+                continue
+            if cob == self.drive_cob and len(msg.data) == cia402.TPDO.size:
+                sw, pos, torque = cia402.TPDO.unpack_from(msg.data)
+                self._statusword = sw
+                self._torque_actual = u.torque_Nm(torque)
+                self._cart(pos, t_sample)
+                got_drive = True
+            elif cob == self.encoder_cob and len(msg.data) == cia406.TPDO.size:
+                self._stick(cia406.TPDO.unpack_from(msg.data)[0], t_sample)
+                got_encoder = True
+            else:
+                continue
+            t_last = time.monotonic()
+        return got_drive, got_encoder, t_last
+
+    # Two SYNCs can come close together after a late cycle: one count over 20 µs would
+    # look like 30 rad/s. The implausibility check sees the motion beyond this many counts.
+    QUANTIZATION_ALLOWANCE_COUNTS = 2
+
+    def _cart(self, counts: int, t: float) -> None:
+        xc = self.units.cart_m(counts)
+        if self._last_cart_counts is not None and t > self._cart_t:
+            beyond = abs(counts - self._last_cart_counts) - self.QUANTIZATION_ALLOWANCE_COUNTS
+            self.slots.cart_speed_mps = max(0, beyond) * self.units.cart_m_per_count / (
+                t - self._cart_t)
+        self._last_cart_counts, self._cart_t, self._xc = counts, t, xc
+
+    def _stick(self, counts: int, t: float) -> None:
+        th = self.units.stick_rad(counts)
+        if self._last_stick_counts is not None and t > self._stick_t:
+            moved = round(abs(th - self._th) / self.units.stick_rad_per_count)
+            beyond = moved - self.QUANTIZATION_ALLOWANCE_COUNTS
+            self.slots.stick_rate_radps = max(0, beyond) * self.units.stick_rad_per_count / (
+                t - self._stick_t)
+        self._last_stick_counts, self._stick_t, self._th = counts, t, th
+
+    # -- update ----------------------------------------------------------------------------
+    def _update(self, got_drive: bool, got_encoder: bool, t_sync: float) -> tuple[float, int]:
+        s = self.slots
+        s.drive_missing = 0 if got_drive else s.drive_missing + 1
+        s.encoder_missing = 0 if got_encoder else s.encoder_missing + 1
+        if not got_drive:
+            s.cart_speed_mps = 0.0
+        if not got_encoder:
+            s.stick_rate_radps = 0.0
+        # A missing reading is held by the estimator. Until both devices have answered
+        # once there is nothing to hold: it starts afresh then.
+        if not self._primed:
+            self.estimator.reset()
+            self._primed = self._last_cart_counts is not None and \
+                self._last_stick_counts is not None
+        x = self.estimator.update(self._xc if got_drive else None,
+                                  self._th if got_encoder else None, t_sync)
+        g = self.gains
+        K, P = g.K, g.P
+        u = K[0] * x[0] + K[1] * x[1] + K[2] * x[2] + K[3] * x[3]
+        xPx = 0.0
+        for i in range(4):
+            xi = x[i]
+            row = 4 * i
+            xPx += xi * (P[row] * x[0] + P[row + 1] * x[1] + P[row + 2] * x[2]
+                         + P[row + 3] * x[3])
+        s.xc, s.xc_dot, s.theta, s.xPx, s.u = x[0], x[1], x[2], xPx, u
+        s.statusword = self._statusword
+        s.heartbeat_age_s = self._heartbeat_age()
+        s.emcy_count = sum(w.emcy_count for w in self.watches)
+        s.late_streak = self._late_streak
+        mode_before, cause_before = self.sup.mode, self.sup.cause
+        self.sup.update(s)
+        if self.sup.mode != mode_before and self.on_mode_change is not None:
+            self.on_mode_change(mode_before, self.sup.mode, self.sup.cause or cause_before)
+        cw = cia402.controlword_toward(self._statusword, self.sup.target)
+        return self.sup.torque_Nm, cw
+
+    def _heartbeat_age(self) -> float:
+        if not self.watches:
+            return 0.0
+        now = self.now()
+        start = self.t0 if not self.lockstep else 0.0
+        return max(now - (w.last_heartbeat if w.last_heartbeat is not None else start)
+                   for w in self.watches)
+
+    # -- write -----------------------------------------------------------------------------
+    def _write(self, cw: int, torque_Nm: float, k: int) -> None:
+        cia402.RPDO.pack_into(self._rpdo.data, 0, cw, self.units.torque_per_mille(torque_Nm))
+        self._last_cw = cw
+        self.bus.send(self._rpdo)
+        if k % self.heartbeat_every == 0:
+            self.bus.send(self._heartbeat)
+
+    # -- record ----------------------------------------------------------------------------
+    def _record(self, k: int, wake_error: float, t_sync: float, t_last: float, t_read: float,
+                t_update: float, t_sent: float, got_drive: bool, got_encoder: bool,
+                torque_cmd: float, cw: int) -> None:
+        st = self.stats
+        i = k % STATS_WINDOW
+        late = (t_sent - (self.t0 + k * self.period)) > self.period and not self.lockstep
+        st.arrays["wake_error_us"][i] = wake_error * 1e6
+        st.arrays["sync_to_tpdo_us"][i] = (t_last - t_sync) * 1e6
+        st.arrays["compute_us"][i] = (t_update - t_read) * 1e6
+        st.arrays["send_us"][i] = (t_sent - t_update) * 1e6
+        st.arrays["react_us"][i] = (t_sent - t_last) * 1e6
+        st.cycles += 1
+        flags = 0
+        if not got_drive:
+            st.drive_missing += 1
+            flags |= FLAG_DRIVE_MISSING
+        if not got_encoder:
+            st.encoder_missing += 1
+            flags |= FLAG_ENCODER_MISSING
+        if late:
+            st.late += 1
+            flags |= FLAG_LATE
+            self._late_streak += 1
+        else:
+            self._late_streak = 0
+            self.healthy_until_cycle = k
+        s = self.slots
+        if torque_cmd != s.u and self.sup.mode == Mode.RUNNING:
+            flags |= FLAG_SATURATED
+        x = self.estimator.x
+        self.ring.write(self.now() if self.lockstep else t_sync, x[0], x[1], x[2], x[3], s.u,
+                        torque_cmd, self._torque_actual, s.xPx, wake_error * 1e6,
+                        (t_last - t_sync) * 1e6, (t_update - t_read) * 1e6,
+                        (t_sent - t_update) * 1e6, self._statusword, cw, int(self.sup.mode),
+                        int(self.sup.cause), flags, self.gains.version)
+
+    # -- commands --------------------------------------------------------------------------
+    def _take_commands(self) -> None:
+        while not self.commands.empty():
+            cmd = self.commands.get_nowait()
+            try:
+                cmd.reply = self._execute(cmd)
+            except Exception as exc:  # a bad request must not stop the loop
+                cmd.reply = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+            cmd.done.set()
+
+    def _execute(self, cmd: Command) -> dict[str, Any]:
+        if cmd.name in ("arm", "stop", "reset"):
+            ok, message = self.sup.request(Request[cmd.name.upper()], self.slots)
+            return {"ok": ok, "message" if ok else "error": message, "mode": self.sup.mode.name}
+        if cmd.name == "swap_gains":
+            before = self.gains
+            self.gains = cmd.args["gains"]
+            # Taken after this cycle's RPDO: the next cycle is the first with the new gains.
+            return {"ok": True, "message": f"gains {before.id} -> {self.gains.id} from cycle "
+                                           f"{self.k + 1}", "cycle": self.k + 1}
+        if cmd.name == "status":
+            return {"ok": True, **self.status()}
+        return {"ok": False, "error": f"unknown command {cmd.name!r}"}
+
+    def status(self) -> dict[str, Any]:
+        s = self.slots
+        return {
+            "mode": self.sup.mode.name, "cause": self.sup.cause.name,
+            "cause_text": DESCRIPTIONS[self.sup.cause],
+            "gains": self.gains.id, "gains_version": self.gains.version,
+            "cycle": self.k, "rate_hz": 1.0 / self.period,
+            "state": {"x_c_m": s.xc, "xdot_c_mps": s.xc_dot, "theta_rad": s.theta,
+                      "thetadot_radps": self.estimator.x[3]},
+            "xPx": s.xPx, "tau_inv": self.gains.tau_inv, "torque_cmd_Nm": self.sup.torque_Nm,
+            "statusword": f"0x{self._statusword:04X}",
+            "drive_state": cia402.power_state(self._statusword),
+            "saturated_cycles": self.sup.saturated_cycles,
+            "left_set_events": self.sup.left_set_events,
+            "loop": self.stats.summary(),
+        }
+
+    def request(self, name: str, timeout: float = 2.0, **args: Any) -> dict[str, Any]:
+        """From another thread: queue a command and wait for the loop's answer."""
+        if self.stopped.is_set():
+            return {"ok": False, "error": "the loop is not running"}
+        cmd = Command(name, args)
+        self.commands.put(cmd)
+        return cmd.wait(timeout)
+
+
+def stats_line(loop: ControlLoop) -> str:
+    """One line for a live view: mode, state, torque, loop figures."""
+    s = loop.slots
+    st = loop.stats
+    n = min(st.cycles, STATS_WINDOW)
+    wake = loop.stats.arrays["wake_error_us"][:n]
+    p99 = float(np.percentile(wake, 99)) if n else math.nan
+    return (f"t={loop.k * loop.period:7.2f} s  {loop.sup.mode.name:8s} x_c={s.xc:+.4f} m "
+            f"theta={s.theta:+.4f} rad  tau={loop.sup.torque_Nm:+6.2f} N*m  "
+            f"x'Px={s.xPx:5.2f}  wake p99={p99:6.0f} us  late={st.late} "
+            f"missing={st.drive_missing}/{st.encoder_missing}")

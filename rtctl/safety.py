@@ -1,0 +1,249 @@
+"""The supervisor: modes, interlocks and latched faults (DESIGN.md §5).
+
+Modes: IDLE (drive disabled) → ARMED (enabled, zero torque, waiting for the state to enter
+the certified set) → RUNNING (u = Kx) → STOPPING → IDLE; any interlock → FAULT, latched
+with its cause until an explicit reset, which is refused while the cause persists (the
+LinuxCNC estop_latch). `update` is called once per cycle with that cycle's slots and
+decides the torque and the drive's target for the RPDO of the same cycle.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+
+from drivers import cia402
+from rtctl.config import SupervisorParams
+
+
+class Mode(IntEnum):
+    IDLE = 0
+    ARMED = 1
+    RUNNING = 2
+    STOPPING = 3
+    FAULT = 4
+
+
+class Cause(IntEnum):
+    NONE = 0
+    SOFT_TRACK = 1
+    HARD_TRACK = 2
+    STICK_ANGLE = 3
+    ENCODER_STALE = 4
+    ENCODER_IMPLAUSIBLE = 5
+    DRIVE_FAULT = 6
+    HEARTBEAT_LOST = 7
+    EMCY = 8
+    OVERRUN = 9
+    LEFT_CERTIFIED_SET = 10
+    DRIVE_NOT_ENABLED = 11
+
+
+DESCRIPTIONS = {
+    Cause.NONE: "no fault",
+    Cause.SOFT_TRACK: "soft track limit: |x_c| at or predicted past the soft limit",
+    Cause.HARD_TRACK: "hard track limit: |x_c| at the hard limit",
+    Cause.STICK_ANGLE: "stick angle beyond the limit",
+    Cause.ENCODER_STALE: "encoder stale: TPDO missing several cycles in a row",
+    Cause.ENCODER_IMPLAUSIBLE: "encoder implausible: a jump faster than any motion of the rig",
+    Cause.DRIVE_FAULT: "drive fault: statusword fault bit, or the drive left OPERATION ENABLED",
+    Cause.HEARTBEAT_LOST: "heartbeat lost from the drive or the encoder",
+    Cause.EMCY: "EMCY received",
+    Cause.OVERRUN: "loop overrun streak",
+    Cause.LEFT_CERTIFIED_SET: "left the certified set x'Px <= 1 for too long",
+    Cause.DRIVE_NOT_ENABLED: "the drive did not reach OPERATION ENABLED when armed",
+}
+
+# How each cause stops the drive, in the RPDO of the cycle that detects it.
+REACTION = {
+    Cause.SOFT_TRACK: cia402.QUICK_STOP,
+    Cause.ENCODER_STALE: cia402.QUICK_STOP,
+    Cause.ENCODER_IMPLAUSIBLE: cia402.QUICK_STOP,
+    Cause.OVERRUN: cia402.QUICK_STOP,
+    Cause.LEFT_CERTIFIED_SET: cia402.QUICK_STOP,
+    Cause.EMCY: cia402.QUICK_STOP,
+    Cause.DRIVE_NOT_ENABLED: cia402.QUICK_STOP,
+    Cause.HARD_TRACK: cia402.DISABLE_NOW,
+    Cause.STICK_ANGLE: cia402.DISABLE_NOW,
+    Cause.DRIVE_FAULT: cia402.DISABLE_NOW,
+    Cause.HEARTBEAT_LOST: cia402.DISABLE_NOW,
+}
+
+
+class Request(IntEnum):
+    NONE = 0
+    ARM = 1
+    STOP = 2
+    RESET = 3
+
+
+@dataclass
+class Slots:
+    """What the loop hands the supervisor each cycle (filled in place, never reallocated)."""
+
+    xc: float = 0.0
+    xc_dot: float = 0.0
+    theta: float = 0.0
+    xPx: float = 0.0
+    u: float = 0.0  # K x̂, N·m
+    statusword: int = 0
+    drive_missing: int = 0  # consecutive cycles without the drive's TPDO
+    encoder_missing: int = 0
+    # Apparent speeds between this reading and the last one that arrived, |Δ| / Δt, with
+    # the encoders' quantization taken off |Δ|.
+    cart_speed_mps: float = 0.0
+    stick_rate_radps: float = 0.0
+    heartbeat_age_s: float = 0.0  # the older of the two devices' heartbeats
+    emcy_count: int = 0
+    late_streak: int = 0
+
+
+class Supervisor:
+    ARM_TIMEOUT_CYCLES = 500
+
+    def __init__(self, params: SupervisorParams, period_s: float, torque_limit_Nm: float
+                 ) -> None:
+        self.p = params
+        self.period_s = period_s
+        self.torque_limit_Nm = torque_limit_Nm
+        self.mode = Mode.IDLE
+        self.cause = Cause.NONE
+        self.target = cia402.DISABLED
+        self.torque_Nm = 0.0
+        self.saturated_cycles = 0
+        self.left_set_events = 0
+        self._left_streak = 0
+        self._armed_cycles = 0
+        self._emcy_seen = 0
+        self._reset_cycles = 0
+
+    # -- commands, at a cycle boundary -----------------------------------------------------
+    def request(self, req: Request, s: Slots) -> tuple[bool, str]:
+        if req == Request.ARM:
+            if self.mode != Mode.IDLE:
+                return False, f"cannot arm in {self.mode.name}: arm works from IDLE"
+            self.mode = Mode.ARMED
+            self._armed_cycles = 0
+            return True, "armed: enabling the drive at zero torque, waiting for x'Px <= 1"
+        if req == Request.STOP:
+            if self.mode in (Mode.ARMED, Mode.RUNNING):
+                self.mode = Mode.STOPPING
+                return True, "stopping: zero torque, drive disabled"
+            return True, f"nothing to stop in {self.mode.name}"
+        if req == Request.RESET:
+            if self.mode != Mode.FAULT:
+                return False, f"no fault to reset (mode {self.mode.name})"
+            persists = self._cause_persists(s)
+            if persists:
+                return False, f"refused: {self.cause.name} persists ({persists})"
+            self._reset_cycles = 1
+            return True, f"fault {self.cause.name} reset"
+        return False, "unknown request"
+
+    def _cause_persists(self, s: Slots) -> str:
+        p, c = self.p, self.cause
+        if c in (Cause.SOFT_TRACK, Cause.HARD_TRACK) and abs(s.xc) >= p.soft_track_m:
+            return f"|x_c| = {abs(s.xc):.4f} m >= soft limit {p.soft_track_m} m"
+        if c == Cause.STICK_ANGLE and abs(s.theta) >= p.stick_angle_rad:
+            return f"|theta| = {abs(s.theta):.3f} rad >= {p.stick_angle_rad} rad"
+        if c == Cause.ENCODER_STALE and (s.drive_missing or s.encoder_missing):
+            return "TPDOs still missing"
+        if c == Cause.HEARTBEAT_LOST and s.heartbeat_age_s > p.heartbeat_timeout_ms / 1000:
+            return f"no heartbeat for {s.heartbeat_age_s * 1000:.0f} ms"
+        return ""
+
+    # -- the cycle -------------------------------------------------------------------------
+    def update(self, s: Slots) -> None:
+        """Decide `torque_Nm` and `target` for this cycle's RPDO."""
+        if self.mode == Mode.FAULT:
+            self._in_fault(s)
+            return
+        cause = self._interlock(s)
+        if cause != Cause.NONE:
+            self._fault(cause)
+            return
+        state = cia402.power_state(s.statusword)
+        self.torque_Nm = 0.0
+        if self.mode == Mode.IDLE:
+            self.target = cia402.DISABLED
+        elif self.mode == Mode.ARMED:
+            self.target = cia402.ENABLED
+            self._armed_cycles += 1
+            if state == "OPERATION ENABLED" and s.xPx <= 1.0:
+                self.mode = Mode.RUNNING
+            elif self._armed_cycles > self.ARM_TIMEOUT_CYCLES and state != "OPERATION ENABLED":
+                self._fault(Cause.DRIVE_NOT_ENABLED)
+        elif self.mode == Mode.RUNNING:
+            self.target = cia402.ENABLED
+            if state != "OPERATION ENABLED":
+                self._fault(Cause.DRIVE_FAULT)
+                return
+            self.torque_Nm = self._clamp(s.u)
+            if s.xPx > 1.0 + self.p.certified_set_margin:
+                if self._left_streak == 0:
+                    self.left_set_events += 1
+                self._left_streak += 1
+                if self._left_streak >= self.p.certified_set_streak:
+                    self._fault(Cause.LEFT_CERTIFIED_SET)
+            else:
+                self._left_streak = 0
+        elif self.mode == Mode.STOPPING:
+            self.target = cia402.DISABLED
+            if state != "OPERATION ENABLED":
+                self.mode = Mode.IDLE
+
+    def _clamp(self, u: float) -> float:
+        lim = self.torque_limit_Nm
+        if u > lim or u < -lim:
+            self.saturated_cycles += 1
+            return lim if u > 0 else -lim
+        return u
+
+    def _interlock(self, s: Slots) -> Cause:
+        p = self.p
+        if s.drive_missing >= p.stale_cycles or s.encoder_missing >= p.stale_cycles:
+            return Cause.ENCODER_STALE
+        if (s.cart_speed_mps > p.max_cart_speed_mps
+                or s.stick_rate_radps > p.max_stick_rate_radps):
+            return Cause.ENCODER_IMPLAUSIBLE
+        if s.statusword & cia402.SW_FAULT:
+            return Cause.DRIVE_FAULT
+        if s.heartbeat_age_s > p.heartbeat_timeout_ms / 1000:
+            return Cause.HEARTBEAT_LOST
+        if s.emcy_count != self._emcy_seen:
+            self._emcy_seen = s.emcy_count
+            return Cause.EMCY
+        if s.late_streak >= p.overrun_streak:
+            return Cause.OVERRUN
+        if self.mode in (Mode.ARMED, Mode.RUNNING):
+            if abs(s.xc) >= p.hard_track_m:
+                return Cause.HARD_TRACK
+            if abs(s.theta) >= p.stick_angle_rad:
+                return Cause.STICK_ANGLE
+            stop_at = s.xc + s.xc_dot * abs(s.xc_dot) / (2 * p.soft_track_decel_mps2)
+            if abs(s.xc) >= p.soft_track_m or abs(stop_at) >= p.soft_track_m:
+                return Cause.SOFT_TRACK
+        return Cause.NONE
+
+    def _fault(self, cause: Cause) -> None:
+        self.cause = cause
+        self.mode = Mode.FAULT
+        self.torque_Nm = 0.0
+        self.target = REACTION[cause]
+
+    def _in_fault(self, s: Slots) -> None:
+        self.torque_Nm = 0.0
+        self._emcy_seen = s.emcy_count
+        if not self._reset_cycles:
+            self.target = REACTION[self.cause]
+            return
+        # Reset: clear a drive fault first (rising edge of bit 7), then back to IDLE.
+        self._reset_cycles += 1
+        state = cia402.power_state(s.statusword)
+        if state in ("FAULT", "FAULT REACTION ACTIVE"):
+            self.target = cia402.FAULT_RESET if self._reset_cycles % 2 else cia402.DISABLED
+            return
+        self._reset_cycles = 0
+        self.cause = Cause.NONE
+        self.mode = Mode.IDLE
+        self.target = cia402.DISABLED

@@ -1,0 +1,81 @@
+"""A whole rig in one process: the simulator and the daemon on one virtual channel."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+from pathlib import Path
+
+import can
+import numpy as np
+
+from rtctl.config import RigConfig, load_config
+from rtctl.daemon import Daemon
+from rtctl.sim.faults import parse_step
+from rtctl.sim.service import SIM_CONFIG
+from rtctl.sim.simulator import Simulator
+from rtctl.telemetry.ring import RingReader
+
+
+def sim_config(channel: str, **tables) -> RigConfig:
+    """configs/sim.toml on a virtual channel, with tables replaced field by field."""
+    cfg = load_config(SIM_CONFIG)
+    cfg = dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, interface="virtual",
+                                                           channel=channel))
+    for table, fields in tables.items():
+        cfg = dataclasses.replace(cfg, **{table: dataclasses.replace(getattr(cfg, table),
+                                                                     **fields)})
+    return cfg
+
+
+class Rig:
+    def __init__(self, cfg: RigConfig, work: Path, gains: Path, *, lockstep: bool = True,
+                 faults: tuple[str, ...] = (), x0=None) -> None:
+        self.cfg = cfg
+        rate = cfg.control.rate_hz
+        self.sim = Simulator(cfg, can.Bus(interface="virtual", channel=cfg.bus.channel),
+                             lockstep=lockstep, scenario=[parse_step(f) for f in faults],
+                             x0=x0, tick_s=0.01, truth_capacity=int(40 * rate))
+        self.sim.start()
+        self.daemon = Daemon(cfg, config_path=None, gains_file=gains, lockstep=lockstep,
+                             state_dir=work / "state", control_socket=work / "control.sock",
+                             realtime=not lockstep)
+        self.daemon.start()
+        self.loop = self.daemon.loop
+        self.reader = RingReader(self.daemon.ring)
+        self.records: list[np.ndarray] = []
+        self.stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def run_async(self, cycles: int | None = None) -> threading.Thread:
+        self._thread = threading.Thread(target=self.daemon.run, args=(self.stop, cycles),
+                                        daemon=True)
+        self._thread.start()
+        return self._thread
+
+    def run(self, cycles: int) -> np.ndarray:
+        """Run `cycles` more cycles in this thread; returns every record so far."""
+        self.daemon.loop.run(self.stop, cycles)
+        return self.collect()
+
+    def collect(self) -> np.ndarray:
+        self.records.append(self.reader.read())
+        return np.concatenate(self.records)
+
+    def request(self, name: str) -> dict:
+        """A command between cycles (the loop is not running in another thread)."""
+        from rtctl.loop import Command
+        cmd = Command(name)
+        self.loop.commands.put(cmd)
+        self.loop._take_commands()
+        return cmd.reply
+
+    def truth(self) -> np.ndarray:
+        return self.sim.truth[:self.sim.truth_count]
+
+    def close(self) -> None:
+        self.stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=10)
+        self.daemon.close()
+        self.sim.stop()

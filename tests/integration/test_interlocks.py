@@ -1,0 +1,163 @@
+"""One test per interlock of DESIGN.md §5, each driven through the simulator (lockstep).
+
+Each asserts the reaction in the RPDO of the cycle that detected it (the controlword and
+torque the ring recorded for that cycle are the ones that went out), the latched FAULT
+with its cause, and what reset does.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from drivers import cia402
+from rtctl.safety import Cause, Mode
+
+QUICK_STOP, DISABLE = cia402.CW_QUICK_STOP, cia402.CW_DISABLE_VOLTAGE
+
+
+def first_fault(records: np.ndarray) -> int:
+    faults = np.nonzero(records["mode"] == Mode.FAULT)[0]
+    assert len(faults), "no fault"
+    return int(faults[0])
+
+
+def assert_reaction(records: np.ndarray, cause: Cause, controlword: int) -> int:
+    i = first_fault(records)
+    rec = records[i]
+    assert Cause(int(rec["cause"])) == cause
+    assert rec["controlword"] == controlword, hex(int(rec["controlword"]))
+    assert rec["torque_cmd_Nm"] == 0.0
+    assert records[i - 1]["mode"] in (Mode.ARMED, Mode.RUNNING)
+    assert (records["mode"][i:] == Mode.FAULT).all()  # latched
+    return i
+
+
+def running(rig, cycles: int = 200):
+    assert rig.request("arm")["ok"]
+    records = rig.run(cycles)
+    assert records["mode"][-1] == Mode.RUNNING
+    return records
+
+
+def test_soft_track_limit_quick_stops(rig_factory):
+    # The cart encoder reads 2 mm further left each cycle: past 0.13 m in a few cycles.
+    faults = [f"jump@{0.2 + 0.001 * i:.4f}:node=drive,counts=-1000" for i in range(12)]
+    rig = rig_factory(faults=faults)
+    running(rig)
+    records = rig.run(100)
+    assert_reaction(records, Cause.SOFT_TRACK, QUICK_STOP)
+    assert rig.request("reset")["ok"] is False  # |x_c| still beyond the soft limit
+
+
+def test_hard_track_limit_disables(rig_factory):
+    # Soft limit moved next to the hard one, so the hard limit is what trips.
+    faults = [f"jump@{0.05 + 0.001 * i:.4f}:node=drive,counts=-1400" for i in range(4)]
+    rig = rig_factory(faults=faults, x0=(-0.14, 0.0, 0.0, 0.0), sim={"platform_scale": 0.0},
+                      supervisor={"soft_track_m": 0.1449, "soft_track_decel_mps2": 1e6})
+    assert rig.request("arm")["ok"]
+    records = rig.run(100)
+    assert_reaction(records, Cause.HARD_TRACK, DISABLE)
+    assert abs(records[first_fault(records)]["x_c_m"]) >= 0.145
+
+
+def test_stick_angle_disables(rig_factory):
+    rig = rig_factory(x0=(0.0, 0.0, 0.3, 0.0))  # released tilted, outside any capture
+    assert rig.request("arm")["ok"]
+    records = rig.run(400)
+    i = assert_reaction(records, Cause.STICK_ANGLE, DISABLE)
+    assert abs(records[i]["theta_rad"]) >= 0.35
+    reply = rig.request("reset")
+    assert not reply["ok"] and "STICK_ANGLE persists" in reply["error"]
+
+
+def test_one_missing_encoder_tpdo_is_held_and_counted(rig_factory):
+    rig = rig_factory(faults=("drop@0.1:count=1",))
+    records = running(rig, 300)
+    assert (records["mode"][-100:] == Mode.RUNNING).all()
+    assert rig.loop.stats.encoder_missing == 1
+
+
+def test_encoder_stale_quick_stops_and_reset_works_once_it_is_back(rig_factory):
+    rig = rig_factory(faults=("drop@0.1:count=5",))
+    running(rig, 90)
+    records = rig.run(30)
+    i = assert_reaction(records, Cause.ENCODER_STALE, QUICK_STOP)
+    assert (records["flags"][i - 2:i + 1] & 2).all()  # three misses in a row
+    records = rig.run(20)  # the encoder answers again
+    assert rig.request("reset")["ok"]
+    records = rig.run(5)
+    assert records["mode"][-1] == Mode.IDLE
+
+
+def test_encoder_implausible_jump_quick_stops(rig_factory):
+    rig = rig_factory(faults=("jump@0.15:counts=200",))  # 0.126 rad in one period
+    running(rig, 100)
+    records = rig.run(100)
+    assert_reaction(records, Cause.ENCODER_IMPLAUSIBLE, QUICK_STOP)
+
+
+def test_drive_fault_disables_and_reset_clears_it(rig_factory):
+    rig = rig_factory(faults=("drive_fault@0.15:code=0x2310,duration_s=0.02",))
+    running(rig, 100)
+    records = rig.run(100)
+    assert_reaction(records, Cause.DRIVE_FAULT, DISABLE)
+    assert rig.request("reset")["ok"]
+    records = rig.run(20)
+    # The fault reset (bit 7) went to the drive, and the drive left FAULT: IDLE again.
+    assert (records["controlword"][-20:] == cia402.CW_FAULT_RESET).any()
+    assert records["mode"][-1] == Mode.IDLE
+    assert rig.sim.drive.power == "READY TO SWITCH ON"
+
+
+def test_drive_heartbeat_lost_disables(rig_factory):
+    rig = rig_factory(faults=("drive_silent@0.15:frames=heartbeat",))
+    running(rig, 100)
+    records = rig.run(600)
+    i = assert_reaction(records, Cause.HEARTBEAT_LOST, DISABLE)
+    # Heartbeat 100 ms, timeout 300 ms after the last one, which came 0–100 ms before
+    # the silence began.
+    assert 0.2 <= records[i]["t_s"] - 0.15 <= 0.35
+    assert not rig.request("reset")["ok"]
+
+
+def test_emcy_quick_stops(rig_factory):
+    rig = rig_factory(faults=("emcy@0.15:code=0x4210",))
+    running(rig, 100)
+    records = rig.run(100)
+    assert_reaction(records, Cause.EMCY, QUICK_STOP)
+    assert rig.request("reset")["ok"]  # an EMCY is an event: nothing persists
+
+
+def test_leaving_the_certified_set_faults_when_it_persists(rig_factory):
+    # Both encoders turn noisy (2 counts RMS): the estimate leaves x'Px <= 1 + margin, and
+    # with a streak of 5 cycles configured, stays out long enough, while the cart stays
+    # well inside the track.
+    rig = rig_factory(faults=("parameter@0.2:name=encoder_noise_counts,value=2",),
+                      supervisor={"certified_set_streak": 5})
+    running(rig, 200)
+    records = rig.run(2000)
+    assert rig.loop.sup.left_set_events >= 1
+    i = assert_reaction(records, Cause.LEFT_CERTIFIED_SET, QUICK_STOP)
+    assert (records["xPx"][i - 4:i + 1] > 1.5).all()
+    assert abs(records[i]["x_c_m"]) < 0.13
+
+
+def test_stop_request_is_a_controlled_stop(rig_factory):
+    rig = rig_factory()
+    running(rig, 200)
+    assert rig.request("stop")["ok"]
+    records = rig.run(20)
+    after = records[-20:]
+    assert (after["torque_cmd_Nm"] == 0.0).all()
+    assert after["controlword"][0] == cia402.CW_SHUTDOWN  # power stage off at once
+    assert after["mode"][-1] == Mode.IDLE and rig.sim.drive.torque_Nm() == 0.0
+
+
+def test_torque_is_clamped_to_the_limit_and_counted(rig_factory):
+    rig = rig_factory(control={"torque_limit_Nm": 1.5})
+    records = running(rig, 200)
+    sent = records["torque_cmd_Nm"][records["mode"] == Mode.RUNNING]
+    assert np.max(np.abs(sent)) == pytest.approx(1.5)
+    assert rig.loop.sup.saturated_cycles > 0
+    assert (records["flags"] & 8).any()

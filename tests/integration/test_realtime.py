@@ -1,0 +1,62 @@
+"""The loop on the clock (not lockstep): 20 s balancing at 1 kHz, and the overrun interlock.
+
+Simulator and daemon share one interpreter here (the HIL suite separates them). Where this
+machine's own timing broke down during the run (over 2 % of cycles late, or one stall
+longer than the drive's RPDO deadline: a stalled VM) and the supervisor stopped it, the
+balance test says so and skips rather than blaming the controller.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from rtctl.safety import Cause, Mode
+
+
+def test_real_time_run_at_1_kHz_for_20_s_balances(rig_factory, record_property):
+    rig = rig_factory(lockstep=False, supervisor={"stale_cycles": 10, "overrun_streak": 50})
+    rig.run_async(20_400)
+    assert rig.loop.request("arm", timeout=10)["ok"]
+    rig._thread.join(timeout=60)
+    stats = rig.loop.stats.summary()
+    for name in ("wake_error_us", "sync_to_tpdo_us", "compute_us", "send_us"):
+        record_property(name, {k: round(v, 1) for k, v in stats[name].items()})
+    record_property("late", stats["late"])
+    truth = rig.truth()
+    released = truth[truth[:, 0] > 0]
+    stall_ms = stats["wake_error_us"]["max"] / 1000
+    deadline_ms = rig.cfg.bus.rpdo_timeout_ms
+    if rig.loop.sup.mode == Mode.FAULT and (stats["late"] > 0.02 * stats["cycles"]
+                                            or stall_ms > deadline_ms):
+        pytest.skip(f"machine timing broke down: {stats['late']} of {stats['cycles']} cycles "
+                    f"late, longest stall {stall_ms:.1f} ms (the drive's own deadline is "
+                    f"{deadline_ms} ms); the supervisor stopped the run ({rig.daemon.events})")
+    assert rig.loop.sup.cause == Cause.NONE, rig.daemon.events
+    assert not rig.sim.crashed and not rig.sim.fallen
+    assert released[-1, 0] > 19.5
+    assert np.max(np.abs(released[:, 1])) < 0.15
+    assert stats["wake_error_us"]["p50"] < 500  # generous: a sanity bound, not a benchmark
+
+
+def test_a_stalled_loop_trips_the_overrun_interlock(rig_factory):
+    rig = rig_factory(lockstep=False)
+    rig.run_async()
+    assert rig.loop.request("arm", timeout=10)["ok"]
+    time.sleep(0.3)
+
+    def hog() -> None:  # a Python thread that never blocks: it takes the GIL from the loop
+        end = time.monotonic() + 0.5
+        while time.monotonic() < end:
+            pass
+
+    t = threading.Thread(target=hog)
+    t.start()
+    t.join()
+    time.sleep(0.2)
+    assert rig.loop.sup.mode == Mode.FAULT
+    assert rig.loop.sup.cause == Cause.OVERRUN
+    assert rig.loop.stats.skipped >= 5

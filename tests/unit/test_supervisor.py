@@ -1,0 +1,116 @@
+"""The supervisor alone: mode transitions, latching and reset, clamp, overrun."""
+
+from __future__ import annotations
+
+import pytest
+
+from drivers import cia402
+from rtctl.config import SupervisorParams
+from rtctl.safety import Cause, Mode, Request, Slots, Supervisor
+
+ENABLED_SW, READY_SW, FAULT_SW = 0x1237, 0x0231, 0x0218
+
+
+def sup() -> Supervisor:
+    return Supervisor(SupervisorParams(), 1e-3, torque_limit_Nm=8.0)
+
+
+def test_idle_arm_capture_run_stop():
+    s, slots = sup(), Slots(statusword=READY_SW, xPx=0.5)
+    s.update(slots)
+    assert s.mode == Mode.IDLE and s.target == cia402.DISABLED and s.torque_Nm == 0
+    assert s.request(Request.ARM, slots)[0]
+    s.update(slots)
+    assert s.mode == Mode.ARMED and s.target == cia402.ENABLED and s.torque_Nm == 0
+    slots.statusword = ENABLED_SW
+    slots.xPx = 1.2
+    s.update(slots)
+    assert s.mode == Mode.ARMED  # outside the capture window
+    slots.xPx, slots.u = 0.9, 1.25
+    s.update(slots)
+    assert s.mode == Mode.RUNNING
+    s.update(slots)
+    assert s.torque_Nm == 1.25
+    assert s.request(Request.STOP, slots)[0]
+    s.update(slots)
+    assert s.mode == Mode.STOPPING and s.torque_Nm == 0 and s.target == cia402.DISABLED
+    slots.statusword = READY_SW
+    s.update(slots)
+    assert s.mode == Mode.IDLE
+
+
+def running() -> tuple[Supervisor, Slots]:
+    s, slots = sup(), Slots(statusword=ENABLED_SW, xPx=0.5)
+    s.request(Request.ARM, slots)
+    s.update(slots)
+    s.update(slots)
+    assert s.mode == Mode.RUNNING
+    return s, slots
+
+
+@pytest.mark.parametrize(("change", "cause", "target"), [
+    ({"xc": 0.131}, Cause.SOFT_TRACK, cia402.QUICK_STOP),
+    ({"xc": 0.12, "xc_dot": 1.2}, Cause.SOFT_TRACK, cia402.QUICK_STOP),  # stops past 0.13
+    ({"xc": -0.146}, Cause.HARD_TRACK, cia402.DISABLE_NOW),
+    ({"theta": 0.36}, Cause.STICK_ANGLE, cia402.DISABLE_NOW),
+    ({"encoder_missing": 3}, Cause.ENCODER_STALE, cia402.QUICK_STOP),
+    ({"cart_speed_mps": 4.0}, Cause.ENCODER_IMPLAUSIBLE, cia402.QUICK_STOP),
+    ({"stick_rate_radps": 31.0}, Cause.ENCODER_IMPLAUSIBLE, cia402.QUICK_STOP),
+    ({"statusword": FAULT_SW}, Cause.DRIVE_FAULT, cia402.DISABLE_NOW),
+    ({"statusword": READY_SW}, Cause.DRIVE_FAULT, cia402.DISABLE_NOW),  # left OE by itself
+    ({"heartbeat_age_s": 0.31}, Cause.HEARTBEAT_LOST, cia402.DISABLE_NOW),
+    ({"emcy_count": 1}, Cause.EMCY, cia402.QUICK_STOP),
+    ({"late_streak": 5}, Cause.OVERRUN, cia402.QUICK_STOP),
+])
+def test_each_interlock_reacts_in_the_detecting_cycle(change, cause, target):
+    s, slots = running()
+    for k, v in change.items():
+        setattr(slots, k, v)
+    s.update(slots)
+    assert (s.mode, s.cause, s.target, s.torque_Nm) == (Mode.FAULT, cause, target, 0.0)
+
+
+def test_fault_latches_and_reset_waits_for_the_cause():
+    s, slots = running()
+    slots.theta = 0.5
+    s.update(slots)
+    slots.theta = 0.0
+    s.update(slots)
+    assert s.mode == Mode.FAULT  # latched although the cause is gone
+    slots.theta = 0.4
+    ok, why = s.request(Request.RESET, slots)
+    assert not ok and "STICK_ANGLE persists" in why
+    slots.theta = 0.0
+    assert s.request(Request.RESET, slots)[0]
+    s.update(slots)
+    assert s.mode == Mode.IDLE and s.cause == Cause.NONE
+
+
+def test_one_late_cycle_or_one_miss_is_not_a_fault():
+    s, slots = running()
+    slots.late_streak, slots.encoder_missing = 4, 2
+    s.update(slots)
+    assert s.mode == Mode.RUNNING
+
+
+def test_clamp_counts_saturation():
+    s, slots = running()
+    slots.u = -12.0
+    s.update(slots)
+    assert s.torque_Nm == -8.0 and s.saturated_cycles == 1
+
+
+def test_leaving_the_set_is_an_event_then_a_fault():
+    s, slots = running()
+    slots.xPx = 1.6
+    for _ in range(SupervisorParams().certified_set_streak - 1):
+        s.update(slots)
+    assert s.mode == Mode.RUNNING and s.left_set_events == 1
+    s.update(slots)
+    assert s.cause == Cause.LEFT_CERTIFIED_SET
+
+
+def test_arm_refused_outside_idle():
+    s, slots = running()
+    ok, why = s.request(Request.ARM, slots)
+    assert not ok and "RUNNING" in why
