@@ -226,6 +226,27 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return run_simulator(args)
 
 
+def cmd_watch(args: argparse.Namespace) -> int:
+    from rtctl.telemetry.watch import watch
+
+    return watch(args.rig, args.connect, args.seconds)
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from rtctl.telemetry.report import plot
+
+    out = args.output or args.recording.with_suffix(".png")
+    print(f"wrote {plot(args.recording, out, load_config(args.config).supervisor)}")
+    return 0
+
+
+def cmd_record_info(args: argparse.Namespace) -> int:
+    from rtctl.telemetry.report import info
+
+    print(info(args.recording))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rtctl",
@@ -323,6 +344,24 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-realtime", action="store_true",
                    help="do not try SCHED_FIFO, mlockall or cpu_dma_latency")
     r.set_defaults(func=cmd_run)
+
+    w = sub.add_parser("watch", help="live view of a rig over Zenoh",
+                       description="Subscribes to rtctl/<rig>/status and events and prints "
+                                   "them; works from any machine that reaches the rig.")
+    w.add_argument("--rig", default="sim", help="rig name ([rig] name; the demo's is 'sim')")
+    w.add_argument("--connect", default="tcp/127.0.0.1:7447", metavar="tcp/HOST:PORT")
+    w.add_argument("--seconds", type=float, help="stop after S seconds")
+    w.set_defaults(func=cmd_watch)
+    pl = sub.add_parser("plot", help="the paper's Figure 4 for a recorded run (PNG)")
+    _add_config(pl)
+    pl.add_argument("recording", type=Path, metavar="RUN.mcap")
+    pl.add_argument("-o", "--output", type=Path, metavar="fig.png")
+    pl.set_defaults(func=cmd_plot)
+    rec = sub.add_parser("record", help="recordings (MCAP)")
+    rsub = rec.add_subparsers(dest="record_command", required=True, metavar="ACTION")
+    ri = rsub.add_parser("info", help="duration, topics, message counts, faults")
+    ri.add_argument("recording", type=Path, metavar="RUN.mcap")
+    ri.set_defaults(func=cmd_record_info)
 
     d = sub.add_parser(
         "demo", help="the simulated rig and the daemon in one process: the paper's scenario",

@@ -211,6 +211,27 @@ class PathParams:
     control_socket: str = "/run/rtctl/control.sock"
 
 
+@dataclass(frozen=True)
+class TelemetryParams:
+    """The telemetry process: Zenoh out, MCAP on disk (DESIGN.md §7)."""
+
+    enabled: bool = True
+    # json5 Zenoh config; relative paths are from the config file's directory.
+    zenoh_config: str = "zenoh.json5"
+    record: bool = True
+    # Default: <state_dir>/recordings.
+    record_dir: str = ""
+    rotate_mb: float = 256.0
+    chunk_kb: float = 256.0
+    # State records per Zenoh message (1 kHz / 20 = 50 messages/s).
+    state_batch: int = 20
+    status_hz: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.state_batch < 1 or not self.status_hz > 0 or not self.rotate_mb > 0:
+            raise ConfigError("[telemetry] state_batch >= 1, status_hz and rotate_mb > 0")
+
+
 ACTUATOR_BANDS = ("deadzone", "hysteresis", "backlash", "quantization", "none")
 
 
@@ -258,6 +279,8 @@ class RigConfig:
     loop: LoopParams = field(default_factory=LoopParams)
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
     paths: PathParams = field(default_factory=PathParams)
+    telemetry: TelemetryParams = field(default_factory=TelemetryParams)
+    source: str = ""  # the file this was read from (for relative paths in it)
 
 
 def _require_positive(obj: Any, table: str) -> None:
@@ -276,7 +299,7 @@ def _is_number(value: Any) -> bool:
 def _build(cls: type, table: dict[str, Any], where: str) -> Any:
     """Build dataclass `cls` from a TOML table, refusing unknown keys and wrong types."""
     hints = get_type_hints(cls)
-    known = {f.name for f in dataclasses.fields(cls)}
+    known = {f.name for f in dataclasses.fields(cls)} - {"source"}
     unknown = sorted(set(table) - known)
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")
@@ -322,4 +345,5 @@ def load_config(path: str | Path | None = None) -> RigConfig:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    return _build(RigConfig, data, str(path))
+    cfg = _build(RigConfig, data, str(path))
+    return dataclasses.replace(cfg, source=str(path.resolve()))

@@ -37,6 +37,7 @@ from rtctl.loop import ActiveGains, ControlLoop
 from rtctl.plant import polytope
 from rtctl.realtime import RealtimeState, enter_realtime, freeze_heap
 from rtctl.safety import DESCRIPTIONS, Cause, Mode, Supervisor
+from rtctl.telemetry.process import TelemetryProcess
 from rtctl.telemetry.ring import Ring, RingWriter
 
 log = logging.getLogger("rtctl")
@@ -63,7 +64,8 @@ class Daemon:
     def __init__(self, cfg: RigConfig, *, config_path: Path | None = None,
                  gains_file: Path | None = None, lockstep: bool = False,
                  state_dir: Path | None = None, control_socket: Path | None = None,
-                 realtime: bool = True, ring_capacity: int = 1 << 16) -> None:
+                 realtime: bool = True, ring_capacity: int = 1 << 16,
+                 telemetry_log_level: str = "INFO") -> None:
         self.cfg = cfg
         self.config_path = config_path
         self.lockstep = lockstep
@@ -75,9 +77,11 @@ class Daemon:
         self.est = EstimatorSpec(cfg.estimator.kind, cfg.estimator.cutoff_hz)
         self.rate = cfg.control.rate_hz
         self.gains_file = gains_file
+        self.telemetry_log_level = telemetry_log_level
         self.ring = Ring.create(ring_capacity)
         self.loop: ControlLoop | None = None
         self.server: ControlServer | None = None
+        self.telemetry: TelemetryProcess | None = None
         self.rt = RealtimeState()
         self.events: list[str] = []
         self._install_lock = threading.Lock()
@@ -130,11 +134,31 @@ class Daemon:
             self._bcm = open_bus(self.cfg, [])
             self._bcm.send_periodic(can.Message(arbitration_id=0x80, data=b"",
                                                 is_extended_id=False), period)
+        self.telemetry = self._start_telemetry()
         self.server = ControlServer(self.socket_path, self.handle).start()
         self._event(f"ready: drive node {b.drive_node_id} and encoder node "
                     f"{b.encoder_node_id} configured on {b.interface} {b.channel}; gains "
                     f"{self.loop.gains.id} at {self.rate:g} Hz; control socket "
                     f"{self.socket_path}")
+
+    def _start_telemetry(self) -> TelemetryProcess | None:
+        t = self.cfg.telemetry
+        if not t.enabled:
+            return None
+        args = ["--ring", self.ring.name, "--rig", self.cfg.rig.name,
+                "--gains-dir", str(self.store.root), "--state-batch", str(t.state_batch),
+                "--status-hz", str(t.status_hz), "--rotate-mb", str(t.rotate_mb),
+                "--chunk-kb", str(t.chunk_kb), "--log-level", self.telemetry_log_level]
+        if t.zenoh_config:
+            inline = t.zenoh_config.lstrip().startswith("{")
+            base = Path(self.cfg.source).parent if self.cfg.source else Path.cwd()
+            args += ["--zenoh-config", t.zenoh_config if inline else str(base / t.zenoh_config)]
+        if t.record:
+            args += ["--record-dir", t.record_dir or str(self.state_dir / "recordings")]
+        proc = TelemetryProcess(args).start()
+        if proc.recording:
+            self._event(f"recording to {proc.recording}")
+        return proc
 
     def _initial_gains(self) -> StoredGain:
         current = self.store.current()
@@ -185,6 +209,8 @@ class Daemon:
     def close(self) -> None:
         if self.server is not None:
             self.server.stop()
+        if self.telemetry is not None:
+            self.telemetry.stop()  # it reads the ring to the end before the ring goes
         if self._network is not None:
             self._network.disconnect()
         if self._loop_bus is not None:

@@ -115,9 +115,13 @@ def run_demo(seconds: float, gains: Path | None, realtime: bool, quiet: bool = F
     sim = Simulator(cfg, can.Bus(interface="virtual", channel=channel), lockstep=lockstep,
                     tick_s=0.01, truth_capacity=cycles + 2000)
     work = Path(tempfile.mkdtemp(prefix="rtctl-demo-"))
+    # The recording outlives the demo: in the current directory's recordings/.
+    cfg = dataclasses.replace(cfg, telemetry=dataclasses.replace(
+        cfg.telemetry, record_dir=str(Path.cwd() / "recordings")))
     daemon = Daemon(cfg, config_path=SIM_CONFIG, gains_file=gains or PAPER_GAINS,
                     lockstep=lockstep, state_dir=work / "state",
-                    control_socket=work / "control.sock", realtime=True)
+                    control_socket=work / "control.sock", realtime=True,
+                    telemetry_log_level="WARNING")
     sys.setswitchinterval(2e-4)  # simulator and loop share one interpreter here
     stop = threading.Event()
     sim.start()
@@ -148,6 +152,8 @@ def run_demo(seconds: float, gains: Path | None, realtime: bool, quiet: bool = F
         summary = summarize(sim, loop, daemon.events)
         print("\n".join(summary.lines(loop.gains.tau_inv)))
         print(f"realtime: {daemon.rt.summary()}")
+        if daemon.telemetry is not None and daemon.telemetry.recording:
+            print(f"recording: {daemon.telemetry.recording} (rtctl plot / rtctl record info)")
         ok = summary.balanced and summary.seconds >= 0.95 * seconds
         print("BALANCED" if ok else "NOT BALANCED")
         return 0 if ok else 1

@@ -22,6 +22,10 @@ def sim_config(channel: str, **tables) -> RigConfig:
     cfg = load_config(SIM_CONFIG)
     cfg = dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, interface="virtual",
                                                            channel=channel))
+    # No telemetry process unless a test asks for one (configs/sim.toml turns it on).
+    telemetry = tables.pop("telemetry", None)
+    tables["telemetry"] = {"enabled": False} if telemetry is None else {"enabled": True,
+                                                                        **telemetry}
     for table, fields in tables.items():
         cfg = dataclasses.replace(cfg, **{table: dataclasses.replace(getattr(cfg, table),
                                                                      **fields)})
@@ -46,6 +50,7 @@ class Rig:
         self.records: list[np.ndarray] = []
         self.stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._closed = False
 
     def run_async(self, cycles: int | None = None) -> threading.Thread:
         self._thread = threading.Thread(target=self.daemon.run, args=(self.stop, cycles),
@@ -74,6 +79,9 @@ class Rig:
         return self.sim.truth[:self.sim.truth_count]
 
     def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
         self.stop.set()
         if self._thread is not None:
             self._thread.join(timeout=10)

@@ -1,0 +1,277 @@
+"""The telemetry process: reads the loop's ring, publishes on Zenoh, records MCAP.
+
+It is a process of its own so that encoding, Zenoh and MCAP chunk flushes (2.5–9 ms
+stalls) never take the loop's GIL. The daemon starts it and restarts it if it dies; the
+loop never waits for it: a slow or dead telemetry process only loses ring records, and
+the loss is counted and reported as an event.
+
+Zenoh key space (outward only: nothing here subscribes, so nothing received changes the
+rig): rtctl/<rig>/state (batches of State), rtctl/<rig>/status (~10 Hz),
+rtctl/<rig>/events, and the queryable rtctl/<rig>/gains (the running K.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rtctl.telemetry import schema
+from rtctl.telemetry.recorder import Recorder
+from rtctl.telemetry.ring import Ring, RingReader
+
+log = logging.getLogger("rtctl.telemetry")
+POLL_S = 0.01
+
+
+class Telemetry:
+    def __init__(self, ring: Ring, rig: str, zenoh_config: str | None, record_dir: Path | None,
+                 gains_dir: Path, state_batch: int = 20, status_hz: float = 10.0,
+                 rotate_bytes: int = 256 << 20, chunk_bytes: int = 256 << 10,
+                 skip_backlog: bool = False) -> None:
+        self.reader = RingReader(ring)
+        # A restarted process starts at the head: the one before it recorded the rest.
+        self.reader.next_seq = ring.head() + 1 if skip_backlog else max(
+            1, ring.head() - ring.capacity + 2)
+        self.rig = rig
+        self.gains_dir = gains_dir
+        self.state_batch = state_batch
+        self.status_period = 1.0 / status_hz
+        self.recorder = Recorder(record_dir, rig, rotate_bytes, chunk_bytes) if record_dir else None
+        self.session = None
+        self._pubs: dict[str, Any] = {}
+        self._last: np.void | None = None
+        self._lost_reported = 0
+        self._gains_version = -1
+        self._gains_reply: bytes = b"{}"
+        self._next_status = 0.0
+        # Loop time → wall time, for MCAP log times (Foxglove shows wall clock).
+        self._wall_minus_loop: float | None = None
+        if zenoh_config is not None:
+            try:
+                self._open_zenoh(zenoh_config)
+            except Exception as exc:  # zenoh's own error type; recording goes on without it
+                log.error("Zenoh not started (%s): recording only", exc)
+
+    def _open_zenoh(self, config_json5: str) -> None:
+        import zenoh
+        self.session = zenoh.open(zenoh.Config.from_json5(config_json5))
+        base = f"rtctl/{self.rig}"
+        for topic in ("state", "status", "events"):
+            self._pubs[topic] = self.session.declare_publisher(f"{base}/{topic}")
+        self._queryable = self.session.declare_queryable(f"{base}/gains", self._on_gains_query)
+
+    def _on_gains_query(self, query) -> None:
+        query.reply(query.key_expr, self._gains_reply)
+
+    # -- the work --------------------------------------------------------------------------
+    def step(self) -> int:
+        """Take what the ring has, send and record it; returns how many records."""
+        recs = self.reader.read()
+        if self.reader.lost > self._lost_reported:
+            self._event(time.time(), "dropped",
+                        f"{self.reader.lost - self._lost_reported} cycle record(s) lost: "
+                        "telemetry fell behind the loop")
+            self._lost_reported = self.reader.lost
+        if len(recs) == 0:
+            return 0
+        if self._wall_minus_loop is None:
+            self._wall_minus_loop = time.time() - float(recs[-1]["t_s"])
+        self._events_of(recs)
+        self._record(recs)
+        self._publish_state(recs)
+        self._last = recs[-1]
+        now = time.monotonic()
+        if now >= self._next_status:
+            self._next_status = now + self.status_period
+            self._publish_status(recs)
+        return len(recs)
+
+    def _events_of(self, recs: np.ndarray) -> None:
+        prev = self._last
+        for r in recs:
+            if prev is not None and r["mode"] != prev["mode"]:
+                cause = schema.cause_name(r["cause"])
+                text = (f"mode {schema.mode_name(prev['mode'])} -> {schema.mode_name(r['mode'])}"
+                        + (f" ({cause})" if cause != "NONE" else ""))
+                self._event(float(r["t_s"]), "fault" if r["mode"] == 4 else "mode", text)
+            if int(r["gains_version"]) != self._gains_version:
+                self._gains_changed(r)
+            prev = r
+
+    def _gains_changed(self, r: np.void) -> None:
+        version = int(r["gains_version"])
+        before = self._gains_version
+        self._gains_version = version
+        path = next(iter(sorted(self.gains_dir.glob(f"{version:04d}-*.json"))), None)
+        text = path.read_text() if path else ""
+        doc = json.loads(text) if text else {}
+        cert = doc.get("certificate") or {}
+        msg = {"t_s": float(r["t_s"]), "version": version,
+               "id": f"{doc.get('name', '')}@{doc.get('sha256', '')[:12]}",
+               "K": doc.get("K", []), "tau_inv": cert.get("tau_inv", 0.0),
+               "P": cert.get("P", []), "file": text}
+        self._gains_reply = text.encode() if text else b"{}"
+        if self.recorder is not None:
+            self._safe_record("/gains", float(r["t_s"]), msg)
+        if before >= 0:
+            self._event(float(r["t_s"]), "gains", f"gains version {before} -> {version}")
+
+    def _event(self, t_s: float, kind: str, text: str) -> None:
+        msg = {"t_s": t_s, "kind": kind, "text": text}
+        log.info("%s: %s", kind, text)
+        if "events" in self._pubs:
+            self._pubs["events"].put(schema.encode(msg))
+        if self.recorder is not None:
+            self._safe_record("/events", t_s, msg)
+
+    def _record(self, recs: np.ndarray) -> None:
+        if self.recorder is None:
+            return
+        for r in recs:
+            t = float(r["t_s"])
+            for topic, make in (("/state", schema.state), ("/command", schema.command),
+                                ("/timing", schema.timing)):
+                if not self._safe_record(topic, t, make(r)):
+                    return
+
+    def _safe_record(self, topic: str, t_s: float, msg: dict) -> bool:
+        """Record, or stop recording (disk full, I/O error) and say so once."""
+        try:
+            self.recorder.write(topic, self._ns(t_s), msg)
+            return True
+        except OSError as exc:
+            failed, self.recorder = self.recorder, None
+            with_path = failed.path
+            self._event(t_s, "recording",
+                        f"recording stopped: {exc.strerror or exc} ({with_path}); "
+                        "Zenoh goes on")
+            return False
+
+    def _ns(self, t_s: float) -> int:
+        return int((t_s + (self._wall_minus_loop or 0.0)) * 1e9)
+
+    def _publish_state(self, recs: np.ndarray) -> None:
+        pub = self._pubs.get("state")
+        if pub is None:
+            return
+        for i in range(0, len(recs), self.state_batch):
+            pub.put(schema.encode({"records": [schema.state(r)
+                                               for r in recs[i:i + self.state_batch]]}))
+
+    def _publish_status(self, recs: np.ndarray) -> None:
+        r = recs[-1]
+        wake = recs["wake_error_us"]
+        msg = {"t_s": float(r["t_s"]), "rig": self.rig, "mode": schema.mode_name(r["mode"]),
+               "cause": schema.cause_name(r["cause"]), "gains_version": int(r["gains_version"]),
+               "cycles": int(r["seq"]), "late": int(np.count_nonzero(recs["flags"] & 4)),
+               "dropped_records": self.reader.lost,
+               "wake_error_p50_us": float(np.percentile(wake, 50)),
+               "wake_error_p99_us": float(np.percentile(wake, 99)),
+               "x_c_m": float(r["x_c_m"]), "theta_rad": float(r["theta_rad"]),
+               "torque_cmd_Nm": float(r["torque_cmd_Nm"]), "xPx": float(r["xPx"])}
+        if "status" in self._pubs:
+            self._pubs["status"].put(schema.encode(msg))
+        if self.recorder is not None:
+            self._safe_record("/status", float(r["t_s"]), msg)
+
+    def close(self) -> None:
+        self.step()
+        if self.recorder is not None:
+            self.recorder.close()
+        if self.session is not None:
+            self.session.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="rtctl-telemetry", description=__doc__)
+    p.add_argument("--ring", required=True, help="shared-memory name of the loop's ring")
+    p.add_argument("--rig", required=True)
+    p.add_argument("--gains-dir", type=Path, required=True)
+    p.add_argument("--zenoh-config", help="json5 file, or inline json5; none: no Zenoh")
+    p.add_argument("--record-dir", type=Path, help="MCAP directory; none: no recording")
+    p.add_argument("--state-batch", type=int, default=20)
+    p.add_argument("--status-hz", type=float, default=10.0)
+    p.add_argument("--rotate-mb", type=float, default=256.0)
+    p.add_argument("--chunk-kb", type=float, default=256.0)
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING"])
+    p.add_argument("--skip-backlog", action="store_true",
+                   help="start at the ring's head (a restart after a crash)")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s rtctl-telemetry %(message)s")
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    ring = Ring.attach(args.ring)
+    zenoh_text = None
+    if args.zenoh_config is not None:
+        text = str(args.zenoh_config)
+        zenoh_text = text if text.lstrip().startswith("{") else Path(text).read_text()
+    tele = Telemetry(ring, args.rig, zenoh_text, args.record_dir, args.gains_dir,
+                     args.state_batch, args.status_hz, int(args.rotate_mb * 2**20),
+                     int(args.chunk_kb * 2**10), skip_backlog=args.skip_backlog)
+    if tele.recorder is not None:
+        print(f"recording to {tele.recorder.open()}", flush=True)
+    while not stop.is_set():
+        if tele.step() == 0:
+            stop.wait(POLL_S)
+    tele.close()
+    ring.close()
+    return 0
+
+
+class TelemetryProcess:
+    """The daemon's side: start the process, restart it when it dies, stop it."""
+
+    def __init__(self, args: list[str], restart_delay_s: float = 1.0) -> None:
+        self.args = args
+        self.restart_delay_s = restart_delay_s
+        self.proc: subprocess.Popen | None = None
+        self.restarts = 0
+        self.recording: str | None = None
+        self._stop = threading.Event()
+        self._watch: threading.Thread | None = None
+
+    def start(self) -> TelemetryProcess:
+        self._spawn()
+        self._watch = threading.Thread(target=self._watchdog, name="rtctl-telemetry-watch",
+                                       daemon=True)
+        self._watch.start()
+        return self
+
+    def _spawn(self) -> None:
+        extra = ["--skip-backlog"] if self.restarts else []
+        self.proc = subprocess.Popen([sys.executable, "-m", "rtctl.telemetry.process",
+                                      *self.args, *extra], stdout=subprocess.PIPE, text=True)
+        line = self.proc.stdout.readline() if "--record-dir" in self.args else ""
+        if line.startswith("recording to "):
+            self.recording = line.removeprefix("recording to ").strip()
+
+    def _watchdog(self) -> None:
+        while not self._stop.wait(self.restart_delay_s):
+            if self.proc is not None and self.proc.poll() is not None:
+                log.warning("telemetry process exited (%s); restarting", self.proc.returncode)
+                self.restarts += 1
+                self._spawn()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,93 @@
+"""What a recording holds: `rtctl record info` and `rtctl plot` (the paper's Figure 4)."""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rtctl.config import SupervisorParams
+from rtctl.telemetry.recorder import read_recording
+
+
+def load(path: str | Path) -> dict[str, list[tuple[int, dict[str, Any]]]]:
+    by_topic: dict[str, list[tuple[int, dict[str, Any]]]] = {}
+    for topic, t_ns, msg in read_recording(path):
+        by_topic.setdefault(topic, []).append((t_ns, msg))
+    return by_topic
+
+
+def info(path: str | Path) -> str:
+    data = load(path)
+    if not data:
+        return f"{path}: no messages (empty, or not an MCAP recording)"
+    times = [t for msgs in data.values() for t, _ in msgs]
+    lines = [f"{path}", f"duration {(max(times) - min(times)) / 1e9:.3f} s, "
+                        f"{sum(len(m) for m in data.values())} messages"]
+    for topic in sorted(data):
+        lines.append(f"  {topic:10s} {len(data[topic]):8d} messages")
+    events = [m for _, m in data.get("/events", [])]
+    kinds = Counter(e["kind"] for e in events)
+    lines.append("events: " + (", ".join(f"{k} {n}" for k, n in sorted(kinds.items()))
+                               or "none"))
+    for e in events:
+        if e["kind"] in ("fault", "recording", "dropped"):
+            lines.append(f"  t={e['t_s']:.3f} s {e['kind']}: {e['text']}")
+    faults = [e for e in events if e["kind"] == "fault"]
+    lines.append(f"faults: {len(faults)}")
+    return "\n".join(lines)
+
+
+def plot(path: str | Path, out: str | Path, limits: SupervisorParams | None = None) -> Path:
+    """Cart position, stick angle, torque and x'Px against time, as in Figure 4."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    limits = limits or SupervisorParams()
+    data = load(path)
+    state = [m for _, m in data.get("/state", [])]
+    cmd = [m for _, m in data.get("/command", [])]
+    if not state:
+        raise ValueError(f"{path}: no /state messages to plot")
+    t = np.array([m["t_s"] for m in state])
+    t = t - t[0]
+    gains = [m for _, m in data.get("/gains", [])]
+    tau_inv = gains[-1]["tau_inv"] if gains else None
+    fig, ax = plt.subplots(4, 1, figsize=(10, 10), sharex=True)
+    ax[0].plot(t, [m["x_c_m"] for m in state], lw=0.8, label="x_c")
+    for y, style, name in ((0.15, "k-", "track end"), (limits.hard_track_m, "r--", "hard limit"),
+                           (limits.soft_track_m, "y--", "soft limit")):
+        ax[0].axhline(y, color=style[0], ls=style[1:], lw=0.8, label=name)
+        ax[0].axhline(-y, color=style[0], ls=style[1:], lw=0.8)
+    ax[0].set_ylabel("cart position x_c (m)")
+    ax[1].plot(t, [m["theta_rad"] for m in state], lw=0.8, label="theta")
+    for s in (1, -1):
+        ax[1].axhline(s * limits.stick_angle_rad, color="r", ls="--", lw=0.8,
+                      label="angle limit" if s > 0 else None)
+    ax[1].set_ylabel("stick angle theta (rad)")
+    if cmd:
+        tc = np.array([m["t_s"] for m in cmd]) - state[0]["t_s"]
+        ax[2].plot(tc, [m["torque_cmd_Nm"] for m in cmd], lw=0.5, label="torque command")
+        ax[2].plot(tc, [m["torque_actual_Nm"] for m in cmd], lw=0.5, alpha=0.7,
+                   label="torque actual (0x6077)")
+    ax[2].set_ylabel("motor torque (N*m)")
+    ax[3].semilogy(t, np.maximum([m["xPx"] for m in state], 1e-6), lw=0.6, label="x'Px")
+    ax[3].axhline(1.0, color="k", ls="--", lw=0.8, label="certified set x'Px = 1")
+    if tau_inv:
+        ax[3].axhline(tau_inv, color="g", ls="--", lw=0.8, label=f"ultimate bound {tau_inv:.3g}")
+    ax[3].set_ylabel("x'Px")
+    ax[3].set_xlabel("time (s)")
+    for a in ax:
+        a.grid(alpha=0.3)
+        a.legend(loc="upper right", fontsize=7)
+    faults = [m for _, m in data.get("/events", []) if m["kind"] == "fault"]
+    title = Path(path).name + (f" - {len(faults)} fault(s)" if faults else "")
+    fig.suptitle(title)
+    fig.tight_layout()
+    out = Path(out)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
