@@ -343,6 +343,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--arm", action="store_true", help="arm as soon as the loop runs")
     r.add_argument("--no-realtime", action="store_true",
                    help="do not try SCHED_FIFO, mlockall or cpu_dma_latency")
+    r.add_argument("--embedded-sim", action="store_true",
+                   help="run the simulated rig in this process on a virtual bus (no rig, no "
+                        "vcan): for trying the daemon and for tests")
     r.set_defaults(func=cmd_run)
 
     w = sub.add_parser("watch", help="live view of a rig over Zenoh",

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,7 +17,16 @@ from typing import Any, get_type_hints
 
 from rtctl.errors import RtctlError
 
-DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "rig.toml"
+
+def configs_dir() -> Path:
+    """configs/ of the checkout around this package, or the installed copy's."""
+    checkout = Path(__file__).resolve().parent.parent / "configs"
+    if checkout.is_dir():
+        return checkout
+    return Path(sys.prefix) / "share" / "rtctl" / "configs"
+
+
+DEFAULT_CONFIG = configs_dir() / "rig.toml"
 
 
 class ConfigError(RtctlError, ValueError):

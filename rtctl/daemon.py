@@ -220,13 +220,17 @@ class Daemon:
         self.ring.close()
 
     def _on_mode_change(self, before: Mode, after: Mode, cause: Cause) -> None:
-        why = f" ({cause.name}: {DESCRIPTIONS[cause]})" if after == Mode.FAULT else ""
+        # One line per event, key=value fields first (journald keeps them greppable).
+        fault = after == Mode.FAULT
+        fields = f"event=mode mode={after.name} previous={before.name}" + (
+            f" fault={cause.name}" if fault else "")
+        why = f" ({cause.name}: {DESCRIPTIONS[cause]})" if fault else ""
         self._event(f"mode {before.name} -> {after.name}{why}", level=logging.WARNING
-                    if after == Mode.FAULT else logging.INFO)
+                    if fault else logging.INFO, fields=fields)
 
-    def _event(self, text: str, level: int = logging.INFO) -> None:
+    def _event(self, text: str, level: int = logging.INFO, fields: str = "event=info") -> None:
         self.events.append(text)
-        log.log(level, text)
+        log.log(level, "%s: %s", fields, text)
 
     # -- the control socket ----------------------------------------------------------------
     def handle(self, request: dict[str, Any]) -> dict[str, Any]:

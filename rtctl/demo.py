@@ -21,14 +21,14 @@ from pathlib import Path
 import can
 import numpy as np
 
-from rtctl.config import load_config
+from rtctl.config import configs_dir, load_config
 from rtctl.daemon import Daemon
 from rtctl.loop import ControlLoop, stats_line
 from rtctl.safety import Mode
 from rtctl.sim.service import SIM_CONFIG
 from rtctl.sim.simulator import Simulator
 
-PAPER_GAINS = Path(__file__).resolve().parent.parent / "configs" / "gains" / "paper.json"
+PAPER_GAINS = configs_dir() / "gains" / "paper.json"
 
 
 @dataclass

@@ -133,7 +133,10 @@ class ControlLoop:
         self.watches: list[DeviceWatch] = []
         self.stopped = threading.Event()
         self.on_mode_change: Callable[[Mode, Mode, Cause], None] | None = None
-        self.healthy_until_cycle = 0  # for the systemd watchdog: deadlines being met
+        # The systemd watchdog: called every `watchdog_every` cycles while the loop meets
+        # its deadlines (no overrun streak), from the loop itself, so a stuck loop is silent.
+        self.watchdog: Callable[[ControlLoop], None] | None = None
+        self.watchdog_every = 0
         # Frames built once and reused: only their bytes change.
         self._sync = can.Message(arbitration_id=SYNC_ID, data=b"", is_extended_id=False)
         self._rpdo = can.Message(arbitration_id=0x200 + drive_id, data=bytearray(4),
@@ -192,6 +195,8 @@ class ControlLoop:
         self._record(k, wake_error, t_sync, t_last, t_read, t_update, t_sent, got_drive,
                      got_encoder, torque_cmd, cw)
         self._take_commands()
+        if self.watchdog is not None and k % self.watchdog_every == 0 and not self._late_streak:
+            self.watchdog(self)
         self.k = k + 1
 
     def _wait(self, deadline: float) -> float:
@@ -357,7 +362,6 @@ class ControlLoop:
             self._late_streak += 1
         else:
             self._late_streak = 0
-            self.healthy_until_cycle = k
         s = self.slots
         if torque_cmd != s.u and self.sup.mode == Mode.RUNNING:
             flags |= FLAG_SATURATED

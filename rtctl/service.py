@@ -1,35 +1,81 @@
-"""`rtctl run` as a process: signals, logging and the daemon's lifetime."""
+"""`rtctl run` as a process: signals, systemd notification, logging, the daemon's lifetime.
+
+systemd hears READY=1 once the drive and encoder are configured and the loop is built,
+WATCHDOG=1 (with STATUS=) from the loop itself while it meets its deadlines, and
+STOPPING=1 when SIGTERM starts the controlled stop.
+"""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
+import os
 import signal
 import threading
 
+import can
+import sdnotify
+
 from rtctl.config import load_config
 from rtctl.daemon import Daemon
+from rtctl.loop import ControlLoop, stats_line
 
 log = logging.getLogger("rtctl")
+
+
+def watchdog_every_cycles(rate_hz: float) -> int:
+    """Ping at half of WATCHDOG_USEC (systemd's advice); 0 when systemd asks for none."""
+    usec = os.environ.get("WATCHDOG_USEC")
+    pid = os.environ.get("WATCHDOG_PID")
+    if not usec or (pid and int(pid) != os.getpid()):
+        return 0
+    return max(1, round(int(usec) / 2e6 * rate_hz))
 
 
 def run_daemon(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s rtctl %(message)s")
     logging.getLogger("canopen").setLevel(logging.WARNING)
     cfg = load_config(args.config)
+    notifier = sdnotify.SystemdNotifier()
     stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        notifier.notify("STOPPING=1")
+        log.info("event=signal signal=%s action=controlled_stop", signal.Signals(signum).name)
+        stop.set()
+
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda signum, _frame: (log.info(
-            "%s: controlled stop", signal.Signals(signum).name), stop.set()))
+        signal.signal(sig, on_signal)
+    sim = None
+    if args.embedded_sim:
+        # The simulated rig in this process, on a virtual bus: no rig, no vcan needed.
+        from rtctl.sim.simulator import Simulator
+        cfg = dataclasses.replace(cfg, bus=dataclasses.replace(
+            cfg.bus, interface="virtual", channel=f"rtctl-embedded-{os.getpid()}"))
+        sim = Simulator(cfg, can.Bus(interface="virtual", channel=cfg.bus.channel),
+                        tick_s=0.01).start()
     daemon = Daemon(cfg, config_path=args.config, gains_file=args.gains,
                     lockstep=args.lockstep, state_dir=args.state_dir,
                     control_socket=args.socket, realtime=not args.no_realtime)
     try:
         daemon.start()
+        loop = daemon.loop
+        assert loop is not None
+        every = watchdog_every_cycles(cfg.control.rate_hz)
+        if every:
+            def ping(lp: ControlLoop) -> None:
+                notifier.notify(f"WATCHDOG=1\nSTATUS={stats_line(lp)}")
+            loop.watchdog, loop.watchdog_every = ping, every
+        notifier.notify(f"READY=1\nSTATUS=configured; gains {loop.gains.id}")
         if args.arm:
             threading.Thread(target=lambda: log.info(
-                "arm: %s", daemon.loop.request("arm", timeout=10)), daemon=True).start()
+                "event=arm reply=%s", loop.request("arm", timeout=10)), daemon=True).start()
         daemon.run(stop)
     finally:
         daemon.close()
+        if sim is not None:
+            log.info("event=sim_exit drive=%r torque_Nm=%.3f", sim.drive.power,
+                     sim.drive.torque_Nm())
+            sim.stop()
     return 0

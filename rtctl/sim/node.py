@@ -11,14 +11,14 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from pathlib import Path
 
 import canopen
 from canopen.sdo import SdoAbortedError
 
+from drivers.device import EDS_DIR  # the same EDS files both sides of the bus use
+
 log = logging.getLogger("rtctl.sim")
 
-EDS_DIR = Path(__file__).resolve().parent.parent.parent / "drivers" / "eds"
 
 # NMT states as the heartbeat carries them, and the commands (CiA 301).
 INITIALISING, STOPPED, OPERATIONAL, PRE_OPERATIONAL = 0x00, 0x04, 0x05, 0x7F

@@ -6,16 +6,15 @@ import argparse
 import logging
 import signal
 import threading
-from pathlib import Path
 
 import can
 
-from rtctl.config import load_config
+from rtctl.config import configs_dir, load_config
 from rtctl.errors import RtctlError
 from rtctl.sim.faults import load_scenario, parse_step
 from rtctl.sim.simulator import Simulator
 
-SIM_CONFIG = Path(__file__).resolve().parent.parent.parent / "configs" / "sim.toml"
+SIM_CONFIG = configs_dir() / "sim.toml"
 log = logging.getLogger("rtctl.sim")
 
 

@@ -1,0 +1,167 @@
+"""The systemd service: units verified as installed, and what the daemon tells systemd."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import shutil
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from rtctl.safety import Mode
+
+from ..conftest import PAPER_GAINS, ROOT
+
+needs_analyze = pytest.mark.skipif(shutil.which("systemd-analyze") is None,
+                                   reason="systemd-analyze not installed")
+
+
+@pytest.fixture(scope="module")
+def installed(tmp_path_factory):
+    root = tmp_path_factory.mktemp("root")
+    r = subprocess.run([str(ROOT / "tools" / "install"), "--root", str(root), "--no-deps",
+                        "--sim"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return root, r.stdout
+
+
+@needs_analyze
+def test_systemd_analyze_verifies_every_installed_unit(installed):
+    root, out = installed
+    units = sorted((root / "etc/systemd/system").glob("*.service"))
+    assert [u.name for u in units] == ["rtctl-sim.service", "rtctl.service"]
+    r = subprocess.run(["systemd-analyze", "verify", *map(str, units)], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    text = (root / "etc/systemd/system/rtctl.service").read_text()
+    exe, conf = f"{root}/opt/rtctl/venv/bin/rtctl", f"{root}/etc/rtctl/sim.toml"
+    assert f"ExecStart={exe} run --config {conf}" in text
+    assert "unit " in out and "sysusers" in out  # it says what it did
+
+
+@needs_analyze
+def test_systemd_analyze_catches_a_broken_unit(installed, tmp_path):
+    root, _ = installed
+    text = (root / "etc/systemd/system/rtctl.service").read_text()
+    broken = tmp_path / "rtctl.service"
+    broken.write_text(text.replace("Type=notify", "Type=notifyy"))
+    r = subprocess.run(["systemd-analyze", "verify", str(broken)], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode != 0 or "notifyy" in r.stderr
+
+
+def test_install_puts_everything_in_place_and_uninstall_removes_it(tmp_path):
+    root = tmp_path / "r"
+    inst = [str(ROOT / "tools" / "install"), "--root", str(root), "--no-deps"]
+    assert subprocess.run(inst, capture_output=True, timeout=300).returncode == 0
+    for rel in ("opt/rtctl/venv/bin/rtctl", "etc/rtctl/rig.toml", "etc/rtctl/gains/paper.json",
+                "etc/systemd/network/80-rtctl-can0.network", "usr/lib/sysusers.d/rtctl.conf"):
+        assert (root / rel).exists(), rel
+    r = subprocess.run([str(root / "opt/rtctl/venv/bin/rtctl"), "gains", "verify",
+                        str(root / "etc/rtctl/gains/paper.json"), "--no-margin"],
+                       capture_output=True, text=True, cwd="/", timeout=120)
+    assert r.returncode == 0 and "VERIFIED" in r.stdout  # the installed copy works alone
+    r = subprocess.run([*inst, "--uninstall"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0
+    assert not (root / "opt/rtctl").exists()
+    assert not (root / "etc/systemd/system/rtctl.service").exists()
+    assert (root / "etc/rtctl/rig.toml").exists()  # configs are the user's: kept
+
+
+class NotifySocket:
+    """What systemd would hear: a datagram socket, as NOTIFY_SOCKET names it."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(str(path))
+        self.sock.settimeout(0.2)
+        self.messages: list[tuple[float, str]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self.sock.recv(4096)
+            except TimeoutError:
+                continue
+            self.messages.append((time.monotonic(), data.decode()))
+
+    def with_(self, key: str) -> list[tuple[float, str]]:
+        return [(t, m) for t, m in self.messages if any(line.startswith(key)
+                                                        for line in m.splitlines())]
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.sock.close()
+
+
+def test_ready_watchdog_stopping_and_a_safe_drive(tmp_path):
+    config = tmp_path / "sim.toml"
+    config.write_text((ROOT / "configs/sim.toml").read_text()
+                      .replace('zenoh_config = "zenoh-loopback.json5"', "enabled = false"))
+    notify = NotifySocket(tmp_path / "notify.sock")
+    env = {**os.environ, "NOTIFY_SOCKET": str(notify.path), "WATCHDOG_USEC": "400000"}
+    proc = subprocess.Popen([sys.executable, "-m", "rtctl.cli", "run", "--config", str(config),
+                             "--embedded-sim", "--gains", str(PAPER_GAINS), "--state-dir",
+                             str(tmp_path / "state"), "--socket", str(tmp_path / "c.sock"),
+                             "--arm"], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        end = time.monotonic() + 30
+        while not notify.with_("READY=1") and time.monotonic() < end:
+            time.sleep(0.05)
+        time.sleep(2.5)
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+        notify.close()
+    assert proc.returncode == 0, out
+    ready = notify.with_("READY=1")
+    assert len(ready) == 1 and "STATUS=configured" in ready[0][1]
+    pings = [t for t, _ in notify.with_("WATCHDOG=1")]
+    assert pings and pings[0] >= ready[0][0] - 0.5
+    gaps = [b - a for a, b in itertools.pairwise(pings)]
+    assert len(gaps) >= 5 and statistics.median(gaps) == pytest.approx(0.2, abs=0.08)
+    assert any("STATUS=t=" in m for _, m in notify.with_("WATCHDOG=1"))
+    stopping = notify.with_("STOPPING=1")
+    assert stopping and stopping[0][0] > ready[0][0]
+    assert "event=signal signal=SIGTERM action=controlled_stop" in out
+    # The simulated drive afterwards: no torque, power stage off.
+    assert "torque_Nm=0.000" in out
+    assert ("drive='READY TO SWITCH ON'" in out or "drive='SWITCH ON DISABLED'" in out)
+
+
+def test_watchdog_pings_stop_while_the_loop_is_stalled(rig_factory):
+    rig = rig_factory(lockstep=False)
+    pings: list[float] = []
+    rig.loop.watchdog = lambda _lp: pings.append(time.monotonic())
+    rig.loop.watchdog_every = 50  # every 50 ms at 1 kHz
+    rig.run_async()
+    time.sleep(1.0)
+    assert len(pings) >= 10
+
+    def hog() -> None:  # holds the GIL: the loop cannot meet its deadlines
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end:
+            pass
+
+    t0 = time.monotonic()
+    t = threading.Thread(target=hog)
+    t.start()
+    t.join()
+    during = [p for p in pings if t0 + 0.1 < p < t0 + 0.9]
+    assert len(during) <= 2  # healthy: ~16 pings in that window
+    assert rig.loop.sup.mode in (Mode.IDLE, Mode.FAULT)
