@@ -247,6 +247,12 @@ def cmd_record_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    from rtctl.bench.run import run_bench
+
+    return run_bench(args.quick, args.output)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rtctl",
@@ -365,6 +371,17 @@ def build_parser() -> argparse.ArgumentParser:
     ri = rsub.add_parser("info", help="duration, topics, message counts, faults")
     ri.add_argument("recording", type=Path, metavar="RUN.mcap")
     ri.set_defaults(func=cmd_record_info)
+
+    b = sub.add_parser(
+        "bench", help="performance against this machine's own limit (cyclictest)",
+        description="Wake-up jitter of the loop vs cyclictest in the same run, cycle cost, "
+                    "reaction latency, top rate, telemetry, synthesis, bus load; writes "
+                    "bench-report.json and bench-report.md and prints the table. Goals are "
+                    "reported as met / not met with their ratio.")
+    b.add_argument("--quick", action="store_true", help="10 s runs (about 2 minutes in all)")
+    b.add_argument("-o", "--output", type=Path, default=Path("bench-report.json"),
+                   metavar="FILE.json")
+    b.set_defaults(func=cmd_bench)
 
     d = sub.add_parser(
         "demo", help="the simulated rig and the daemon in one process: the paper's scenario",
