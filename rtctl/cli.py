@@ -378,7 +378,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "reaction latency, top rate, telemetry, synthesis, bus load; writes "
                     "bench-report.json and bench-report.md and prints the table. Goals are "
                     "reported as met / not met with their ratio.")
-    b.add_argument("--quick", action="store_true", help="10 s runs (about 2 minutes in all)")
+    b.add_argument("--quick", action="store_true",
+                   help="10 s runs (about 2 minutes in all); the full run takes 60 s runs and "
+                        "a 10-minute telemetry soak (about 15 minutes)")
     b.add_argument("-o", "--output", type=Path, default=Path("bench-report.json"),
                    metavar="FILE.json")
     b.set_defaults(func=cmd_bench)

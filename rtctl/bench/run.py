@@ -322,7 +322,8 @@ def run_bench(quick: bool, output: Path) -> int:
     print("  jitter and cycle cost done", flush=True)
     rep["top_rate"] = top_rate_section(2.0 if quick else 10.0)
     print("  top rate done", flush=True)
-    rep["telemetry"] = telemetry_section(seconds, loop_off)
+    # Issue 5 asks for the drop count at 1 kHz over 10 minutes: the full run does that.
+    rep["telemetry"] = telemetry_section(seconds if quick else 600.0, loop_off)
     print("  telemetry done", flush=True)
     rep["synthesis"] = synthesis_section()
     rep["bus"] = bus_section(rep["cost"]["read_sync_to_tpdo_us"])
