@@ -257,7 +257,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rtctl",
         description="Real-time control of an inverted pendulum on a Stewart platform "
-                    "(Hsu & Fong 2002): gain design and certification.",
+                    "(Hsu & Fong 2002): the control daemon and its control socket, a simulated "
+                    "rig, LMI gain design and certification, telemetry and recordings. "
+                    "Start with `rtctl demo`.",
     )
     parser.add_argument("--version", action="version", version=f"rtctl {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
