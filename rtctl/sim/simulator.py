@@ -34,6 +34,7 @@ from rtctl.sim.physics import ActuatorBand, Physics, platform_profile
 log = logging.getLogger("rtctl.sim")
 
 SYNC_COB_ID = 0x080
+MASTER_QUIET_S = 0.1
 
 
 class _LockedNetwork(canopen.Network):
@@ -199,9 +200,11 @@ class Simulator:
                 deadline = time.monotonic()  # behind (a stalled VM): do not try to catch up
             with self.lock:
                 # Between SYNCs the plant moves at the next SYNC (sampled at its timestamp);
-                # only a master gone quiet leaves it to this thread.
+                # only a master gone quiet leaves it to this thread. Not sooner than
+                # MASTER_QUIET_S: SYNCs held up in this process's own queue would otherwise
+                # be sampled from a plant already moved past them (an apparent jump).
                 now = self.now()
-                if now - self._last_sync_t > 2 * self.period_s:
+                if now - self._last_sync_t > max(2 * self.period_s, MASTER_QUIET_S):
                     self._advance_to(now)
                 self._housekeeping()
 
