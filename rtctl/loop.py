@@ -151,6 +151,7 @@ class ControlLoop:
         self._statusword = 0
         self._torque_actual = 0.0
         self._late_streak = 0
+        self._skipped_now = False
         self._last_cw = 0
 
     # -- clock -----------------------------------------------------------------------------
@@ -213,6 +214,7 @@ class ControlLoop:
             self.t0 += missed * self.period
             self.stats.skipped += missed
             self._late_streak += missed
+            self._skipped_now = True  # this cycle is late, although its new deadline is not
             deadline += missed * self.period
         if deadline - now > self.spin:
             time.sleep(deadline - now - self.spin)
@@ -342,7 +344,9 @@ class ControlLoop:
                 torque_cmd: float, cw: int) -> None:
         st = self.stats
         i = k % STATS_WINDOW
-        late = (t_sent - (self.t0 + k * self.period)) > self.period and not self.lockstep
+        late = self._skipped_now or (
+            (t_sent - (self.t0 + k * self.period)) > self.period and not self.lockstep)
+        self._skipped_now = False
         st.arrays["wake_error_us"][i] = wake_error * 1e6
         st.arrays["sync_to_tpdo_us"][i] = (t_last - t_sync) * 1e6
         st.arrays["compute_us"][i] = (t_update - t_read) * 1e6

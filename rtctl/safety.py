@@ -201,6 +201,9 @@ class Supervisor:
 
     def _interlock(self, s: Slots) -> Cause:
         p = self.p
+        # First: a loop that is behind also misses frames; the overrun is the root cause.
+        if s.late_streak >= p.overrun_streak:
+            return Cause.OVERRUN
         if s.drive_missing >= p.stale_cycles or s.encoder_missing >= p.stale_cycles:
             return Cause.ENCODER_STALE
         if (s.cart_speed_mps > p.max_cart_speed_mps
@@ -213,8 +216,6 @@ class Supervisor:
         if s.emcy_count != self._emcy_seen:
             self._emcy_seen = s.emcy_count
             return Cause.EMCY
-        if s.late_streak >= p.overrun_streak:
-            return Cause.OVERRUN
         if self.mode in (Mode.ARMED, Mode.RUNNING):
             if abs(s.xc) >= p.hard_track_m:
                 return Cause.HARD_TRACK
