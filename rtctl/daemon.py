@@ -21,6 +21,7 @@ from typing import Any
 import can
 import canopen
 
+from drivers.bus import open_bus
 from drivers.cia402 import Cia402Drive
 from drivers.cia406 import Cia406Encoder
 from drivers.device import DeviceWatch
@@ -46,18 +47,6 @@ NMT_START, NMT_PRE_OPERATIONAL = 0x01, 0x80
 
 class GainsRefusedError(RtctlError):
     """A gain file failed verification; the message names the failing checks."""
-
-
-def open_bus(cfg: RigConfig, filters: list[int] | None = None) -> can.BusABC:
-    """A python-can bus from [bus], kernel-filtered to `filters` (COB-IDs) where given."""
-    can_filters = None if filters is None else [
-        {"can_id": cob, "can_mask": 0x7FF, "extended": False} for cob in filters]
-    try:
-        return can.Bus(interface=cfg.bus.interface, channel=cfg.bus.channel,
-                       can_filters=can_filters)
-    except (can.CanError, OSError, ValueError) as exc:
-        raise RtctlError(f"cannot open CAN {cfg.bus.interface} {cfg.bus.channel}: {exc}"
-                         ) from None
 
 
 class Daemon:

@@ -347,10 +347,12 @@ class ControlLoop:
         late = self._skipped_now or (
             (t_sent - (self.t0 + k * self.period)) > self.period and not self.lockstep)
         self._skipped_now = False
-        st.arrays["wake_error_us"][i] = wake_error * 1e6
-        st.arrays["sync_to_tpdo_us"][i] = (t_last - t_sync) * 1e6
-        st.arrays["compute_us"][i] = (t_update - t_read) * 1e6
-        st.arrays["send_us"][i] = (t_sent - t_update) * 1e6
+        wake_us, tpdo_us = wake_error * 1e6, (t_last - t_sync) * 1e6
+        compute_us, send_us = (t_update - t_read) * 1e6, (t_sent - t_update) * 1e6
+        st.arrays["wake_error_us"][i] = wake_us
+        st.arrays["sync_to_tpdo_us"][i] = tpdo_us
+        st.arrays["compute_us"][i] = compute_us
+        st.arrays["send_us"][i] = send_us
         st.arrays["react_us"][i] = (t_sent - t_last) * 1e6
         st.cycles += 1
         flags = 0
@@ -371,9 +373,8 @@ class ControlLoop:
             flags |= FLAG_SATURATED
         x = self.estimator.x
         self.ring.write(self.now() if self.lockstep else t_sync, x[0], x[1], x[2], x[3], s.u,
-                        torque_cmd, self._torque_actual, s.xPx, wake_error * 1e6,
-                        (t_last - t_sync) * 1e6, (t_update - t_read) * 1e6,
-                        (t_sent - t_update) * 1e6, self._statusword, cw, int(self.sup.mode),
+                        torque_cmd, self._torque_actual, s.xPx, wake_us, tpdo_us,
+                        compute_us, send_us, self._statusword, cw, int(self.sup.mode),
                         int(self.sup.cause), flags, self.gains.version)
 
     # -- commands --------------------------------------------------------------------------

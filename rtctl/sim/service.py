@@ -3,23 +3,18 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import signal
 import threading
 
-import can
-
+from drivers.bus import open_bus
 from rtctl.config import configs_dir, load_config
-from rtctl.errors import RtctlError
 from rtctl.sim.faults import load_scenario, parse_step
 from rtctl.sim.simulator import Simulator
 
 SIM_CONFIG = configs_dir() / "sim.toml"
 log = logging.getLogger("rtctl.sim")
-
-
-class BusOpenError(RtctlError):
-    """The CAN interface could not be opened."""
 
 
 def run_simulator(args: argparse.Namespace) -> int:
@@ -30,10 +25,9 @@ def run_simulator(args: argparse.Namespace) -> int:
     steps += [parse_step(s) for s in args.fault]
     interface = args.interface or cfg.bus.interface
     channel = args.channel or cfg.bus.channel
-    try:
-        bus = can.Bus(interface=interface, channel=channel)
-    except (can.CanError, OSError, ValueError) as exc:
-        raise BusOpenError(f"cannot open CAN {interface} {channel}: {exc}") from None
+    cfg = dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, interface=interface,
+                                                           channel=channel))
+    bus = open_bus(cfg)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
