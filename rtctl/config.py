@@ -193,12 +193,18 @@ class LoopParams:
     realtime_priority: int = 80
     # CPU to pin the loop to; -1 leaves it to the scheduler.
     cpu: int = -1
+    # Wall seconds per plant second: 1 on a rig. A slow VM (the HIL suite under TCG) runs
+    # the loop and `rtctl sim --slowdown` at the same factor; the plant sees the rate.
+    slowdown: float = 1.0
 
     def __post_init__(self) -> None:
         if self.sync_source not in ("loop", "bcm"):
             raise ConfigError("[loop] sync_source must be 'loop' or 'bcm'")
         if not 0.05 <= self.read_budget_fraction <= 0.95:
             raise ConfigError("[loop] read_budget_fraction must be in [0.05, 0.95]")
+        if self.slowdown < 1:
+            raise ConfigError(f"[loop] slowdown must be >= 1 (wall s per plant s), not "
+                              f"{self.slowdown:g}")
         if self.spin_us < 0 or not 1 <= self.realtime_priority <= 99:
             raise ConfigError("[loop] spin_us must be >= 0 and realtime_priority in 1..99")
 

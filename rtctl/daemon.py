@@ -114,7 +114,7 @@ class Daemon:
             encoder_id=b.encoder_node_id, master_id=b.master_node_id,
             heartbeat_ms=b.heartbeat_ms, read_budget_fraction=self.cfg.loop.read_budget_fraction,
             spin_us=self.cfg.loop.spin_us, lockstep=self.lockstep,
-            sync_source=self.cfg.loop.sync_source)
+            sync_source=self.cfg.loop.sync_source, slowdown=self.cfg.loop.slowdown)
         self.loop.watches = [DeviceWatch(drive.node, self.loop.now),
                              DeviceWatch(encoder.node, self.loop.now)]
         self.loop.on_mode_change = self._on_mode_change
@@ -122,7 +122,8 @@ class Daemon:
         if self.cfg.loop.sync_source == "bcm":
             self._bcm = open_bus(self.cfg, [])
             self._bcm.send_periodic(can.Message(arbitration_id=0x80, data=b"",
-                                                is_extended_id=False), period)
+                                                is_extended_id=False),
+                                    period * self.cfg.loop.slowdown)
         self.telemetry = self._start_telemetry()
         self.server = ControlServer(self.socket_path, self.handle).start()
         self._event(f"ready: drive node {b.drive_node_id} and encoder node "
@@ -186,8 +187,11 @@ class Daemon:
         assert self.loop is not None
         self.rt = enter_realtime(self.cfg.loop.realtime_priority, self.cfg.loop.cpu,
                                  self.realtime_wanted)
-        self._event(f"loop at {self.rate:g} Hz ({'lockstep' if self.lockstep else 'real time'})"
-                    f": {self.rt.summary()}")
+        slow = self.cfg.loop.slowdown
+        clock = "lockstep" if self.lockstep else "real time" + (
+            f", slowed {slow:g}x: SYNC every {1e3 * slow / self.rate:g} ms of wall time"
+            if slow != 1 else "")
+        self._event(f"loop at {self.rate:g} Hz ({clock}): {self.rt.summary()}")
         freeze_heap()
         try:
             self.loop.run(stop, cycles)
@@ -228,6 +232,9 @@ class Daemon:
         if cmd in ("status", "arm", "stop", "reset"):
             reply = self.loop.request(cmd)
             if cmd == "status" and reply.get("ok"):
+                # In this thread, not the loop's: percentiles of arrays the loop keeps
+                # writing (a few entries may be one cycle newer; statistics do not mind).
+                reply["loop"] = self.loop.stats.summary()
                 reply["realtime"] = self.rt.summary()
             return reply
         if cmd == "gains_list":

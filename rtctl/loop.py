@@ -1,10 +1,12 @@
 """The fixed-rate cycle: read → update → write, on absolute deadlines (DESIGN.md §3).
 
-t_k = t_0 + kT on CLOCK_MONOTONIC: sleep to `spin_us` before the deadline, spin the rest;
-SYNC goes out (or, with the kernel's broadcast manager, comes in); the TPDOs are read
-within a budget, a missing one is held and counted; the estimator, u = Kx and the
-supervisor run on plain floats; the RPDO goes out; the cycle's record goes into the
-telemetry ring. In lockstep (tests, the fast demo) the clock is kT and nothing sleeps.
+t_k = t_0 + kT·S on CLOCK_MONOTONIC (S, the slowdown, is 1 on a rig; a slow VM stretches the
+wall-clock period while the estimator and the supervisor keep plant time kT): sleep to
+`spin_us` before the deadline, spin the rest; SYNC goes out (or, with the kernel's
+broadcast manager, comes in); the TPDOs are read within a budget, a missing one is held
+and counted; the estimator, u = Kx and the supervisor run on plain floats; the RPDO goes
+out; the cycle's record goes into the telemetry ring. In lockstep (tests, the fast demo)
+the clock is kT and nothing sleeps.
 
 Commands from the control socket and gain swaps arrive on a queue and are taken at the
 cycle boundary, after the RPDO, so they never delay one.
@@ -60,17 +62,35 @@ class ActiveGains:
 
 @dataclass
 class Command:
-    """A request from another thread, answered by the loop at a cycle boundary."""
+    """A request from another thread, answered by the loop at a cycle boundary.
+
+    A request its sender stopped waiting for is withdrawn, never carried out later: an
+    `arm` that timed out must not arm the rig behind the operator's back.
+    """
 
     name: str
     args: dict[str, Any] = field(default_factory=dict)
     done: threading.Event = field(default_factory=threading.Event)
     reply: dict[str, Any] = field(default_factory=dict)
+    withdrawn: bool = False
+    taken: bool = False
+    _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def wait(self, timeout: float) -> dict[str, Any]:
         if not self.done.wait(timeout):
-            return {"ok": False, "error": f"the loop did not answer within {timeout:g} s"}
+            with self._lock:
+                if not self.taken:
+                    self.withdrawn = True
+                    return {"ok": False, "error": f"the loop did not answer within "
+                                                  f"{timeout:g} s; the request was withdrawn"}
+            self.done.wait()  # the loop has it: a cycle boundary's work, it ends soon
         return self.reply
+
+    def take(self) -> bool:
+        """The loop's side: claim the command unless its sender has withdrawn it."""
+        with self._lock:
+            self.taken = not self.withdrawn
+            return self.taken
 
 
 class CycleStats:
@@ -111,9 +131,12 @@ class ControlLoop:
                  estimator: Estimator, supervisor: Supervisor, ring: RingWriter,
                  drive_id: int, encoder_id: int, master_id: int, heartbeat_ms: int,
                  read_budget_fraction: float = 0.6, spin_us: float = 200.0,
-                 lockstep: bool = False, sync_source: str = "loop") -> None:
+                 lockstep: bool = False, sync_source: str = "loop", slowdown: float = 1.0
+                 ) -> None:
         self.bus = bus
-        self.period = 1.0 / rate_hz
+        self.period = 1.0 / rate_hz  # plant time
+        self.slowdown = slowdown
+        self.wall_period = self.period * slowdown
         self.units = units
         self.gains = gains
         self.estimator = estimator
@@ -121,7 +144,7 @@ class ControlLoop:
         self.ring = ring
         self.lockstep = lockstep
         self.sync_source = sync_source
-        self.budget = read_budget_fraction * self.period
+        self.budget = read_budget_fraction * self.wall_period
         self.spin = spin_us * 1e-6
         self.drive_cob, self.encoder_cob = 0x180 + drive_id, 0x180 + encoder_id
         self.heartbeat_every = max(1, round(heartbeat_ms / 1000 / self.period))
@@ -131,6 +154,7 @@ class ControlLoop:
         self.k = 0
         self.t0 = 0.0
         self.watches: list[DeviceWatch] = []
+        self.started = threading.Event()
         self.stopped = threading.Event()
         self.on_mode_change: Callable[[Mode, Mode, Cause], None] | None = None
         # The systemd watchdog: called every `watchdog_every` cycles while the loop meets
@@ -163,7 +187,8 @@ class ControlLoop:
     def run(self, stop: threading.Event, cycles: int | None = None) -> None:
         """Cycle until `stop` is set (then a controlled stop) or `cycles` have run."""
         self.stopped.clear()
-        self.t0 = time.monotonic() - self.k * self.period
+        self.started.set()
+        self.t0 = time.monotonic() - self.k * self.wall_period
         end = None if cycles is None else self.k + cycles
         stopping_since: int | None = None
         while end is None or self.k < end:
@@ -178,7 +203,7 @@ class ControlLoop:
 
     def cycle(self) -> None:
         k = self.k
-        deadline = self.t0 + k * self.period
+        deadline = self.t0 + k * self.wall_period
         wake_error = self._wait(deadline)
         t_sync = time.monotonic()
         # Frames carry wall-clock stamps (python-can: time.time(); SocketCAN: the kernel's
@@ -188,8 +213,7 @@ class ControlLoop:
             self.bus.send(self._sync)
         got_drive, got_encoder, t_last = self._read(t_sync, t_sync_wall)
         t_read = time.monotonic()
-        torque_cmd, cw = self._update(got_drive, got_encoder,
-                                      k * self.period if self.lockstep else t_sync)
+        torque_cmd, cw = self._update(got_drive, got_encoder, self._plant_time(t_sync))
         t_update = time.monotonic()
         self._write(cw, torque_cmd, k)
         t_sent = time.monotonic()
@@ -200,22 +224,25 @@ class ControlLoop:
             self.watchdog(self)
         self.k = k + 1
 
+    def _plant_time(self, t_monotonic: float) -> float:
+        return self.k * self.period if self.lockstep else t_monotonic / self.slowdown
+
     def _wait(self, deadline: float) -> float:
         """Sleep, then spin, to the deadline; returns how late we woke (s)."""
         if self.lockstep:
             return 0.0
         if self.sync_source == "bcm":
             return self._wait_for_sync(deadline)
-        now = time.monotonic()
-        if now - deadline > self.period:
+        now, period = time.monotonic(), self.wall_period
+        if now - deadline > period:
             # Stalled past whole periods: those SYNCs are lost. Do not replay them back to
             # back (the drive would see a burst); count them, and go on from the next one.
-            missed = int((now - deadline) / self.period)
-            self.t0 += missed * self.period
+            missed = int((now - deadline) / period)
+            self.t0 += missed * period
             self.stats.skipped += missed
             self._late_streak += missed
             self._skipped_now = True  # this cycle is late, although its new deadline is not
-            deadline += missed * self.period
+            deadline += missed * period
         if deadline - now > self.spin:
             time.sleep(deadline - now - self.spin)
         while (now := time.monotonic()) < deadline:
@@ -224,7 +251,7 @@ class ControlLoop:
 
     def _wait_for_sync(self, deadline: float) -> float:
         """With the kernel broadcast manager producing SYNC, the cycle starts when it comes."""
-        limit = deadline + self.period
+        limit = deadline + self.wall_period
         while (left := limit - time.monotonic()) > 0:
             msg = self.bus.recv(timeout=left)
             if msg is not None and msg.arbitration_id == SYNC_ID:
@@ -233,7 +260,7 @@ class ControlLoop:
 
     # -- read ------------------------------------------------------------------------------
     def _read(self, t_sync: float, t_sync_wall: float) -> tuple[bool, bool, float]:
-        t_sample = self.k * self.period if self.lockstep else t_sync
+        t_sample = self._plant_time(t_sync)
         got_drive = got_encoder = False
         t_last = t_sync
         limit = t_sync + (LOCKSTEP_READ_TIMEOUT_S if self.lockstep else self.budget)
@@ -323,12 +350,14 @@ class ControlLoop:
         return self.sup.torque_Nm, cw
 
     def _heartbeat_age(self) -> float:
+        """Plant seconds since the quietest device's last heartbeat (or since the start)."""
         if not self.watches:
             return 0.0
         now = self.now()
         start = self.t0 if not self.lockstep else 0.0
-        return max(now - (w.last_heartbeat if w.last_heartbeat is not None else start)
-                   for w in self.watches)
+        wall_age = max(now - (w.last_heartbeat if w.last_heartbeat is not None else start)
+                       for w in self.watches)
+        return wall_age if self.lockstep else wall_age / self.slowdown
 
     # -- write -----------------------------------------------------------------------------
     def _write(self, cw: int, torque_Nm: float, k: int) -> None:
@@ -345,7 +374,8 @@ class ControlLoop:
         st = self.stats
         i = k % STATS_WINDOW
         late = self._skipped_now or (
-            (t_sent - (self.t0 + k * self.period)) > self.period and not self.lockstep)
+            (t_sent - (self.t0 + k * self.wall_period)) > self.wall_period
+            and not self.lockstep)
         self._skipped_now = False
         wake_us, tpdo_us = wake_error * 1e6, (t_last - t_sync) * 1e6
         compute_us, send_us = (t_update - t_read) * 1e6, (t_sent - t_update) * 1e6
@@ -381,6 +411,8 @@ class ControlLoop:
     def _take_commands(self) -> None:
         while not self.commands.empty():
             cmd = self.commands.get_nowait()
+            if not cmd.take():
+                continue
             try:
                 cmd.reply = self._execute(cmd)
             except Exception as exc:  # a bad request must not stop the loop
@@ -402,12 +434,14 @@ class ControlLoop:
         return {"ok": False, "error": f"unknown command {cmd.name!r}"}
 
     def status(self) -> dict[str, Any]:
+        """The loop's side of `rtctl status`: plain values only. The percentiles of the
+        timing arrays (3 ms of numpy here) are the asker's job: see `Daemon.handle`."""
         s = self.slots
         return {
             "mode": self.sup.mode.name, "cause": self.sup.cause.name,
             "cause_text": DESCRIPTIONS[self.sup.cause],
             "gains": self.gains.id, "gains_version": self.gains.version,
-            "cycle": self.k, "rate_hz": 1.0 / self.period,
+            "cycle": self.k, "rate_hz": 1.0 / self.period, "slowdown": self.slowdown,
             "state": {"x_c_m": s.xc, "xdot_c_mps": s.xc_dot, "theta_rad": s.theta,
                       "thetadot_radps": self.estimator.x[3]},
             "xPx": s.xPx, "tau_inv": self.gains.tau_inv, "torque_cmd_Nm": self.sup.torque_Nm,
@@ -415,7 +449,6 @@ class ControlLoop:
             "drive_state": cia402.power_state(self._statusword),
             "saturated_cycles": self.sup.saturated_cycles,
             "left_set_events": self.sup.left_set_events,
-            "loop": self.stats.summary(),
         }
 
     def request(self, name: str, timeout: float = 2.0, **args: Any) -> dict[str, Any]:

@@ -37,6 +37,8 @@ def run_daemon(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s rtctl %(message)s")
     logging.getLogger("canopen").setLevel(logging.WARNING)
     cfg = load_config(args.config)
+    if args.slowdown is not None:
+        cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, slowdown=args.slowdown))
     notifier = sdnotify.SystemdNotifier()
     stop = threading.Event()
 
@@ -54,7 +56,7 @@ def run_daemon(args: argparse.Namespace) -> int:
         cfg = dataclasses.replace(cfg, bus=dataclasses.replace(
             cfg.bus, interface="virtual", channel=f"rtctl-embedded-{os.getpid()}"))
         sim = Simulator(cfg, can.Bus(interface="virtual", channel=cfg.bus.channel),
-                        tick_s=0.01).start()
+                        tick_s=0.01, slowdown=cfg.loop.slowdown).start()
     daemon = Daemon(cfg, config_path=args.config, gains_file=args.gains,
                     lockstep=args.lockstep, state_dir=args.state_dir,
                     control_socket=args.socket, realtime=not args.no_realtime)
@@ -62,15 +64,17 @@ def run_daemon(args: argparse.Namespace) -> int:
         daemon.start()
         loop = daemon.loop
         assert loop is not None
-        every = watchdog_every_cycles(cfg.control.rate_hz)
+        every = watchdog_every_cycles(cfg.control.rate_hz / cfg.loop.slowdown)
         if every:
             def ping(lp: ControlLoop) -> None:
                 notifier.notify(f"WATCHDOG=1\nSTATUS={stats_line(lp)}")
             loop.watchdog, loop.watchdog_every = ping, every
         notifier.notify(f"READY=1\nSTATUS=configured; gains {loop.gains.id}")
         if args.arm:
-            threading.Thread(target=lambda: log.info(
-                "event=arm reply=%s", loop.request("arm", timeout=10)), daemon=True).start()
+            def arm() -> None:  # once the loop runs: real-time set-up can take seconds
+                loop.started.wait()
+                log.info("event=arm reply=%s", loop.request("arm", timeout=10))
+            threading.Thread(target=arm, daemon=True).start()
         daemon.run(stop)
     finally:
         daemon.close()

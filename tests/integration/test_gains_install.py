@@ -127,8 +127,11 @@ def test_cli_on_the_control_socket(rig_factory, our_gains, tmp_path):
     assert st.returncode == 0 and "mode IDLE" in st.stdout and "paper-K-star" in st.stdout
     assert rtctl("arm", "--socket", sock).returncode == 0
     time.sleep(0.5)
-    st = rtctl("status", "--socket", sock, "--json")
-    assert json.loads(st.stdout)["mode"] == "RUNNING"
+    st = json.loads(rtctl("status", "--socket", sock, "--json").stdout)
+    assert st["mode"] == "RUNNING"
+    assert st["loop"]["cycles"] > 100 and "p99" in st["loop"]["compute_us"]
+    # The loop thread answers with plain values; the percentiles are the server's work.
+    assert "loop" not in rig.loop.request("status")
     again = rtctl("arm", "--socket", sock)
     assert again.returncode == 1 and "cannot arm in RUNNING" in again.stderr
     assert rtctl("reset", "--socket", sock).returncode == 1  # no fault to reset

@@ -41,9 +41,9 @@ def running(rig, cycles: int = 200):
 
 
 def test_soft_track_limit_quick_stops(rig_factory):
-    # The cart encoder reads 2 mm further left each cycle: past 0.13 m in a few cycles.
-    faults = [f"jump@{0.2 + 0.001 * i:.4f}:node=drive,counts=-1000" for i in range(12)]
-    rig = rig_factory(faults=faults)
+    # The cart encoder slips 2 mm further left each cycle (2 m/s, a speed the rig can
+    # have): the soft limit trips, on the predicted stop, before the reading gets there.
+    rig = rig_factory(faults=["jump@0.2:node=drive,counts=-30000,over_s=0.03"])
     running(rig)
     records = rig.run(100)
     assert_reaction(records, Cause.SOFT_TRACK, QUICK_STOP)
@@ -129,6 +129,20 @@ def test_emcy_quick_stops(rig_factory):
     assert rig.request("reset")["ok"]  # an EMCY is an event: nothing persists
 
 
+def test_after_a_catch_the_rig_is_reset_and_rearmed(rig_factory):
+    # An EMCY quick-stops the drive and the stick falls; the lab's hand puts it back.
+    rig = rig_factory(faults=("emcy@0.15:code=0x4210", "catch@1.5"))
+    running(rig, 100)
+    rig.run(1500)
+    assert rig.sim.fallen is False and rig.sim.held
+    assert rig.request("reset")["ok"]
+    rig.run(20)  # the fault reset goes out; the drive leaves FAULT
+    records = running(rig, 3000)
+    assert not rig.sim.fallen and not rig.sim.crashed
+    last = records[-1000:]
+    assert (last["mode"] == Mode.RUNNING).all() and np.abs(last["x_c_m"]).max() < 0.13
+
+
 def test_leaving_the_certified_set_faults_when_it_persists(rig_factory):
     # Both encoders turn noisy (2 counts RMS): the estimate leaves x'Px <= 1 + margin, and
     # with a streak of 5 cycles configured, stays out long enough, while the cart stays
@@ -141,6 +155,14 @@ def test_leaving_the_certified_set_faults_when_it_persists(rig_factory):
     i = assert_reaction(records, Cause.LEFT_CERTIFIED_SET, QUICK_STOP)
     assert (records["xPx"][i - 4:i + 1] > 1.5).all()
     assert abs(records[i]["x_c_m"]) < 0.13
+
+
+def test_a_request_that_timed_out_is_withdrawn_not_carried_out_later(rig_factory):
+    rig = rig_factory()
+    reply = rig.loop.request("arm", timeout=0.05)  # the loop is not cycling yet
+    assert reply["ok"] is False and "withdrawn" in reply["error"]
+    rig.run(50)
+    assert rig.loop.sup.mode == Mode.IDLE
 
 
 def test_stop_request_is_a_controlled_stop(rig_factory):

@@ -1,9 +1,12 @@
 """The loop on the clock (not lockstep): 20 s balancing at 1 kHz, and the overrun interlock.
 
-Simulator and daemon share one interpreter here (the HIL suite separates them). Where this
-machine's own timing broke down during the run (over 2 % of cycles late, or one stall
-longer than the drive's RPDO deadline: a stalled VM) and the supervisor stopped it, the
-balance test says so and skips rather than blaming the controller.
+Simulator and daemon share one interpreter here (the HIL suite separates them), so a SYNC
+the loop sent on time can wait in the simulated drive's queue while the other threads hold
+the GIL: the drive's SYNC/RPDO deadline is 100 ms here, not the rig's 20 ms (the 20 ms
+reaction is tested in lockstep and on vcan). Where this machine's own timing broke down
+during the run (over 2 % of cycles late, or one stall longer than that deadline: a stalled
+VM) and the supervisor stopped it, the balance test says so and skips rather than blaming
+the controller.
 """
 
 from __future__ import annotations
@@ -18,7 +21,8 @@ from rtctl.safety import Cause, Mode
 
 
 def test_real_time_run_at_1_kHz_for_20_s_balances(rig_factory, record_property):
-    rig = rig_factory(lockstep=False, supervisor={"stale_cycles": 10, "overrun_streak": 50})
+    rig = rig_factory(lockstep=False, supervisor={"stale_cycles": 10, "overrun_streak": 50},
+                      bus={"rpdo_timeout_ms": 100})
     rig.run_async(20_400)
     assert rig.loop.request("arm", timeout=10)["ok"]
     rig._thread.join(timeout=60)
@@ -40,6 +44,27 @@ def test_real_time_run_at_1_kHz_for_20_s_balances(rig_factory, record_property):
     assert released[-1, 0] > 19.5
     assert np.max(np.abs(released[:, 1])) < 0.15
     assert stats["wake_error_us"]["p50"] < 500  # generous: a sanity bound, not a benchmark
+
+
+def test_a_slowed_loop_keeps_plant_time(rig_factory):
+    """--slowdown 4 (the HIL suite's VM): SYNC every 4 ms of wall time, yet the estimator
+    and gains see 1 kHz. Differences over wall time would make every velocity 4x small."""
+    rig = rig_factory(lockstep=False, loop={"slowdown": 4.0}, bus={"rpdo_timeout_ms": 100},
+                      supervisor={"stale_cycles": 10, "overrun_streak": 50})
+    rig.run_async(1500)
+    assert rig.loop.request("arm", timeout=10)["ok"]
+    rig._thread.join(timeout=60)
+    rec, truth = rig.collect(), rig.truth()
+    running = rec[rec["mode"] == int(Mode.RUNNING)]
+    if rig.loop.sup.cause == Cause.OVERRUN:
+        pytest.skip(f"machine timing broke down: {rig.daemon.events}")
+    assert rig.loop.sup.cause == Cause.NONE, rig.daemon.events
+    assert 3e-3 < np.median(np.diff(running["t_s"])) < 5e-3  # wall clock
+    moving = truth[truth[:, 0] > 0]
+    assert 0.8e-3 < np.median(np.diff(moving[:, 0])) < 1.2e-3  # plant clock
+    ratio = np.sum(np.abs(running["xdot_c_mps"])) / np.sum(np.abs(moving[:, 2]))
+    assert 0.8 < ratio * len(moving) / len(running) < 1.25, ratio
+    assert not rig.sim.fallen
 
 
 def test_a_stalled_loop_trips_the_overrun_interlock(rig_factory):
