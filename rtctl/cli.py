@@ -1,4 +1,8 @@
-"""`rtctl …` sub-commands: parse the arguments, call the library, print the result."""
+"""`rtctl …` sub-commands: parse the arguments, call the library, print the result.
+
+Each command imports what it needs when it runs: `rtctl status` or `rtctl arm` on a
+small lab PC (or in the HIL suite's slow VM) should not wait for numpy and scipy.
+"""
 
 from __future__ import annotations
 
@@ -7,14 +11,9 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
-from rtctl import __version__, control, gains
-from rtctl.certify import EstimatorSpec
+from rtctl import __version__, control
 from rtctl.config import DEFAULT_CONFIG, load_config
-from rtctl.design import checks_record, design_record, format_judgement, judge, load_synth
 from rtctl.errors import RtctlError
-from rtctl.plant import polytope
 
 
 def _floats(text: str) -> list[float]:
@@ -36,6 +35,10 @@ def _add_config(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_gains_synth(args: argparse.Namespace) -> int:
+    from rtctl import gains
+    from rtctl.design import checks_record, design_record, format_judgement, judge, load_synth
+    from rtctl.plant import polytope
+
     cfg = load_config(args.config)
     model = polytope(cfg.plant, cfg.platform)
     synth = load_synth()
@@ -80,6 +83,13 @@ def cmd_gains_synth(args: argparse.Namespace) -> int:
 
 
 def cmd_gains_verify(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from rtctl import gains
+    from rtctl.certify import EstimatorSpec
+    from rtctl.design import format_judgement, judge
+    from rtctl.plant import polytope
+
     cfg = load_config(args.config)
     model = polytope(cfg.plant, cfg.platform)
     source = str(args.file)
@@ -170,7 +180,11 @@ def cmd_gains_install(args: argparse.Namespace) -> int:
 
 def install_offline(args: argparse.Namespace) -> int:
     """Provisioning a stopped rig: verify here, write the store directly."""
+    from rtctl import gains
+    from rtctl.certify import EstimatorSpec
+    from rtctl.design import format_judgement, judge
     from rtctl.gain_store import GainStore
+    from rtctl.plant import polytope
 
     cfg = load_config(args.config)
     model = polytope(cfg.plant, cfg.platform)
@@ -351,6 +365,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--arm", action="store_true", help="arm as soon as the loop runs")
     r.add_argument("--no-realtime", action="store_true",
                    help="do not try SCHED_FIFO, mlockall or cpu_dma_latency")
+    r.add_argument("--slowdown", type=float, metavar="F",
+                   help="F wall seconds per plant second, with `rtctl sim --slowdown F`: for "
+                        "slow VMs (default: [loop] slowdown, 1)")
     r.add_argument("--embedded-sim", action="store_true",
                    help="run the simulated rig in this process on a virtual bus (no rig, no "
                         "vcan): for trying the daemon and for tests")
@@ -413,7 +430,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "SIGINT/SIGTERM. Faults come from --scenario (TOML [[step]] tables) or "
                     "--fault FAULT@AT_S[:name=value,...], e.g. drop@2.0:node=encoder,count=3. "
                     "Faults: drop, freeze, jump, delay, drive_fault, drive_silent, emcy, "
-                    "bus_silence, platform_scale, parameter.",
+                    "bus_silence, platform_scale, parameter, catch (the stick put back at x0 "
+                    "and held).",
     )
     m.add_argument("--config", type=Path, default=None, metavar="F",
                    help="simulated rig config TOML (default: configs/sim.toml)")
@@ -422,6 +440,9 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--scenario", type=Path, metavar="F", help="fault scenario TOML")
     m.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="a fault step FAULT@AT_S[:name=value,...]; repeatable")
+    m.add_argument("--faults-from-stdin", action="store_true",
+                   help="also take steps from stdin while running, one per line: "
+                        "FAULT[:name=value,...] now, or FAULT@AT_S[:...]")
     m.add_argument("--lockstep", action="store_true",
                    help="advance one loop period per SYNC instead of following the wall clock")
     m.add_argument("--rate", type=float, metavar="HZ",

@@ -9,7 +9,10 @@ A scenario is a list of `[[step]]` tables, each with `at_s` (simulated seconds f
     node = "encoder"
     count = 3             # 1: a single frame, n: a burst, -1: forever
 
-On the command line the same step is `drop@2.0:node=encoder,count=3`.
+On the command line the same step is `drop@2.0:node=encoder,count=3`; typed into a
+running `rtctl sim --faults-from-stdin`, `drop:node=encoder,count=3` (no `@`) is now.
+`catch` is the lab's hand: the stick is put back at x0 and held until the drive is next
+enabled, so one run can trip one interlock after another.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ PARAMETERS = ("cart_mass_kg", "stick_mass_kg", "stick_half_length_m", "deadzone_
 FAULTS: dict[str, dict[str, tuple[type, Any]]] = {
     "drop": {"node": (str, "encoder"), "count": (int, 1)},
     "freeze": {"node": (str, "encoder"), "duration_s": (float, -1.0)},
-    "jump": {"node": (str, "encoder"), "counts": (int, None)},
+    "jump": {"node": (str, "encoder"), "counts": (int, None), "over_s": (float, 0.0)},
     "delay": {"node": (str, "encoder"), "delay_ms": (float, None), "duration_s": (float, -1.0)},
     "drive_fault": {"code": (int, 0x2310), "duration_s": (float, 0.0)},
     "drive_silent": {"duration_s": (float, -1.0), "frames": (str, "all")},
@@ -37,6 +40,7 @@ FAULTS: dict[str, dict[str, tuple[type, Any]]] = {
     "bus_silence": {"duration_s": (float, -1.0)},
     "platform_scale": {"scale": (float, None)},
     "parameter": {"name": (str, None), "value": (float, None)},
+    "catch": {},
 }
 
 
@@ -97,13 +101,15 @@ def load_scenario(path: str | Path) -> list[Step]:
     return sorted(steps, key=lambda s: s.at_s)
 
 
-def parse_step(text: str) -> Step:
-    """`FAULT@AT_S[:name=value,...]`, e.g. `drive_fault@1.5:code=0x2310`."""
-    where = f"--fault {text!r}"
+def parse_step(text: str, where: str | None = None, now: bool = False) -> Step:
+    """`FAULT@AT_S[:name=value,...]`, e.g. `drive_fault@1.5:code=0x2310`; with `now`,
+    `FAULT[:name=value,...]` too: a step due at once."""
+    where = where or f"--fault {text!r}"
     head, _, args = text.partition(":")
     fault, sep, at = head.partition("@")
-    if not sep:
+    if not sep and not now:
         raise ConfigError(f"{where}: expected FAULT@AT_S[:name=value,...]")
+    at = at if sep else "0"
     params: dict[str, Any] = {}
     for item in filter(None, args.split(",")):
         name, eq, value = item.partition("=")

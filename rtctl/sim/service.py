@@ -6,10 +6,11 @@ import argparse
 import dataclasses
 import logging
 import signal
+import sys
 import threading
 
 from drivers.bus import open_bus
-from rtctl.config import configs_dir, load_config
+from rtctl.config import ConfigError, configs_dir, load_config
 from rtctl.sim.faults import load_scenario, parse_step
 from rtctl.sim.simulator import Simulator
 
@@ -38,6 +39,8 @@ def run_simulator(args: argparse.Namespace) -> int:
              "encoder node %d", cfg.rig.name, interface, channel, mode, len(steps),
              cfg.bus.drive_node_id, cfg.bus.encoder_node_id)
     with sim:
+        if args.faults_from_stdin:
+            threading.Thread(target=_steps_from_stdin, args=(sim,), daemon=True).start()
         while not stop.wait(0.05):
             if args.seconds is not None and sim.now() >= args.seconds:
                 break
@@ -47,3 +50,16 @@ def run_simulator(args: argparse.Namespace) -> int:
              t, syncs, x[0], x[2], " CRASHED" if sim.crashed else "",
              " FALLEN" if sim.fallen else "")
     return 0
+
+
+def _steps_from_stdin(sim: Simulator) -> None:
+    """One step per line, `FAULT[:name=value,...]` (now) or `FAULT@AT_S...`; a bad line
+    is reported and ignored, the run goes on."""
+    for n, line in enumerate(sys.stdin, start=1):
+        if not line.strip():
+            continue
+        try:
+            sim.schedule(parse_step(line.strip(), where=f"stdin line {n} {line.strip()!r}",
+                                    now=True))
+        except ConfigError as exc:
+            log.error("%s; ignored", exc)

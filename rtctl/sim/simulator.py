@@ -67,6 +67,10 @@ class _Channel:
     frozen_counts: int | None = None
     frozen_until: float = math.inf
     jump_counts: int = 0
+    # A jump spread over time (a slipping coupling): counts added linearly in [start, end).
+    ramp_counts: int = 0
+    ramp_start: float = 0.0
+    ramp_end: float = 0.0
     delay_s: float = 0.0
     delay_until: float = math.inf
 
@@ -142,12 +146,18 @@ class Simulator:
         ch = self.channels[key]
         noise = self.encoder_noise_counts
         counts = round(exact_counts + (self.rng.normal(0.0, noise) if noise else 0.0))
-        counts += ch.jump_counts
+        counts += ch.jump_counts + self._ramp(ch)
         if ch.frozen_counts is not None:
             if self.now() < ch.frozen_until:
                 return ch.frozen_counts
             ch.frozen_counts = None
         return counts
+
+    def _ramp(self, ch: _Channel) -> int:
+        if not ch.ramp_counts:
+            return 0
+        done = (self.now() - ch.ramp_start) / (ch.ramp_end - ch.ramp_start)
+        return round(ch.ramp_counts * min(1.0, max(0.0, done)))
 
     def _cart_counts(self) -> int:
         sn, p = self.cfg.sensors, self.cfg.plant
@@ -228,7 +238,7 @@ class Simulator:
         """While held, nothing moves; the first OPERATION ENABLED lets go of the stick."""
         if self.held and self.drive.power == "OPERATION ENABLED":
             self.held = False
-            self._t_release = t
+            self._t_release = t - self.physics.t_s  # plant time goes on from where it stood
             self._event("stick released: the drive is enabled")
         return self.held
 
@@ -311,7 +321,12 @@ class Simulator:
                                     else self._stick_counts(self.encoder.get(0x6001)))
                 ch.frozen_until = ends_at
             elif step.fault == "jump":
-                ch.jump_counts += p["counts"]
+                if p["over_s"] > 0:
+                    ch.jump_counts += self._ramp(ch)  # a ramp still under way ends here
+                    ch.ramp_counts, ch.ramp_start, ch.ramp_end = p["counts"], now, now + p[
+                        "over_s"]
+                else:
+                    ch.jump_counts += p["counts"]
             elif step.fault == "delay":
                 ch.delay_s, ch.delay_until = p["delay_ms"] / 1000.0, ends_at
             elif step.fault == "drive_fault":
@@ -335,6 +350,20 @@ class Simulator:
                 self.physics.profile.scale = p["scale"]
             elif step.fault == "parameter":
                 self._set_parameter(p["name"], p["value"])
+            elif step.fault == "catch":
+                self._catch()
+
+    def schedule(self, step: Step) -> None:
+        """A step from another thread (stdin): due at its at_s, at once if that has passed."""
+        with self.lock:
+            self.scenario = sorted([*self.scenario, step], key=lambda st: st.at_s)
+
+    def _catch(self) -> None:
+        """The stick back upright at x0, held there; whatever it hit is forgiven."""
+        ph = self.physics
+        ph.x = np.array(self.cfg.sim.x0, float)
+        ph.fallen = ph.crashed = False
+        self.held = True
 
     def _end(self, what: str) -> None:
         self._event(f"end {what}")

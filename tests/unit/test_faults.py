@@ -35,6 +35,14 @@ def test_command_line_step():
     assert parse_step("drive_fault@0:code=0x5530").params["code"] == 0x5530
 
 
+def test_a_typed_step_without_a_time_is_due_now():
+    s = parse_step("drop:node=drive,count=2", where="stdin line 1", now=True)
+    assert (s.at_s, s.fault, s.params) == (0.0, "drop", {"node": "drive", "count": 2})
+    assert parse_step("catch", now=True).fault == "catch"
+    with pytest.raises(ConfigError, match="stdin line 3: unknown fault 'jmp'"):
+        parse_step("jmp:counts=4", where="stdin line 3", now=True)
+
+
 @pytest.mark.parametrize(("text", "words"), [
     ("explode@1", "unknown fault 'explode'"),
     ("drop", "expected FAULT@AT_S"),
