@@ -3,7 +3,9 @@
 It is a process of its own so that encoding, Zenoh and MCAP chunk flushes (2.5–9 ms
 stalls) never take the loop's GIL. The daemon starts it and restarts it if it dies; the
 loop never waits for it: a slow or dead telemetry process only loses ring records, and
-the loss is counted and reported as an event.
+the loss is counted and reported as an event. When the daemon dies (SIGKILL, a crash),
+this process reads what the ring still holds, closes the MCAP file (so it is complete,
+footer and summary included) and exits: the run's last seconds are the ones wanted then.
 
 Zenoh key space (outward only: nothing here subscribes, so nothing received changes the
 rig): rtctl/<rig>/state (batches of State), rtctl/<rig>/status (~10 Hz),
@@ -15,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import subprocess
 import sys
@@ -221,8 +224,12 @@ def main(argv: list[str] | None = None) -> int:
                      int(args.chunk_kb * 2**10), skip_backlog=args.skip_backlog)
     if tele.recorder is not None:
         print(f"recording to {tele.recorder.open()}", flush=True)
+    daemon_pid = os.getppid()
     while not stop.is_set():
         if tele.step() == 0:
+            if os.getppid() != daemon_pid:  # orphaned: the daemon died without stopping us
+                log.warning("the daemon (pid %d) is gone: closing the recording", daemon_pid)
+                break
             stop.wait(POLL_S)
     tele.close()
     ring.close()

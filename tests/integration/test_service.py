@@ -144,6 +144,49 @@ def test_ready_watchdog_stopping_and_a_safe_drive(tmp_path):
     assert ("drive='READY TO SWITCH ON'" in out or "drive='SWITCH ON DISABLED'" in out)
 
 
+def test_a_killed_daemon_leaves_a_complete_recording(tmp_path):
+    """SIGKILL: no controlled stop, no goodbye. The telemetry process notices it is
+    orphaned, drains the ring, writes the MCAP footer and summary, and exits."""
+    from mcap.reader import make_reader
+
+    config = tmp_path / "sim.toml"
+    config.write_text((ROOT / "configs/sim.toml").read_text()
+                      .replace('zenoh_config = "zenoh-loopback.json5"', 'zenoh_config = ""'))
+    state = tmp_path / "state"
+    proc = subprocess.Popen([sys.executable, "-m", "rtctl.cli", "run", "--config", str(config),
+                             "--embedded-sim", "--gains", str(PAPER_GAINS), "--state-dir",
+                             str(state), "--socket", str(tmp_path / "c.sock"), "--arm"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        for line in proc.stdout:
+            if "event=arm reply=" in line:
+                break
+        time.sleep(1.0)
+        proc.kill()
+        proc.wait(timeout=10)
+    finally:
+        proc.kill()
+    recording = next((state / "recordings").glob("*.mcap"))
+
+    def cmdline(f: Path) -> str:
+        try:
+            return f.read_text(errors="replace")
+        except OSError:  # that process has just exited
+            return ""
+
+    def telemetry_alive() -> bool:
+        return any(str(state) in cmdline(f) for f in Path("/proc").glob("[0-9]*/cmdline"))
+
+    end = time.monotonic() + 30
+    while telemetry_alive() and time.monotonic() < end:
+        time.sleep(0.2)
+    assert not telemetry_alive(), "the telemetry process outlived its daemon"
+    with open(recording, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    assert summary.statistics.message_count > 1000  # about a second at 1 kHz and more
+
+
 def test_watchdog_pings_stop_while_the_loop_is_stalled(rig_factory):
     rig = rig_factory(lockstep=False)
     pings: list[float] = []

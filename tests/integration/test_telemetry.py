@@ -61,7 +61,7 @@ def test_zenoh_subscriber_in_another_process_gets_every_cycle(rig_factory, tmp_p
     out = tmp_path / "heard.json"
     listener = subprocess.Popen([sys.executable, str(HERE / "zenoh_listener.py"),
                                  f"tcp/127.0.0.1:{port}", "sim", "4", str(out)],
-                                stdout=subprocess.PIPE, text=True)
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     assert listener.stdout.readline().strip() == "ready"
     time.sleep(0.5)  # the subscription reaches the rig's peer
     assert rig.request("arm")["ok"]

@@ -1,7 +1,9 @@
 """A separate process that watches a rig over Zenoh, as a remote user would, and then
-tries to change it: `python zenoh_listener.py ENDPOINT RIG SECONDS OUT.json`."""
+tries to change it: `python zenoh_listener.py ENDPOINT RIG SECONDS OUT.json`. It listens
+for SECONDS, or until a line (or end of file) on its stdin."""
 
 import json
+import select
 import sys
 import time
 
@@ -20,7 +22,7 @@ def main() -> None:
 
     subs = [session.declare_subscriber(f"rtctl/{rig}/{t}", keep(t)) for t in got]
     print("ready", flush=True)
-    time.sleep(seconds)
+    select.select([sys.stdin], [], [], seconds)
     replies = [r.ok.payload.to_bytes().decode() for r in session.get(f"rtctl/{rig}/gains")
                if r.ok is not None]
     for s in subs:
@@ -30,10 +32,11 @@ def main() -> None:
         session.put(f"rtctl/{rig}/{key}", b'{"cmd": "stop", "mode": "IDLE"}')
     time.sleep(0.5)
     session.close()
-    seqs = [r["seq"] for batch in got["state"] for r in batch["records"]]
+    states = [r for batch in got["state"] for r in batch["records"]]
     with open(out, "w") as f:
-        json.dump({"seqs": seqs, "status": got["status"], "events": got["events"],
-                   "gains": replies}, f)
+        json.dump({"seqs": [r["seq"] for r in states], "x_c_m": [r["x_c_m"] for r in states],
+                   "xPx": [r["xPx"] for r in states], "mode": [r["mode"] for r in states],
+                   "status": got["status"], "events": got["events"], "gains": replies}, f)
 
 
 if __name__ == "__main__":
