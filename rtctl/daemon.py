@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
 import subprocess
 import sys
 import threading
@@ -277,7 +278,10 @@ class Daemon:
         return {**reply, "version": version, "report": verdict["report"]}
 
     def _verify_subprocess(self, gain: gainfile.GainFile) -> dict[str, Any]:
-        args = [sys.executable, "-m", "rtctl.cli", "gains", "verify", "-", "--json",
+        # At the lowest CPU priority: seconds of numpy must not compete with anything that
+        # keeps time (on a rig-less machine, the simulated devices).
+        nice = ["nice", "-n", "19"] if shutil.which("nice") else []
+        args = [*nice, sys.executable, "-m", "rtctl.cli", "gains", "verify", "-", "--json",
                 "--no-margin", "--rate", repr(self.rate),
                 "--torque-limit", repr(self.cfg.control.torque_limit_Nm)]
         if self.config_path is not None:

@@ -11,12 +11,13 @@ A scenario is a list of `[[step]]` tables, each with `at_s` (simulated seconds f
 
 On the command line the same step is `drop@2.0:node=encoder,count=3`; typed into a
 running `rtctl sim --faults-from-stdin`, `drop:node=encoder,count=3` (no `@`) is now.
-`catch` is the lab's hand: the stick is put back at x0 and held until the drive is next
-enabled, so one run can trip one interlock after another.
+`catch` is the lab's hand: the stick is put back at x0 (or at `theta_rad`) and held until
+the drive is next enabled, so one run can trip one interlock after another.
 """
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,7 +41,7 @@ FAULTS: dict[str, dict[str, tuple[type, Any]]] = {
     "bus_silence": {"duration_s": (float, -1.0)},
     "platform_scale": {"scale": (float, None)},
     "parameter": {"name": (str, None), "value": (float, None)},
-    "catch": {},
+    "catch": {"theta_rad": (float, math.nan)},  # NaN: x0's angle
 }
 
 

@@ -351,17 +351,20 @@ class Simulator:
             elif step.fault == "parameter":
                 self._set_parameter(p["name"], p["value"])
             elif step.fault == "catch":
-                self._catch()
+                self._catch(p["theta_rad"])
 
     def schedule(self, step: Step) -> None:
         """A step from another thread (stdin): due at its at_s, at once if that has passed."""
         with self.lock:
             self.scenario = sorted([*self.scenario, step], key=lambda st: st.at_s)
 
-    def _catch(self) -> None:
-        """The stick back upright at x0, held there; whatever it hit is forgiven."""
+    def _catch(self, theta_rad: float) -> None:
+        """The stick back at x0 (tilted to theta_rad unless NaN), held there; whatever it
+        hit is forgiven."""
         ph = self.physics
         ph.x = np.array(self.cfg.sim.x0, float)
+        if not math.isnan(theta_rad):
+            ph.x[2:] = (theta_rad, 0.0)
         ph.fallen = ph.crashed = False
         self.held = True
 

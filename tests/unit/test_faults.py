@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from rtctl.config import ConfigError
@@ -38,7 +40,8 @@ def test_command_line_step():
 def test_a_typed_step_without_a_time_is_due_now():
     s = parse_step("drop:node=drive,count=2", where="stdin line 1", now=True)
     assert (s.at_s, s.fault, s.params) == (0.0, "drop", {"node": "drive", "count": 2})
-    assert parse_step("catch", now=True).fault == "catch"
+    assert math.isnan(parse_step("catch", now=True).params["theta_rad"])  # x0's angle
+    assert parse_step("catch:theta_rad=0.3", now=True).params == {"theta_rad": 0.3}
     with pytest.raises(ConfigError, match="stdin line 3: unknown fault 'jmp'"):
         parse_step("jmp:counts=4", where="stdin line 3", now=True)
 
