@@ -1,0 +1,177 @@
+"""The rig as separate processes on SocketCAN vcan0: `rtctl sim` and `rtctl run`, the CLI
+for commands, candump as an independent observer of the bus.
+
+Everything runs in real time, stretched by RTCTL_HIL_SLOWDOWN (tools/vcan-vm sets it from
+how the VM runs: 1 on a kernel with vcan, more under TCG, where Python is ~17x slower).
+Plant time is what the sim and the loop agree on; wall time is plant time x SLOWDOWN.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from rtctl import control
+
+ROOT = Path(__file__).resolve().parent.parent.parent
+PAPER_GAINS = ROOT / "configs" / "gains" / "paper.json"
+SLOWDOWN = float(os.environ.get("RTCTL_HIL_SLOWDOWN", "1"))
+# Under TCG a process needs ~30 s to import numpy, scipy, canopen and zenoh.
+START_S = 300.0
+RPDO = 0x201
+DRIVE_TPDO = 0x181
+EMCY_DRIVE = 0x081
+
+
+def rtctl(*args: str) -> list[str]:
+    return [sys.executable, "-m", "rtctl.cli", *args]
+
+
+class Candump:
+    """`candump -L vcan0` into a file: every frame with the kernel's timestamp."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        with open(path, "w") as f:
+            # A 4 MB socket buffer: a busy guest must not make the observer drop frames.
+            self.proc = subprocess.Popen(["candump", "-L", "-r", str(4 << 20), "vcan0"],
+                                         stdout=f)
+
+    def frames(self) -> list[tuple[float, int, bytes]]:
+        """(1700000000.123456) vcan0 181#3702... → (t, cob, data)."""
+        out = []
+        for line in self.path.read_text().splitlines():
+            stamp, _, frame = line.split()
+            cob, _, data = frame.partition("#")
+            out.append((float(stamp.strip("()")), int(cob, 16), bytes.fromhex(data)))
+        return out
+
+    def stop(self) -> None:
+        self.proc.send_signal(signal.SIGINT)
+        self.proc.wait(timeout=30)
+
+
+class HilRig:
+    def __init__(self, work: Path, *, telemetry: str | None) -> None:
+        """telemetry: an inline Zenoh json5 config (with recording), or None for none."""
+        self.work = work
+        self.socket = work / "control.sock"
+        self.config = work / "hil.toml"
+        tele = (f"[telemetry]\nzenoh_config = '{telemetry}'\nrecord = true\n" if telemetry
+                else "[telemetry]\nenabled = false\n")
+        sim_toml = (ROOT / "configs/sim.toml").read_text().split("[telemetry]")[0]
+        # A slowed VM's scheduler stalls a few % of cycles past their period, in bursts:
+        # streaks of 25 late or 10 missing cycles, not 5 and 3, before the supervisor
+        # calls it an overrun or a stale encoder. The drive's own deadlines are unchanged.
+        slow = "[supervisor]\noverrun_streak = 25\nstale_cycles = 10\n" if SLOWDOWN > 1 else ""
+        self.config.write_text(sim_toml + slow + tele)
+        self.sim_log, self.daemon_log = work / "sim.log", work / "daemon.log"
+        self._logs = [open(self.sim_log, "w"), open(self.daemon_log, "w")]  # noqa: SIM115
+        # The simulated devices answer a SYNC within microseconds on a rig: real-time
+        # priority (below the loop's 80) where we may, so the CLI's and the gain
+        # verifier's seconds of numpy do not delay them.
+        rt = ["chrt", "-f", "70"] if os.geteuid() == 0 and shutil.which("chrt") else []
+        self.sim = subprocess.Popen(
+            [*rt, *rtctl("sim", "--config", str(self.config), "--slowdown", repr(SLOWDOWN),
+                         "--faults-from-stdin")],
+            cwd=ROOT, stdin=subprocess.PIPE, text=True, stdout=self._logs[0],
+            stderr=subprocess.STDOUT)
+        self.daemon = self._start_daemon()
+        self.wait(lambda s: True, START_S, "the daemon's loop to run")
+        self.settle()
+
+    def settle(self, window_s: float = 3.0, late_fraction: float = 0.05) -> None:
+        """Wait out the first seconds of a new process (page faults, a busy guest) until
+        a window of cycles is mostly on time; then clear what that start-up tripped."""
+        end = time.monotonic() + 180
+        before = self.status()["loop"]
+        while time.monotonic() < end:
+            time.sleep(window_s)
+            now = self.status()["loop"]
+            cycles, late = now["cycles"] - before["cycles"], now["late"] - before["late"]
+            if cycles > 0 and late <= late_fraction * cycles:
+                break
+            before = now
+        if self.status()["mode"] == "FAULT":
+            assert self.command("reset")["ok"], self.tail()
+        self.wait(lambda s: s["mode"] == "IDLE", 60, "IDLE once the loop has settled")
+
+    def _start_daemon(self) -> subprocess.Popen:
+        return subprocess.Popen(
+            rtctl("run", "--config", str(self.config), "--slowdown", repr(SLOWDOWN),
+                  "--gains", str(PAPER_GAINS), "--state-dir", str(self.work / "state"),
+                  "--socket", str(self.socket)),
+            cwd=ROOT, text=True, stdout=self._logs[1], stderr=subprocess.STDOUT)
+
+    # -- talking to it ---------------------------------------------------------------------
+    def status(self) -> dict[str, Any]:
+        return control.call(self.socket, {"cmd": "status"}, timeout=30)
+
+    def command(self, name: str) -> dict[str, Any]:
+        return control.call(self.socket, {"cmd": name}, timeout=30)
+
+    def cli(self, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+        return subprocess.run(rtctl(*args, "--config", str(self.config), "--socket",
+                                    str(self.socket)),
+                              cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+    def inject(self, step: str) -> None:
+        """A fault step into the running simulator: `FAULT[:name=value,...]`, due now."""
+        assert self.sim.stdin is not None
+        self.sim.stdin.write(step + "\n")
+        self.sim.stdin.flush()
+
+    def wait(self, pred: Callable[[dict[str, Any]], bool], timeout_s: float, what: str
+             ) -> dict[str, Any]:
+        end = time.monotonic() + timeout_s
+        last: dict[str, Any] = {}
+        while time.monotonic() < end:
+            if self.daemon.poll() is not None:
+                pytest.fail(f"rtctl run exited ({self.daemon.returncode}) waiting for {what}:"
+                            f"\n{self.tail()}")
+            try:
+                last = self.status()
+            except control.ControlError:
+                last = {}
+            if last.get("ok") and pred(last):
+                return last
+            time.sleep(1.0)
+        pytest.fail(f"timed out after {timeout_s:g} s waiting for {what}; last status "
+                    f"{json.dumps(last)[:800]}\n{self.tail()}")
+
+    def wait_plant(self, seconds: float, what: str) -> dict[str, Any]:
+        """Let `seconds` of plant time pass (the loop's cycles are the clock)."""
+        start = self.status()["cycle"]
+        cycles = seconds * 1000.0
+        return self.wait(lambda s: s["cycle"] - start >= cycles,
+                         seconds * SLOWDOWN * 3 + 60, what)
+
+    def tail(self, lines: int = 25) -> str:
+        out = []
+        for path in (self.daemon_log, self.sim_log):
+            text = path.read_text(errors="replace").splitlines() if path.exists() else []
+            out.append(f"--- {path.name} (last {lines} lines)\n" + "\n".join(text[-lines:]))
+        return "\n".join(out)
+
+    def close(self) -> None:
+        for proc in (self.daemon, self.sim):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for proc in (self.daemon, self.sim):
+            try:
+                proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        for log in self._logs:
+            log.close()

@@ -1,0 +1,135 @@
+"""Each interlock, tripped on vcan0 through the running simulator's fault injection and
+seen from outside: the daemon's status, the controlword candump saw go to the drive, and
+the torque the drive itself reported afterwards.
+
+One rig for all of them: after each trip the simulator's `catch` puts the stick back at
+x0, the operator's reset and arm follow, and the next fault goes in. Not here (lockstep
+integration tests cover them): the hard track limit (the soft limit trips first by
+design), leaving the certified set and the overrun streak (no fault of the plant makes
+them).
+"""
+
+from __future__ import annotations
+
+import struct
+import time
+from dataclasses import dataclass
+
+import pytest
+
+from drivers import cia402
+
+from .hilrig import DRIVE_TPDO, RPDO, SLOWDOWN, Candump, HilRig
+
+pytestmark = pytest.mark.hil
+
+
+@dataclass(frozen=True)
+class Trip:
+    name: str
+    step: str
+    cause: str
+    controlword: int
+    undo: str = ""  # a step that puts the reading back once the fault has tripped
+    before_arm: bool = False  # the step sets the scene; arming trips it
+
+
+TRIPS = [
+    Trip("encoder stale", "drop:node=encoder,count=20", "ENCODER_STALE",
+         cia402.CW_QUICK_STOP),
+    Trip("encoder implausible", "jump:node=encoder,counts=500", "ENCODER_IMPLAUSIBLE",
+         cia402.CW_QUICK_STOP, undo="jump:node=encoder,counts=-500"),
+    # Put back tilted, outside any capture: armed, it falls past 0.35 rad. (A reading
+    # that tilts by itself makes the controller chase it into the soft track limit first.)
+    Trip("stick angle", "catch:theta_rad=0.3", "STICK_ANGLE", cia402.CW_DISABLE_VOLTAGE,
+         before_arm=True),
+    Trip("drive fault", "drive_fault:code=0x2310,duration_s=0.05", "DRIVE_FAULT",
+         cia402.CW_DISABLE_VOLTAGE),
+    Trip("drive heartbeat lost", "drive_silent:frames=heartbeat,duration_s=0.6",
+         "HEARTBEAT_LOST", cia402.CW_DISABLE_VOLTAGE),
+    Trip("EMCY", "emcy:code=0x4210", "EMCY", cia402.CW_QUICK_STOP),
+    # Last: its offset on the cart reading stays.
+    Trip("soft track limit", "jump:node=drive,counts=-30000,over_s=0.03", "SOFT_TRACK",
+         cia402.CW_QUICK_STOP),
+]
+
+
+@dataclass
+class Tripped:
+    trip: Trip
+    injected_at: float  # wall clock, as candump stamps frames
+    status: dict
+    until: float = 0.0
+
+
+def ready(rig: HilRig, catch: str = "catch") -> None:
+    """The stick put back (a jump of the reading, which the implausibility check sees),
+    the fault reset: IDLE."""
+    rig.inject(catch)
+    time.sleep(0.2 * SLOWDOWN)
+    if rig.status()["mode"] == "FAULT":
+        end = time.monotonic() + 30 + SLOWDOWN
+        while not (reply := rig.command("reset"))["ok"]:  # refused while the cause lasts
+            assert time.monotonic() < end, reply
+            time.sleep(0.5)
+        rig.wait(lambda s: s["mode"] == "IDLE", 30 + SLOWDOWN, "IDLE after reset")
+
+
+def arm(rig: HilRig, balance: bool) -> None:
+    assert rig.command("arm")["ok"]
+    if balance:
+        rig.wait(lambda s: s["mode"] == "RUNNING", 30 + 2 * SLOWDOWN, "RUNNING again")
+        rig.wait_plant(0.5, "half a second of balancing")
+
+
+@pytest.fixture(scope="module")
+def tripped(tmp_path_factory):
+    work = tmp_path_factory.mktemp("interlocks")
+    dump = Candump(work / "candump.log")
+    rig = HilRig(work, telemetry=None)
+    try:
+        out = []
+        for trip in TRIPS:
+            ready(rig)
+            if trip.before_arm:
+                ready(rig, trip.step)
+                at = time.time()
+                arm(rig, balance=False)
+            else:
+                arm(rig, balance=True)
+                at = time.time()
+                rig.inject(trip.step)
+            status = rig.wait(lambda s: s["mode"] == "FAULT", 30 + 2 * SLOWDOWN,
+                              f"{trip.name} to trip")
+            time.sleep(0.3 * SLOWDOWN)  # the drive's reaction, on the bus
+            if trip.undo:
+                rig.inject(trip.undo)
+            out.append(Tripped(trip, at, status, until=time.time()))
+        dump.stop()
+        frames = dump.frames()
+        yield {t.trip.name: (t, [f for f in frames if t.injected_at <= f[0] < t.until])
+               for t in out}
+    finally:
+        if dump.proc.poll() is None:
+            dump.stop()
+        rig.close()
+
+
+@pytest.mark.parametrize("name", [t.name for t in TRIPS])
+def test_interlock_trips_and_the_drive_stops(tripped, name):
+    t, frames = tripped[name]
+    assert t.status["cause"] == t.trip.cause, t.status
+    seen = {hex(c): sum(1 for _, cob, _ in frames if cob == c) for c in {f[1] for f in frames}}
+    # The first RPDO that is none of arming's (shutdown, switch on, enable) is the reaction.
+    rpdos = [struct.unpack("<Hh", d) for _, cob, d in frames if cob == RPDO]
+    arming = (cia402.CW_SHUTDOWN, cia402.CW_SWITCH_ON, cia402.CW_ENABLE)
+    reaction = next(((cw, tq) for cw, tq in rpdos if cw not in arming), None)
+    assert reaction == (t.trip.controlword, 0), f"{reaction}; frames by COB-ID: {seen}"
+    # And the drive says so itself: its last TPDOs report zero torque, power stage off or
+    # quick-stopping.
+    tpdos = [struct.unpack("<Hih", d) for _, cob, d in frames if cob == DRIVE_TPDO]
+    assert tpdos, "no TPDO from the drive after the fault"
+    sw, _, torque = tpdos[-1]
+    assert torque == 0
+    assert cia402.power_state(sw) in ("SWITCH ON DISABLED", "QUICK STOP ACTIVE", "FAULT",
+                                      "READY TO SWITCH ON"), hex(sw)
