@@ -24,19 +24,18 @@ def pytest_report_header(config: pytest.Config) -> str | None:
     return f"rtctl HIL: vcan0 {vcan}; {where()}"
 
 
-def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    here = Path(__file__).parent
+@pytest.fixture(scope="session", autouse=True)  # before the module-scoped rigs start
+def vcan_here() -> None:
+    """Only where vcan0 and candump exist; under CI (which asked for this suite) their
+    absence is a failure, not a skip."""
     missing = [what for what, ok in (("vcan0", Path("/sys/class/net/vcan0").exists()),
                                      ("candump (can-utils)", shutil.which("candump")))
                if not ok]
-    if not missing:
-        return
-    if os.environ.get("CI"):  # CI asked for this suite: not running it is a failure
-        raise pytest.UsageError("HIL suite: no " + " and no ".join(missing) + " here")
-    for item in items:
-        if Path(item.fspath).is_relative_to(here):
-            item.add_marker(pytest.mark.skip(reason="no " + " and no ".join(missing)
-                                             + " here: run it through tools/vcan-vm"))
+    if missing:
+        why = "no " + " and no ".join(missing) + " here: run it through tools/vcan-vm"
+        if os.environ.get("CI"):
+            pytest.fail(why)
+        pytest.skip(why)
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Config) -> None:
@@ -44,7 +43,8 @@ def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Co
         return sum(1 for r in terminalreporter.stats.get(key, [])
                    if getattr(r, "nodeid", "").startswith("tests/hil/") and r.when != "teardown")
 
-    ran, skipped = hil("passed") + hil("failed") + hil("error"), hil("skipped")
-    if ran or skipped:
-        terminalreporter.write_line(f"rtctl HIL: {ran} test(s) ran, {skipped} skipped; "
-                                    f"{where()}")
+    passed, failed, errors, skipped = (hil(k) for k in ("passed", "failed", "error", "skipped"))
+    if passed or failed or errors or skipped:
+        terminalreporter.write_line(
+            f"rtctl HIL: {passed + failed} test(s) ran ({passed} passed, {failed} failed), "
+            f"{errors} error(s), {skipped} skipped; {where()}")
