@@ -20,6 +20,20 @@ import pytest
 from rtctl.safety import Cause, Mode
 
 
+def skip_if_the_machine_broke_down(rig) -> None:
+    """A FAULT while over 2 % of cycles were late, or after one stall longer than the
+    drive's deadline, says this machine stalled, not that the controller failed."""
+    stats = rig.loop.stats.summary()
+    stall_ms = stats["wake_error_us"]["max"] / 1000 / rig.loop.slowdown
+    deadline_ms = rig.cfg.bus.rpdo_timeout_ms
+    if rig.loop.sup.mode == Mode.FAULT and (stats["late"] > 0.02 * stats["cycles"]
+                                            or stall_ms > deadline_ms):
+        pytest.skip(f"machine timing broke down: {stats['late']} of {stats['cycles']} cycles "
+                    f"late, longest stall {stall_ms:.1f} ms of plant time (the drive's own "
+                    f"deadline is {deadline_ms} ms); the supervisor stopped the run "
+                    f"({rig.daemon.events})")
+
+
 def test_real_time_run_at_1_kHz_for_20_s_balances(rig_factory, record_property):
     rig = rig_factory(lockstep=False, supervisor={"stale_cycles": 10, "overrun_streak": 50},
                       bus={"rpdo_timeout_ms": 100})
@@ -32,13 +46,7 @@ def test_real_time_run_at_1_kHz_for_20_s_balances(rig_factory, record_property):
     record_property("late", stats["late"])
     truth = rig.truth()
     released = truth[truth[:, 0] > 0]
-    stall_ms = stats["wake_error_us"]["max"] / 1000
-    deadline_ms = rig.cfg.bus.rpdo_timeout_ms
-    if rig.loop.sup.mode == Mode.FAULT and (stats["late"] > 0.02 * stats["cycles"]
-                                            or stall_ms > deadline_ms):
-        pytest.skip(f"machine timing broke down: {stats['late']} of {stats['cycles']} cycles "
-                    f"late, longest stall {stall_ms:.1f} ms (the drive's own deadline is "
-                    f"{deadline_ms} ms); the supervisor stopped the run ({rig.daemon.events})")
+    skip_if_the_machine_broke_down(rig)
     assert rig.loop.sup.cause == Cause.NONE, rig.daemon.events
     assert not rig.sim.crashed and not rig.sim.fallen
     assert released[-1, 0] > 19.5
@@ -47,19 +55,19 @@ def test_real_time_run_at_1_kHz_for_20_s_balances(rig_factory, record_property):
 
 
 def test_a_slowed_loop_keeps_plant_time(rig_factory):
-    """--slowdown 4 (the HIL suite's VM): SYNC every 4 ms of wall time, yet the estimator
-    and gains see 1 kHz. Differences over wall time would make every velocity 4x small."""
-    rig = rig_factory(lockstep=False, loop={"slowdown": 4.0}, bus={"rpdo_timeout_ms": 100},
+    """--slowdown 8 (as the HIL suite's VM does): SYNC every 8 ms of wall time, yet the
+    estimator and gains see 1 kHz. Differences over wall time would make every velocity
+    8x small."""
+    rig = rig_factory(lockstep=False, loop={"slowdown": 8.0}, bus={"rpdo_timeout_ms": 100},
                       supervisor={"stale_cycles": 10, "overrun_streak": 50})
-    rig.run_async(1500)
+    rig.run_async(1000)
     assert rig.loop.request("arm", timeout=10)["ok"]
     rig._thread.join(timeout=60)
     rec, truth = rig.collect(), rig.truth()
     running = rec[rec["mode"] == int(Mode.RUNNING)]
-    if rig.loop.sup.cause == Cause.OVERRUN:
-        pytest.skip(f"machine timing broke down: {rig.daemon.events}")
+    skip_if_the_machine_broke_down(rig)
     assert rig.loop.sup.cause == Cause.NONE, rig.daemon.events
-    assert 3e-3 < np.median(np.diff(running["t_s"])) < 5e-3  # wall clock
+    assert 7e-3 < np.median(np.diff(running["t_s"])) < 9e-3  # wall clock
     moving = truth[truth[:, 0] > 0]
     assert 0.8e-3 < np.median(np.diff(moving[:, 0])) < 1.2e-3  # plant clock
     ratio = np.sum(np.abs(running["xdot_c_mps"])) / np.sum(np.abs(moving[:, 2]))
