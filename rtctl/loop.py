@@ -291,15 +291,17 @@ class ControlLoop:
         return got_drive, got_encoder, t_last
 
     # Two SYNCs can come close together after a late cycle: one count over 20 µs would
-    # look like 30 rad/s. The implausibility check sees the motion beyond this many counts.
+    # look like 30 rad/s. The implausibility check sees the motion beyond this many counts,
+    # over at least one period (a reply that crossed into the next cycle is read as that
+    # cycle's: two periods of motion over a gap of microseconds tripped it in a loaded run).
     QUANTIZATION_ALLOWANCE_COUNTS = 2
 
     def _cart(self, counts: int, t: float) -> None:
         xc = self.units.cart_m(counts)
         if self._last_cart_counts is not None and t > self._cart_t:
             beyond = abs(counts - self._last_cart_counts) - self.QUANTIZATION_ALLOWANCE_COUNTS
-            self.slots.cart_speed_mps = max(0, beyond) * self.units.cart_m_per_count / (
-                t - self._cart_t)
+            self.slots.cart_speed_mps = max(0, beyond) * self.units.cart_m_per_count / max(
+                t - self._cart_t, self.period)
         self._last_cart_counts, self._cart_t, self._xc = counts, t, xc
 
     def _stick(self, counts: int, t: float) -> None:
@@ -307,8 +309,8 @@ class ControlLoop:
         if self._last_stick_counts is not None and t > self._stick_t:
             moved = round(abs(th - self._th) / self.units.stick_rad_per_count)
             beyond = moved - self.QUANTIZATION_ALLOWANCE_COUNTS
-            self.slots.stick_rate_radps = max(0, beyond) * self.units.stick_rad_per_count / (
-                t - self._stick_t)
+            self.slots.stick_rate_radps = max(0, beyond) * self.units.stick_rad_per_count / max(
+                t - self._stick_t, self.period)
         self._last_stick_counts, self._stick_t, self._th = counts, t, th
 
     # -- update ----------------------------------------------------------------------------
