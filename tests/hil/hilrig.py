@@ -90,10 +90,12 @@ class HilRig:
         self.wait(lambda s: True, START_S, "the daemon's loop to run")
         self.settle()
 
-    def settle(self, window_s: float = 3.0, late_fraction: float = 0.05) -> None:
-        """Wait out the first seconds of a new process (page faults, a busy guest) until
-        a window of cycles is mostly on time; then clear what that start-up tripped."""
+    def settle(self, window_s: float = 5.0, late_fraction: float = 0.02) -> None:
+        """Wait out the first seconds of a new process (page faults, a busy guest: 10-15 s
+        of mostly late cycles under TCG) until a window of cycles is on time; then clear
+        what that start-up tripped."""
         end = time.monotonic() + 180
+        time.sleep(15.0)
         before = self.status()["loop"]
         while time.monotonic() < end:
             time.sleep(window_s)

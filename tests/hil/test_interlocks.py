@@ -76,10 +76,18 @@ def ready(rig: HilRig, catch: str = "catch") -> None:
 
 
 def arm(rig: HilRig, balance: bool) -> None:
-    assert rig.command("arm")["ok"]
-    if balance:
-        rig.wait(lambda s: s["mode"] == "RUNNING", 30 + 2 * SLOWDOWN, "RUNNING again")
-        rig.wait_plant(0.5, "half a second of balancing")
+    if not balance:
+        assert rig.command("arm")["ok"]
+        return
+    # What is tested here is the reaction to the injected fault; a balance that a stalled
+    # guest spoils before the fault goes in is set up again (test_run tests the balance).
+    for _ in range(3):
+        assert rig.command("arm")["ok"]
+        rig.wait(lambda s: s["mode"] != "ARMED", 30 + 2 * SLOWDOWN, "RUNNING again")
+        if rig.wait_plant(0.5, "half a second of balancing")["mode"] == "RUNNING":
+            return
+        ready(rig)
+    pytest.fail(f"no half second of balancing in three tries\n{rig.tail()}")
 
 
 @pytest.fixture(scope="module")
