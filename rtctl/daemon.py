@@ -188,9 +188,9 @@ class Daemon:
         assert self.loop is not None
         self.rt = enter_realtime(self.cfg.loop.realtime_priority, self.cfg.loop.cpu,
                                  self.realtime_wanted)
-        slow = self.cfg.loop.slowdown
+        slow = self.loop.slowdown
         clock = "lockstep" if self.lockstep else "real time" + (
-            f", slowed {slow:g}x: SYNC every {1e3 * slow / self.rate:g} ms of wall time"
+            f", slowed {slow:g}x: SYNC every {1e3 * self.loop.wall_period:g} ms of wall time"
             if slow != 1 else "")
         self._event(f"loop at {self.rate:g} Hz ({clock}): {self.rt.summary()}")
         freeze_heap()

@@ -72,15 +72,16 @@ class Command:
     args: dict[str, Any] = field(default_factory=dict)
     done: threading.Event = field(default_factory=threading.Event)
     reply: dict[str, Any] = field(default_factory=dict)
-    withdrawn: bool = False
-    taken: bool = False
+    # "pending", then "taken" by the loop or "withdrawn" by a sender that gave up: whichever
+    # comes first, under the lock.
+    state: str = "pending"
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def wait(self, timeout: float) -> dict[str, Any]:
         if not self.done.wait(timeout):
             with self._lock:
-                if not self.taken:
-                    self.withdrawn = True
+                if self.state == "pending":
+                    self.state = "withdrawn"
                     return {"ok": False, "error": f"the loop did not answer within "
                                                   f"{timeout:g} s; the request was withdrawn"}
             self.done.wait()  # the loop has it: a cycle boundary's work, it ends soon
@@ -89,8 +90,9 @@ class Command:
     def take(self) -> bool:
         """The loop's side: claim the command unless its sender has withdrawn it."""
         with self._lock:
-            self.taken = not self.withdrawn
-            return self.taken
+            if self.state == "pending":
+                self.state = "taken"
+            return self.state == "taken"
 
 
 class CycleStats:

@@ -56,10 +56,10 @@ def _steps_from_stdin(sim: Simulator) -> None:
     """One step per line, `FAULT[:name=value,...]` (now) or `FAULT@AT_S...`; a bad line
     is reported and ignored, the run goes on."""
     for n, line in enumerate(sys.stdin, start=1):
-        if not line.strip():
+        text = line.strip()
+        if not text:
             continue
         try:
-            sim.schedule(parse_step(line.strip(), where=f"stdin line {n} {line.strip()!r}",
-                                    now=True))
+            sim.schedule(parse_step(text, where=f"stdin line {n} {text!r}", now=True))
         except ConfigError as exc:
             log.error("%s; ignored", exc)

@@ -11,6 +11,8 @@ import pytest
 
 from .hilrig import SLOWDOWN
 
+VCAN = Path("/sys/class/net/vcan0")
+
 
 def where() -> str:
     return (f"kernel {os.uname().release}, {os.environ.get('RTCTL_HIL_ACCEL', 'host')}, "
@@ -20,7 +22,7 @@ def where() -> str:
 def pytest_report_header(config: pytest.Config) -> str | None:
     if config.getoption("markexpr").strip() != "hil":
         return None  # the default run deselects this suite
-    vcan = "present" if Path("/sys/class/net/vcan0").exists() else "ABSENT"
+    vcan = "present" if VCAN.exists() else "ABSENT"
     return f"rtctl HIL: vcan0 {vcan}; {where()}"
 
 
@@ -28,7 +30,7 @@ def pytest_report_header(config: pytest.Config) -> str | None:
 def vcan_here() -> None:
     """Only where vcan0 and candump exist; under CI (which asked for this suite) their
     absence is a failure, not a skip."""
-    missing = [what for what, ok in (("vcan0", Path("/sys/class/net/vcan0").exists()),
+    missing = [what for what, ok in (("vcan0", VCAN.exists()),
                                      ("candump (can-utils)", shutil.which("candump")))
                if not ok]
     if missing:

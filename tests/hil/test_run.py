@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import socket
 import statistics
 import struct
 import subprocess
@@ -25,6 +24,7 @@ import pytest
 
 from rtctl import gains
 
+from ..zenoh_peer import free_port, zenoh_json5
 from .hilrig import (
     DRIVE_TPDO,
     EMCY_DRIVE,
@@ -45,7 +45,6 @@ LISTENER = ROOT / "tests" / "integration" / "zenoh_listener.py"
 
 @dataclass
 class Run:
-    work: Path
     running: dict[str, Any]
     end: dict[str, Any]
     good: subprocess.CompletedProcess
@@ -58,12 +57,6 @@ class Run:
     after_kill: dict[str, int] = field(default_factory=dict)
     recording: Path | None = None
     log: str = ""  # the daemon's and the simulator's last lines, for a failure's message
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def bad_gain_file(path: Path) -> Path:
@@ -94,14 +87,11 @@ def drive_after_kill() -> dict[str, int]:
 def run(tmp_path_factory) -> Run:
     work = tmp_path_factory.mktemp("run")
     port = free_port()
-    zenoh = json.dumps({"mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
-                        "scouting": {"multicast": {"enabled": False},
-                                     "gossip": {"enabled": False}}})
     dump = Candump(work / "candump.log")
     # The good file comes from our own synthesis, made while the rig starts up.
     synth = subprocess.Popen(rtctl("gains", "synth", "-o", str(work / "K.json")), cwd=ROOT,
                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    rig = HilRig(work, telemetry=zenoh)
+    rig = HilRig(work, telemetry=zenoh_json5(port))
     listener = subprocess.Popen([sys.executable, str(LISTENER), f"tcp/127.0.0.1:{port}",
                                  "sim", "3600", str(work / "heard.json")],
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
@@ -130,7 +120,7 @@ def run(tmp_path_factory) -> Run:
         time.sleep(max(2.0, 0.5 * SLOWDOWN))  # the drive's 20 ms (plant) deadline, and more
         after_kill = drive_after_kill()
         dump.stop()
-        yield Run(work, running, end, good, bad, after_good, after_bad, heard, dump.frames(),
+        yield Run(running, end, good, bad, after_good, after_bad, heard, dump.frames(),
                   killed_at, after_kill, recording, rig.tail(40))
     finally:
         listener.kill()

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -19,19 +18,9 @@ from rtctl.safety import Mode
 from rtctl.telemetry.recorder import read_recording
 from rtctl.telemetry.report import info, plot
 
+from ..zenoh_peer import free_port, zenoh_json5
+
 HERE = Path(__file__).parent
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def zenoh_json5(port: int) -> str:
-    return json.dumps({"mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
-                       "scouting": {"multicast": {"enabled": False},
-                                    "gossip": {"enabled": False}}})
 
 
 def telemetry_rig(rig_factory, tmp_path, port=None, **kw):

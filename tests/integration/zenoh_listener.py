@@ -35,7 +35,7 @@ def main() -> None:
     states = [r for batch in got["state"] for r in batch["records"]]
     with open(out, "w") as f:
         json.dump({"seqs": [r["seq"] for r in states], "x_c_m": [r["x_c_m"] for r in states],
-                   "xPx": [r["xPx"] for r in states], "mode": [r["mode"] for r in states],
+                   "mode": [r["mode"] for r in states],
                    "status": got["status"], "events": got["events"], "gains": replies}, f)
 
 
