@@ -52,11 +52,12 @@ def linear_estimator(kind: str, period_s: float, cutoff_hz: float = 50.0) -> Lin
 class Channel:
     """One encoder: position as read, velocity by difference over the real elapsed time."""
 
-    __slots__ = ("cutoff_hz", "filtered", "last_t", "last_y", "v", "y")
+    __slots__ = ("cutoff_hz", "filtered", "last_t", "last_y", "min_dt", "v", "y")
 
-    def __init__(self, filtered: bool, cutoff_hz: float) -> None:
+    def __init__(self, filtered: bool, cutoff_hz: float, min_dt: float) -> None:
         self.filtered = filtered
         self.cutoff_hz = cutoff_hz
+        self.min_dt = min_dt
         self.y = self.v = 0.0
         self.last_y: float | None = None
         self.last_t = 0.0
@@ -66,6 +67,13 @@ class Channel:
             self.y, self.v, self.last_y, self.last_t = y, 0.0, y, t
             return
         dt = t - self.last_t
+        if dt < self.min_dt:
+            # Two SYNCs close together (a late cycle, then one on time): the device sampled
+            # when each SYNC reached it, a little after the stamp, and over so short a gap
+            # that jitter is most of the difference (x10 velocities seen under load). The
+            # position is taken; the velocity waits for a gap of a period.
+            self.y = y
+            return
         v = (y - self.last_y) / dt
         if self.filtered:
             a = math.exp(-2 * math.pi * self.cutoff_hz * dt)
@@ -79,15 +87,16 @@ class Estimator:
     Each reading is differenced against the last one that arrived, over the time between
     their SYNCs: a missing reading holds the estimate (position and velocity) instead of
     producing a zero and then a doubled velocity, and a late SYNC does not scale the
-    velocity by the jitter. On even SYNCs with no misses this is exactly
-    `linear_estimator`, which is what certify checks.
+    velocity by the jitter; a reading less than half a period after the last one updates
+    the position only. On even SYNCs with no misses this is exactly `linear_estimator`,
+    which is what certify checks.
     """
 
     def __init__(self, kind: str, period_s: float, cutoff_hz: float = 50.0) -> None:
         linear_estimator(kind, period_s, cutoff_hz)  # validates kind
         filtered = kind == "filtered"
-        self.cart = Channel(filtered, cutoff_hz)
-        self.stick = Channel(filtered, cutoff_hz)
+        self.cart = Channel(filtered, cutoff_hz, 0.5 * period_s)
+        self.stick = Channel(filtered, cutoff_hz, 0.5 * period_s)
         self.x = [0.0, 0.0, 0.0, 0.0]
 
     def reset(self) -> None:

@@ -35,6 +35,20 @@ def test_a_missing_reading_holds_the_estimate_and_the_next_spans_two_periods():
     assert est.x[1] == pytest.approx(1.0)  # over 2 ms, not a doubled velocity
 
 
+def test_a_reading_close_behind_the_last_moves_the_position_not_the_velocity():
+    """A late SYNC and then one on time, 0.1 ms apart; the second sampled 0.05 ms after its
+    stamp. Differenced over the stamps, a cart doing 1 m/s would read 1.5 m/s."""
+    est = Estimator("finite_difference", 1e-3)
+    est.update(0.0, 0.0, 0.0)
+    est.update(1.0e-3, 0.0, 1.0e-3)
+    est.update(1.9e-3, 0.0, 1.9e-3)  # late
+    est.update(2.05e-3, 0.0, 2.0e-3)  # on time, sampled a little after its stamp
+    assert est.x[0] == pytest.approx(2.05e-3)
+    assert est.x[1] == pytest.approx(1.0)  # held
+    est.update(3.0e-3, 0.0, 3.0e-3)
+    assert est.x[1] == pytest.approx(1.0)  # over the 1.1 ms since the late reading
+
+
 def test_filtered_derivative_cuts_quantization_chatter():
     """Torque chatter of K* from 10000-count quantization alone, on a slowly moving stick."""
     K = np.array([4.78, 11.38, 21.39, 4.44])
