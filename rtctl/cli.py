@@ -447,8 +447,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="advance one loop period per SYNC instead of following the wall clock")
     m.add_argument("--rate", type=float, metavar="HZ",
                    help="loop rate the lockstep period and physics thread use (default: config)")
-    m.add_argument("--slowdown", type=float, default=1.0, metavar="F",
-                   help="stretch simulated time: F wall seconds per plant second (slow VMs)")
+    m.add_argument("--slowdown", type=float, metavar="F",
+                   help="stretch simulated time: F wall seconds per plant second, with "
+                        "`rtctl run --slowdown F`: for slow VMs (default: [loop] slowdown, 1)")
     m.add_argument("--seconds", type=float, metavar="S",
                    help="stop after S seconds of simulated time (default: run until signalled)")
     m.set_defaults(func=cmd_sim)

@@ -363,3 +363,11 @@ def load_config(path: str | Path | None = None) -> RigConfig:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     cfg = _build(RigConfig, data, str(path))
     return dataclasses.replace(cfg, source=str(path.resolve()))
+
+
+def with_slowdown(cfg: RigConfig, slowdown: float | None) -> RigConfig:
+    """The config with `--slowdown` in place of [loop] slowdown, if one was given (checked
+    like the config's own)."""
+    if slowdown is None:
+        return cfg
+    return dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, slowdown=slowdown))

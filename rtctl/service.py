@@ -17,7 +17,7 @@ import threading
 import can
 import sdnotify
 
-from rtctl.config import load_config
+from rtctl.config import load_config, with_slowdown
 from rtctl.daemon import Daemon
 from rtctl.loop import ControlLoop, stats_line
 
@@ -36,9 +36,7 @@ def watchdog_every_cycles(rate_hz: float) -> int:
 def run_daemon(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s rtctl %(message)s")
     logging.getLogger("canopen").setLevel(logging.WARNING)
-    cfg = load_config(args.config)
-    if args.slowdown is not None:
-        cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, slowdown=args.slowdown))
+    cfg = with_slowdown(load_config(args.config), args.slowdown)
     notifier = sdnotify.SystemdNotifier()
     stop = threading.Event()
 

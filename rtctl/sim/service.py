@@ -10,7 +10,7 @@ import sys
 import threading
 
 from drivers.bus import open_bus
-from rtctl.config import ConfigError, configs_dir, load_config
+from rtctl.config import ConfigError, configs_dir, load_config, with_slowdown
 from rtctl.sim.faults import load_scenario, parse_step
 from rtctl.sim.simulator import Simulator
 
@@ -21,7 +21,8 @@ log = logging.getLogger("rtctl.sim")
 def run_simulator(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s rtctl-sim %(message)s")
     logging.getLogger("canopen").setLevel(logging.WARNING)  # one line per SDO otherwise
-    cfg = load_config(args.config or SIM_CONFIG)
+    # The config's slowdown is the loop's too: one setting keeps sim and daemon together.
+    cfg = with_slowdown(load_config(args.config or SIM_CONFIG), args.slowdown)
     steps = load_scenario(args.scenario) if args.scenario else []
     steps += [parse_step(s) for s in args.fault]
     interface = args.interface or cfg.bus.interface
@@ -33,8 +34,8 @@ def run_simulator(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     sim = Simulator(cfg, bus, lockstep=args.lockstep, rate_hz=args.rate, scenario=steps,
-                    slowdown=args.slowdown)
-    mode = "lockstep" if args.lockstep else f"real time, slowdown {args.slowdown:g}"
+                    slowdown=cfg.loop.slowdown)
+    mode = "lockstep" if args.lockstep else f"real time, slowdown {cfg.loop.slowdown:g}"
     log.info("simulating rig '%s' on %s %s (%s, %d fault step(s)); drive node %d, "
              "encoder node %d", cfg.rig.name, interface, channel, mode, len(steps),
              cfg.bus.drive_node_id, cfg.bus.encoder_node_id)

@@ -45,3 +45,19 @@ def test_sim_bad_fault_is_one_line():
     out, _ = p.communicate(timeout=30)
     assert p.returncode == 2
     assert "unknown fault 'explode'" in out and "Traceback" not in out
+
+
+def test_sim_takes_the_configs_slowdown_and_refuses_a_bad_one(tmp_path):
+    """One [loop] slowdown keeps the sim and the daemon together (the service in a VM)."""
+    config = tmp_path / "slow.toml"
+    config.write_text((ROOT / "configs/sim.toml").read_text().replace(
+        "[loop]\n", "[loop]\nslowdown = 4\n"))
+    p = start("--config", str(config), "--seconds", "0.1")
+    out, _ = p.communicate(timeout=60)
+    assert p.returncode == 0, out
+    assert "real time, slowdown 4" in out
+    assert "stopped at t=0.1" in out  # 0.1 s of plant time, 0.4 s of wall time
+    p = start("--config", str(config), "--slowdown", "0.5")
+    out, _ = p.communicate(timeout=30)
+    assert p.returncode == 2
+    assert "[loop] slowdown must be >= 1" in out and "Traceback" not in out
