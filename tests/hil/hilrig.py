@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -61,15 +62,26 @@ class Candump:
         self.proc.wait(timeout=30)
 
 
+def stalled(status: dict[str, Any]) -> bool:
+    """The supervisor tripped on an overrun streak: the guest stalled the loop for
+    overrun_streak periods. Its reaction was right, but whatever was being tested was not."""
+    return status.get("mode") == "FAULT" and status.get("cause") == "OVERRUN"
+
+
 class HilRig:
-    def __init__(self, work: Path, *, telemetry: str | None) -> None:
-        """telemetry: an inline Zenoh json5 config (with recording), or None for none."""
+    def __init__(self, work: Path, *, telemetry: str | None,
+                 x0: tuple[float, float, float, float] | None = None) -> None:
+        """telemetry: an inline Zenoh json5 config (with recording), or None for none.
+        x0: where the simulator starts (and `catch` puts) the plant, if not the paper's."""
         self.work = work
         self.socket = work / "control.sock"
         self.config = work / "hil.toml"
         tele = (f"[telemetry]\nzenoh_config = '{telemetry}'\nrecord = true\n" if telemetry
                 else "[telemetry]\nenabled = false\n")
         sim_toml = (ROOT / "configs/sim.toml").read_text().split("[telemetry]")[0]
+        if x0 is not None:
+            sim_toml, n = re.subn(r"(?m)^x0 = .*$", f"x0 = {list(x0)}", sim_toml)
+            assert n == 1, "configs/sim.toml has no one x0 line to replace"
         # A slowed VM's scheduler stalls a few % of cycles past their period, in bursts:
         # streaks of 25 late or 10 missing cycles, not 5 and 3, before the supervisor
         # calls it an overrun or a stale encoder. The drive's own deadlines are unchanged.
@@ -126,6 +138,18 @@ class HilRig:
         return subprocess.run(rtctl(*args, "--config", str(self.config), "--socket",
                                     str(self.socket)),
                               cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+    def put_back(self, catch: str = "catch") -> None:
+        """The stick put back by `catch` (a jump of the reading, which the implausibility
+        check sees), the fault reset: IDLE."""
+        self.inject(catch)
+        time.sleep(0.2 * SLOWDOWN)
+        if self.status()["mode"] == "FAULT":
+            end = time.monotonic() + 30 + SLOWDOWN
+            while not (reply := self.command("reset"))["ok"]:  # refused while the cause lasts
+                assert time.monotonic() < end, reply
+                time.sleep(0.5)
+            self.wait(lambda s: s["mode"] == "IDLE", 30 + SLOWDOWN, "IDLE after reset")
 
     def inject(self, step: str) -> None:
         """A fault step into the running simulator: `FAULT[:name=value,...]`, due now."""

@@ -2,11 +2,11 @@
 seen from outside: the daemon's status, the controlword candump saw go to the drive, and
 the torque the drive itself reported afterwards.
 
-One rig for all of them: after each trip the simulator's `catch` puts the stick back at
-x0, the operator's reset and arm follow, and the next fault goes in. Not here (lockstep
-integration tests cover them): the hard track limit (the soft limit trips first by
-design), leaving the certified set and the overrun streak (no fault of the plant makes
-them).
+One rig for all of them, the cart starting at the centre: after each trip the simulator's
+`catch` puts the stick back, the operator's reset and arm follow, and the next fault goes
+in. Not here (lockstep integration tests cover them): the hard track limit (the soft
+limit trips first by design), leaving the certified set and the overrun streak (no fault
+of the plant makes them).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import pytest
 
 from drivers import cia402
 
-from .hilrig import DRIVE_TPDO, RPDO, SLOWDOWN, Candump, HilRig
+from .hilrig import DRIVE_TPDO, RPDO, SLOWDOWN, Candump, HilRig, stalled
 
 pytestmark = pytest.mark.hil
 
@@ -48,10 +48,13 @@ TRIPS = [
     Trip("drive heartbeat lost", "drive_silent:frames=heartbeat,duration_s=0.6",
          "HEARTBEAT_LOST", cia402.CW_DISABLE_VOLTAGE),
     Trip("EMCY", "emcy:code=0x4210", "EMCY", cia402.CW_QUICK_STOP),
-    # Last: its offset on the cart reading stays.
     Trip("soft track limit", "jump:node=drive,counts=-30000,over_s=0.03", "SOFT_TRACK",
-         cia402.CW_QUICK_STOP),
+         cia402.CW_QUICK_STOP, undo="jump:node=drive,counts=30000,over_s=0.03"),
 ]
+# The paper's x0 puts the cart 3 cm from the soft limit, and the balance from there swings
+# toward it: every fault would race the soft limit. Here the cart starts at the centre.
+X0 = (0.0, 0.0, -0.014, 0.128)
+TRIES = 3
 
 
 @dataclass
@@ -60,19 +63,7 @@ class Tripped:
     injected_at: float  # wall clock, as candump stamps frames
     status: dict
     until: float = 0.0
-
-
-def ready(rig: HilRig, catch: str = "catch") -> None:
-    """The stick put back (a jump of the reading, which the implausibility check sees),
-    the fault reset: IDLE."""
-    rig.inject(catch)
-    time.sleep(0.2 * SLOWDOWN)
-    if rig.status()["mode"] == "FAULT":
-        end = time.monotonic() + 30 + SLOWDOWN
-        while not (reply := rig.command("reset"))["ok"]:  # refused while the cause lasts
-            assert time.monotonic() < end, reply
-            time.sleep(0.5)
-        rig.wait(lambda s: s["mode"] == "IDLE", 30 + SLOWDOWN, "IDLE after reset")
+    stalls: int = 0  # tries the guest's stalls spoiled (an OVERRUN trip instead)
 
 
 def arm(rig: HilRig, balance: bool) -> None:
@@ -81,38 +72,48 @@ def arm(rig: HilRig, balance: bool) -> None:
         return
     # What is tested here is the reaction to the injected fault; a balance that a stalled
     # guest spoils before the fault goes in is set up again (test_run tests the balance).
-    for _ in range(3):
+    for _ in range(TRIES):
         assert rig.command("arm")["ok"]
         rig.wait(lambda s: s["mode"] != "ARMED", 30 + 2 * SLOWDOWN, "RUNNING again")
         if rig.wait_plant(0.5, "half a second of balancing")["mode"] == "RUNNING":
             return
-        ready(rig)
-    pytest.fail(f"no half second of balancing in three tries\n{rig.tail()}")
+        rig.put_back()
+    pytest.fail(f"no half second of balancing in {TRIES} tries\n{rig.tail()}")
+
+
+def trip_once(rig: HilRig, trip: Trip) -> Tripped:
+    rig.put_back()
+    if trip.before_arm:
+        rig.put_back(trip.step)
+        at = time.time()
+        arm(rig, balance=False)
+    else:
+        arm(rig, balance=True)
+        at = time.time()
+        rig.inject(trip.step)
+    status = rig.wait(lambda s: s["mode"] == "FAULT", 30 + 2 * SLOWDOWN, f"{trip.name} to trip")
+    time.sleep(0.3 * SLOWDOWN)  # the drive's reaction, on the bus
+    if trip.undo:
+        rig.inject(trip.undo)
+    return Tripped(trip, at, status, until=time.time())
 
 
 @pytest.fixture(scope="module")
 def tripped(tmp_path_factory):
     work = tmp_path_factory.mktemp("interlocks")
     dump = Candump(work / "candump.log")
-    rig = HilRig(work, telemetry=None)
+    rig = HilRig(work, telemetry=None, x0=X0)
     try:
         out = []
         for trip in TRIPS:
-            ready(rig)
-            if trip.before_arm:
-                ready(rig, trip.step)
-                at = time.time()
-                arm(rig, balance=False)
-            else:
-                arm(rig, balance=True)
-                at = time.time()
-                rig.inject(trip.step)
-            status = rig.wait(lambda s: s["mode"] == "FAULT", 30 + 2 * SLOWDOWN,
-                              f"{trip.name} to trip")
-            time.sleep(0.3 * SLOWDOWN)  # the drive's reaction, on the bus
-            if trip.undo:
-                rig.inject(trip.undo)
-            out.append(Tripped(trip, at, status, until=time.time()))
+            # A stall of the guest that trips the overrun streak first is the machine, not
+            # the fault under test: that try is done again (and counted).
+            for stalls in range(TRIES):
+                t = trip_once(rig, trip)
+                t.stalls = stalls
+                if not stalled(t.status):
+                    break
+            out.append(t)
         dump.stop()
         frames = dump.frames()
         yield {t.trip.name: (t, [f for f in frames if t.injected_at <= f[0] < t.until])
@@ -126,6 +127,9 @@ def tripped(tmp_path_factory):
 @pytest.mark.parametrize("name", [t.name for t in TRIPS])
 def test_interlock_trips_and_the_drive_stops(tripped, name):
     t, frames = tripped[name]
+    if t.stalls:
+        print(f"{name}: {t.stalls} tr{'y' if t.stalls == 1 else 'ies'} before this one ended "
+              "on OVERRUN (the guest stalled); done again")
     assert t.status["cause"] == t.trip.cause, t.status
     seen = {hex(c): sum(1 for _, cob, _ in frames if cob == c) for c in {f[1] for f in frames}}
     # The first RPDO that is none of arming's (shutdown, switch on, enable) is the reaction.

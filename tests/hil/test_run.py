@@ -36,10 +36,12 @@ from .hilrig import (
     Candump,
     HilRig,
     rtctl,
+    stalled,
 )
 
 pytestmark = pytest.mark.hil
 BALANCE_S = 20.0
+TRIES = 2
 LISTENER = ROOT / "tests" / "integration" / "zenoh_listener.py"
 
 
@@ -57,6 +59,7 @@ class Run:
     after_kill: dict[str, int] = field(default_factory=dict)
     recording: Path | None = None
     log: str = ""  # the daemon's and the simulator's last lines, for a failure's message
+    stalls: int = 0  # tries the guest's stalls spoiled (an OVERRUN trip)
 
 
 def bad_gain_file(path: Path) -> Path:
@@ -66,6 +69,15 @@ def bad_gain_file(path: Path) -> Path:
     doc["sha256"] = gains.canonical_hash(doc)
     path.write_text(json.dumps(doc))
     return path
+
+
+def install_good_and_bad(rig: HilRig, work: Path) -> tuple:
+    """Our synthesized K.json, then a bad file, into the running daemon: (both CLI results,
+    the status after each)."""
+    good = rig.cli("gains", "install", str(work / "K.json"))
+    after_good = rig.status()
+    bad = rig.cli("gains", "install", str(bad_gain_file(work / "bad.json")))
+    return good, bad, after_good, rig.status()
 
 
 def drive_after_kill() -> dict[str, int]:
@@ -100,16 +112,23 @@ def run(tmp_path_factory) -> Run:
         synth_out, _ = synth.communicate(timeout=START_S)
         assert synth.returncode == 0, synth_out
         time.sleep(2.0)  # the subscription reaches the rig's Zenoh peer
-        assert rig.command("arm")["ok"]
-        running = rig.wait(lambda s: s["mode"] != "ARMED", 60 * SLOWDOWN, "RUNNING")
-        start = running["cycle"]
-        rig.wait_plant(2.0, "2 s of balancing")
-        good = rig.cli("gains", "install", str(work / "K.json"))
-        after_good = rig.status()
-        bad = rig.cli("gains", "install", str(bad_gain_file(work / "bad.json")))
-        after_bad = rig.status()
-        end = rig.wait(lambda s: s["cycle"] - start >= BALANCE_S * 1000 or s["mode"] != "RUNNING",
-                       BALANCE_S * SLOWDOWN * 3 + 120, f"{BALANCE_S:g} s of plant time")
+        installs = None
+        # A stall of the guest that trips the overrun streak is the machine, not the
+        # balance: the stick is put back at x0 and the run done again (and counted).
+        for stalls in range(TRIES):
+            if stalls:
+                rig.put_back()
+            assert rig.command("arm")["ok"]
+            running = rig.wait(lambda s: s["mode"] != "ARMED", 60 * SLOWDOWN, "RUNNING")
+            start = running["cycle"]
+            if rig.wait_plant(2.0, "2 s of balancing")["mode"] == "RUNNING" and not installs:
+                installs = install_good_and_bad(rig, work)
+            end = rig.wait(lambda s, start=start: s["cycle"] - start >= BALANCE_S * 1000
+                           or s["mode"] != "RUNNING",
+                           BALANCE_S * SLOWDOWN * 3 + 120, f"{BALANCE_S:g} s of plant time")
+            if not stalled(end):
+                break
+        assert installs, f"every try stalled before the gain files went in\n{rig.tail()}"
         listener.stdin.close()
         listener.wait(timeout=120)
         heard = json.loads((work / "heard.json").read_text())
@@ -120,8 +139,8 @@ def run(tmp_path_factory) -> Run:
         time.sleep(max(2.0, 0.5 * SLOWDOWN))  # the drive's 20 ms (plant) deadline, and more
         after_kill = drive_after_kill()
         dump.stop()
-        yield Run(running, end, good, bad, after_good, after_bad, heard, dump.frames(),
-                  killed_at, after_kill, recording, rig.tail(40))
+        yield Run(running, end, *installs, heard, dump.frames(), killed_at, after_kill,
+                  recording, rig.tail(40), stalls)
     finally:
         listener.kill()
         if dump.proc.poll() is None:
@@ -138,6 +157,9 @@ def test_balances_20_s_inside_the_track_and_ends_inside_the_ellipsoid(run):
     assert len(xc) > 0.9 * BALANCE_S * 1000
     assert max(abs(x) for x in xc) < 0.15
     assert run.end["xPx"] <= 1.0  # x'Px <= 1: inside the certified ellipsoid
+    if run.stalls:
+        print(f"{run.stalls} earlier tr{'y' if run.stalls == 1 else 'ies'} ended on OVERRUN "
+              "(the guest stalled); the run was done again")
     print(f"balanced {len(xc) / 1000:.1f} s of plant time: max |x_c| "
           f"{max(abs(x) for x in xc):.4f} m, x'Px at the end {run.end['xPx']:.3f}")
 
