@@ -63,7 +63,8 @@ def test_install_puts_everything_in_place_and_uninstall_removes_it(tmp_path):
     inst = [str(ROOT / "tools" / "install"), "--root", str(root), "--no-deps"]
     assert subprocess.run(inst, capture_output=True, timeout=300).returncode == 0
     for rel in ("opt/rtctl/venv/bin/rtctl", "etc/rtctl/rig.toml", "etc/rtctl/gains/paper.json",
-                "etc/systemd/network/80-rtctl-can0.network", "usr/lib/sysusers.d/rtctl.conf"):
+                "etc/systemd/network/80-rtctl-can0.network", "usr/lib/sysusers.d/rtctl.conf",
+                "etc/udev/rules.d/60-rtctl-cpu-dma-latency.rules"):
         assert (root / rel).exists(), rel
     r = subprocess.run([str(root / "opt/rtctl/venv/bin/rtctl"), "gains", "verify",
                         str(root / "etc/rtctl/gains/paper.json"), "--no-margin"],
