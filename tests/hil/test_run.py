@@ -10,7 +10,6 @@ from __future__ import annotations
 import itertools
 import json
 import statistics
-import struct
 import subprocess
 import sys
 import time
@@ -18,12 +17,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import can
-import canopen
 import pytest
 
 from rtctl import gains
 
+from ..drive_sdo import drive_word
 from ..zenoh_peer import free_port, zenoh_json5
 from .hilrig import (
     DRIVE_TPDO,
@@ -80,21 +78,6 @@ def install_good_and_bad(rig: HilRig, work: Path) -> tuple:
     return good, bad, after_good, rig.status()
 
 
-def drive_after_kill() -> dict[str, int]:
-    """Ask the simulated drive itself, by SDO, what it does once the master is gone."""
-    net = canopen.Network(can.Bus(interface="socketcan", channel="vcan0"))
-    net.connect()
-    try:
-        drive = canopen.RemoteNode(1, canopen.ObjectDictionary())
-        net.add_node(drive)
-        drive.sdo.RESPONSE_TIMEOUT = 10.0
-        (torque,) = struct.unpack("<h", drive.sdo.upload(0x6077, 0))
-        (sw,) = struct.unpack("<H", drive.sdo.upload(0x6041, 0))
-        return {"torque_per_mille": torque, "statusword": sw}
-    finally:
-        net.disconnect()
-
-
 @pytest.fixture(scope="module")
 def run(tmp_path_factory) -> Run:
     work = tmp_path_factory.mktemp("run")
@@ -137,7 +120,7 @@ def run(tmp_path_factory) -> Run:
         rig.daemon.kill()  # SIGKILL: no controlled stop, nothing said to the drive
         rig.daemon.wait()
         time.sleep(max(2.0, 0.5 * SLOWDOWN))  # the drive's 20 ms (plant) deadline, and more
-        after_kill = drive_after_kill()
+        after_kill = drive_word()  # asked by SDO, once the master is gone
         dump.stop()
         yield Run(running, end, *installs, heard, dump.frames(), killed_at, after_kill,
                   recording, rig.tail(40), stalls)

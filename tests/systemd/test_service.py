@@ -13,18 +13,16 @@ from __future__ import annotations
 import json
 import os
 import re
-import struct
 import subprocess
 import time
 from pathlib import Path
 
-import can
-import canopen
 import pytest
 
 from drivers import cia402
 
 from ..conftest import ROOT
+from ..drive_sdo import drive_word
 
 pytestmark = pytest.mark.systemd
 SLOWDOWN = float(os.environ.get("RTCTL_HIL_SLOWDOWN", "1"))
@@ -102,21 +100,6 @@ def wait_unit(pred, timeout_s: float, what: str) -> str:
     pytest.fail(f"timed out after {timeout_s:g} s waiting for {what}: STATUS={text!r}")
 
 
-def drive() -> dict[str, int]:
-    """The simulated drive's own word, by SDO: statusword and torque actual."""
-    net = canopen.Network(can.Bus(interface="socketcan", channel="vcan0"))
-    net.connect()
-    try:
-        node = canopen.RemoteNode(1, canopen.ObjectDictionary())
-        net.add_node(node)
-        node.sdo.RESPONSE_TIMEOUT = 10.0
-        (sw,) = struct.unpack("<H", node.sdo.upload(0x6041, 0))
-        (torque,) = struct.unpack("<h", node.sdo.upload(0x6077, 0))
-        return {"statusword": sw, "torque_per_mille": torque}
-    finally:
-        net.disconnect()
-
-
 @pytest.fixture(scope="module")
 def service():
     assert any(WHEELS.glob("numpy-*.whl")), (
@@ -156,7 +139,7 @@ def service():
         out["watchdog_status"] = wait_unit(lambda t: "RUNNING" in t or "FAULT" in t,
                                            3 * SLOWDOWN + 60, "a ping from the armed loop")
         out["before_stop"] = status()
-        out["drive_running"] = drive()
+        out["drive_running"] = drive_word()
         t0 = time.monotonic()
         out["stop"] = sh("systemctl", "stop", "rtctl.service", check=False,
                          timeout=60 + 20 * SLOWDOWN)
@@ -164,7 +147,7 @@ def service():
         out["after"] = {p: prop("rtctl.service", p)
                         for p in ("ActiveState", "Result", "ExecMainStatus", "NRestarts")}
         out["journal"] = journal("rtctl.service")
-        out["drive_stopped"] = drive()
+        out["drive_stopped"] = drive_word()
         yield out
     finally:
         sh("systemctl", "stop", "rtctl.service", "rtctl-sim.service", check=False)
