@@ -24,6 +24,8 @@ import pytest
 
 from rtctl import control
 
+from ..steady_loop import wait_for_steady_loop
+
 ROOT = Path(__file__).resolve().parent.parent.parent
 PAPER_GAINS = ROOT / "configs" / "gains" / "paper.json"
 SLOWDOWN = float(os.environ.get("RTCTL_HIL_SLOWDOWN", "1"))
@@ -102,20 +104,9 @@ class HilRig:
         self.wait(lambda s: True, START_S, "the daemon's loop to run")
         self.settle()
 
-    def settle(self, window_s: float = 5.0, late_fraction: float = 0.02) -> None:
-        """Wait out the first seconds of a new process (page faults, a busy guest: 10-15 s
-        of mostly late cycles under TCG) until a window of cycles is on time; then clear
-        what that start-up tripped."""
-        end = time.monotonic() + 180
-        time.sleep(15.0)
-        before = self.status()["loop"]
-        while time.monotonic() < end:
-            time.sleep(window_s)
-            now = self.status()["loop"]
-            cycles, late = now["cycles"] - before["cycles"], now["late"] - before["late"]
-            if cycles > 0 and late <= late_fraction * cycles:
-                break
-            before = now
+    def settle(self) -> None:
+        """Wait out the new processes' first seconds, then clear what they tripped."""
+        wait_for_steady_loop(self.status)
         if self.status()["mode"] == "FAULT":
             assert self.command("reset")["ok"], self.tail()
         self.wait(lambda s: s["mode"] == "IDLE", 60, "IDLE once the loop has settled")

@@ -23,6 +23,7 @@ from drivers import cia402
 
 from ..conftest import ROOT
 from ..drive_sdo import drive_word
+from ..steady_loop import wait_for_steady_loop
 
 pytestmark = pytest.mark.systemd
 SLOWDOWN = float(os.environ.get("RTCTL_HIL_SLOWDOWN", "1"))
@@ -129,7 +130,8 @@ def service():
         out["active"] = prop("rtctl.service", "ActiveState")
         out["idle"] = wait_status(lambda s: s["mode"] in ("IDLE", "FAULT"), 60 * SLOWDOWN,
                                   "the loop to run")
-        if out["idle"]["mode"] == "FAULT":  # the slow start-up's late cycles
+        wait_for_steady_loop(status)  # arming into the start-up's late cycles overruns
+        if status()["mode"] == "FAULT":  # what the slow start-up tripped
             sh(RTCTL, "reset", "--config", str(ETC / "sim.toml"), timeout=300)
         sh(RTCTL, "arm", "--config", str(ETC / "sim.toml"), timeout=300)
         out["armed"] = wait_status(lambda s: s["mode"] not in ("IDLE", "ARMED"), 60 * SLOWDOWN,

@@ -1,0 +1,24 @@
+"""Waiting out a new daemon's first seconds in a slow guest (the HIL and systemd tests)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+
+def wait_for_steady_loop(status: Callable[[], dict[str, Any]], window_s: float = 5.0,
+                         late_fraction: float = 0.02, first_s: float = 15.0,
+                         limit_s: float = 180.0) -> None:
+    """Until a window of the loop's cycles is on time: a new process's first seconds (page
+    faults, imports over 9p: 10-15 s of mostly late cycles under TCG) are no time to arm."""
+    end = time.monotonic() + limit_s
+    time.sleep(first_s)
+    before = status()["loop"]
+    while time.monotonic() < end:
+        time.sleep(window_s)
+        now = status()["loop"]
+        cycles, late = now["cycles"] - before["cycles"], now["late"] - before["late"]
+        if cycles > 0 and late <= late_fraction * cycles:
+            return
+        before = now
