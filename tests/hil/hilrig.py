@@ -70,6 +70,26 @@ def stalled(status: dict[str, Any]) -> bool:
     return status.get("mode") == "FAULT" and status.get("cause") == "OVERRUN"
 
 
+# The paper's x0 with the cart at the centre: from x0 itself the cart sits 13 mm inside the
+# soft limit's predicted stop, which every other test's fault would race.
+CENTRED_X0 = (0.0, 0.0, -0.014, 0.128)
+
+
+def for_a_slow_guest(sim_toml: str, x0: tuple[float, float, float, float] | None = None
+                     ) -> str:
+    """A sim.toml's text as the slowed guest runs it (HIL rig and systemd service alike):
+    the supervisor's streak tolerances, and x0 in place of the paper's if given."""
+    if x0 is not None:
+        sim_toml, n = re.subn(r"(?m)^x0 = .*$", f"x0 = {list(x0)}", sim_toml)
+        assert n == 1, "the sim config has no one x0 line to replace"
+    if SLOWDOWN > 1:
+        # A slowed VM's scheduler stalls a few % of cycles past their period, in bursts:
+        # streaks of 25 late or 10 missing cycles, not 5 and 3, before the supervisor
+        # calls it an overrun or a stale encoder. The drive's own deadlines are unchanged.
+        sim_toml += "\n[supervisor]\noverrun_streak = 25\nstale_cycles = 10\n"
+    return sim_toml
+
+
 class HilRig:
     def __init__(self, work: Path, *, telemetry: str | None,
                  x0: tuple[float, float, float, float] | None = None) -> None:
@@ -81,14 +101,7 @@ class HilRig:
         tele = (f"[telemetry]\nzenoh_config = '{telemetry}'\nrecord = true\n" if telemetry
                 else "[telemetry]\nenabled = false\n")
         sim_toml = (ROOT / "configs/sim.toml").read_text().split("[telemetry]")[0]
-        if x0 is not None:
-            sim_toml, n = re.subn(r"(?m)^x0 = .*$", f"x0 = {list(x0)}", sim_toml)
-            assert n == 1, "configs/sim.toml has no one x0 line to replace"
-        # A slowed VM's scheduler stalls a few % of cycles past their period, in bursts:
-        # streaks of 25 late or 10 missing cycles, not 5 and 3, before the supervisor
-        # calls it an overrun or a stale encoder. The drive's own deadlines are unchanged.
-        slow = "[supervisor]\noverrun_streak = 25\nstale_cycles = 10\n" if SLOWDOWN > 1 else ""
-        self.config.write_text(sim_toml + slow + tele)
+        self.config.write_text(for_a_slow_guest(sim_toml, x0) + tele)
         self.sim_log, self.daemon_log = work / "sim.log", work / "daemon.log"
         self._logs = [open(self.sim_log, "w"), open(self.daemon_log, "w")]  # noqa: SIM115
         # The simulated devices answer a SYNC within microseconds on a rig: real-time

@@ -19,7 +19,7 @@ import pytest
 
 from drivers import cia402
 
-from .hilrig import DRIVE_TPDO, RPDO, SLOWDOWN, Candump, HilRig, stalled
+from .hilrig import CENTRED_X0, DRIVE_TPDO, RPDO, SLOWDOWN, Candump, HilRig, stalled
 
 pytestmark = pytest.mark.hil
 
@@ -51,9 +51,6 @@ TRIPS = [
     Trip("soft track limit", "jump:node=drive,counts=-30000,over_s=0.03", "SOFT_TRACK",
          cia402.CW_QUICK_STOP, undo="jump:node=drive,counts=30000,over_s=0.03"),
 ]
-# The paper's x0 puts the cart 3 cm from the soft limit, and the balance from there swings
-# toward it: every fault would race the soft limit. Here the cart starts at the centre.
-X0 = (0.0, 0.0, -0.014, 0.128)
 TRIES = 3
 
 
@@ -102,7 +99,7 @@ def trip_once(rig: HilRig, trip: Trip) -> Tripped:
 def tripped(tmp_path_factory):
     work = tmp_path_factory.mktemp("interlocks")
     dump = Candump(work / "candump.log")
-    rig = HilRig(work, telemetry=None, x0=X0)
+    rig = HilRig(work, telemetry=None, x0=CENTRED_X0)
     try:
         out = []
         for trip in TRIPS:

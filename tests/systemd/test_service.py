@@ -15,7 +15,9 @@ import os
 import re
 import subprocess
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 import pytest
 
@@ -23,14 +25,15 @@ from drivers import cia402
 
 from ..conftest import ROOT
 from ..drive_sdo import drive_word
+from ..hil.hilrig import CENTRED_X0, SLOWDOWN, for_a_slow_guest
 from ..steady_loop import wait_for_steady_loop
 
 pytestmark = pytest.mark.systemd
-SLOWDOWN = float(os.environ.get("RTCTL_HIL_SLOWDOWN", "1"))
 WHEELS = Path(os.environ.get("RTCTL_WHEELS", ROOT / "build" / "wheels"))
 RTCTL = "/opt/rtctl/venv/bin/rtctl"
 ETC = Path("/etc/rtctl")
 DROPIN = Path("/etc/systemd/system/rtctl.service.d/slowdown.conf")
+T = TypeVar("T")
 
 
 def sh(*cmd: str, timeout: float = 600, check: bool = True, **kw) -> subprocess.CompletedProcess:
@@ -54,15 +57,20 @@ def status() -> dict:
     return json.loads(r.stdout) if r.returncode == 0 else {"ok": False, "error": r.stderr}
 
 
-def wait_status(pred, timeout_s: float, what: str) -> dict:
-    end, last = time.monotonic() + timeout_s, {}
+def wait_for(read: Callable[[], T], pred: Callable[[T], bool], timeout_s: float,
+             what: str) -> T:
+    end, last = time.monotonic() + timeout_s, None
     while time.monotonic() < end:
-        last = status()
-        if last.get("ok") and pred(last):
+        last = read()
+        if pred(last):
             return last
         time.sleep(2.0)
-    pytest.fail(f"timed out after {timeout_s:g} s waiting for {what}: {last}\n"
+    pytest.fail(f"timed out after {timeout_s:g} s waiting for {what}: {last!r}\n"
                 f"{journal('rtctl.service')[-3000:]}")
+
+
+def wait_status(pred: Callable[[dict], bool], timeout_s: float, what: str) -> dict:
+    return wait_for(status, lambda s: s.get("ok") and pred(s), timeout_s, what)
 
 
 def slowed_config() -> None:
@@ -71,12 +79,8 @@ def slowed_config() -> None:
     simulated cart starts."""
     text = (ETC / "sim.toml").read_text()
     text = text.replace("[loop]\n", f"[loop]\nslowdown = {SLOWDOWN:g}\n", 1)
-    # The cart at the centre: the paper's x0 (3 cm from the soft limit) is the HIL suite's.
-    text, n = re.subn(r"(?m)^x0 = .*$", "x0 = [0.0, 0.0, -0.014, 0.128]", text)
-    assert n == 1, text
-    if SLOWDOWN > 1:
-        text += "\n[supervisor]\noverrun_streak = 25\nstale_cycles = 10\n"
-    (ETC / "sim.toml").write_text(text)
+    # The cart at the centre: the paper's x0 is the HIL suite's balance.
+    (ETC / "sim.toml").write_text(for_a_slow_guest(text, CENTRED_X0))
     DROPIN.parent.mkdir(parents=True, exist_ok=True)
     DROPIN.write_text(f"[Service]\nWatchdogSec={2 * SLOWDOWN:g}s\nTimeoutStartSec="
                       f"{max(90, 30 * SLOWDOWN):g}s\nTimeoutStopSec={10 * SLOWDOWN:g}s\n")
@@ -89,16 +93,6 @@ def own_account_files() -> None:
     for f in ("/etc/passwd", "/etc/shadow", "/etc/group", "/etc/gshadow"):
         if sh("mountpoint", "-q", f, check=False).returncode == 0:
             sh("umount", f)
-
-
-def wait_unit(pred, timeout_s: float, what: str) -> str:
-    end, text = time.monotonic() + timeout_s, ""
-    while time.monotonic() < end:
-        text = prop("rtctl.service", "StatusText")
-        if pred(text):
-            return text
-        time.sleep(2.0)
-    pytest.fail(f"timed out after {timeout_s:g} s waiting for {what}: STATUS={text!r}")
 
 
 @pytest.fixture(scope="module")
@@ -138,8 +132,9 @@ def service():
                                    "RUNNING")
         # The loop's next WATCHDOG=1 brings its STATUS= line, now RUNNING (pings come every
         # WatchdogSec/2 of wall time).
-        out["watchdog_status"] = wait_unit(lambda t: "RUNNING" in t or "FAULT" in t,
-                                           3 * SLOWDOWN + 60, "a ping from the armed loop")
+        out["watchdog_status"] = wait_for(lambda: prop("rtctl.service", "StatusText"),
+                                          lambda t: "RUNNING" in t or "FAULT" in t,
+                                          3 * SLOWDOWN + 60, "a ping from the armed loop")
         out["before_stop"] = status()
         out["drive_running"] = drive_word()
         t0 = time.monotonic()
