@@ -12,6 +12,7 @@ import pytest
 
 from drivers import cia402
 from rtctl.safety import Cause, Mode
+from rtctl.telemetry.ring import FLAG_ENCODER_MISSING
 
 QUICK_STOP, DISABLE = cia402.CW_QUICK_STOP, cia402.CW_DISABLE_VOLTAGE
 
@@ -76,6 +77,20 @@ def test_one_missing_encoder_tpdo_is_held_and_counted(rig_factory):
     records = running(rig, 300)
     assert (records["mode"][-100:] == Mode.RUNNING).all()
     assert rig.loop.stats.encoder_missing == 1
+
+
+def test_a_burst_of_missing_encoder_tpdos_zeroes_the_torque_and_keeps_the_balance(rig_factory):
+    # Fifteen misses in a row under a stale limit of 20 (a slowed guest's kind of
+    # tolerance). Fed back, a fresh cart with a frozen stick is a loop of the cart alone,
+    # which K makes unstable: the cart ran away to the soft limit within 12 misses. No
+    # fresh state, no torque: the stick hardly moves in 15 ms.
+    rig = rig_factory(faults=("drop@0.3:count=15",), supervisor={"stale_cycles": 20})
+    records = running(rig, 600)
+    assert (records["mode"][-300:] == Mode.RUNNING).all()
+    missing = np.nonzero(records["flags"] & FLAG_ENCODER_MISSING)[0]
+    assert len(missing) == 15 and (np.diff(missing) == 1).all()
+    assert (records["torque_cmd_Nm"][missing] == 0.0).all()
+    assert np.abs(records["xdot_c_mps"][missing]).max() < 0.1
 
 
 def test_encoder_stale_quick_stops_and_reset_works_once_it_is_back(rig_factory):
