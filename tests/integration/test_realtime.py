@@ -11,7 +11,6 @@ the controller.
 
 from __future__ import annotations
 
-import threading
 import time
 
 import numpy as np
@@ -100,19 +99,24 @@ def test_a_slowed_loop_keeps_plant_time(rig_factory):
 
 def test_a_stalled_loop_trips_the_overrun_interlock(rig_factory):
     rig = rig_factory(lockstep=False)
+    stalled_at: list[int] = []
+
+    # The loop's own thread blocked for 50 periods, as a stuck sd_notify would block it,
+    # while the simulated devices go on. (A thread hogging the GIL starved the devices
+    # too, and 1 run in 8 rightly tripped ENCODER_STALE first: 3 cycles on time without
+    # replies.)
+    def stuck_watchdog(loop) -> None:
+        if loop.sup.mode == Mode.RUNNING and not stalled_at:
+            stalled_at.append(loop.k)
+            time.sleep(50 * loop.wall_period)
+
+    rig.loop.watchdog, rig.loop.watchdog_every = stuck_watchdog, 100
     rig.run_async()
     assert rig.loop.request("arm", timeout=10)["ok"]
-    time.sleep(0.3)
-
-    def hog() -> None:  # a Python thread that never blocks: it takes the GIL from the loop
-        end = time.monotonic() + 0.5
-        while time.monotonic() < end:
-            pass
-
-    t = threading.Thread(target=hog)
-    t.start()
-    t.join()
-    time.sleep(0.2)
+    end = time.monotonic() + 10
+    while rig.loop.sup.mode != Mode.FAULT and time.monotonic() < end:
+        time.sleep(0.05)
+    assert stalled_at, "never RUNNING"
     assert rig.loop.sup.mode == Mode.FAULT
     assert rig.loop.sup.cause == Cause.OVERRUN
     assert rig.loop.stats.skipped >= 5
