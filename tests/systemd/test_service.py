@@ -144,6 +144,7 @@ def service():
         out["after"] = {p: prop("rtctl.service", p)
                         for p in ("ActiveState", "Result", "ExecMainStatus", "NRestarts")}
         out["journal"] = journal("rtctl.service")
+        out["sim_journal"] = journal("rtctl-sim.service")
         out["drive_stopped"] = drive_word()
         yield out
     finally:
@@ -206,10 +207,16 @@ def test_systemctl_stop_is_a_controlled_stop_and_the_drive_ends_disabled(service
     j = service["journal"]
     assert "event=signal signal=SIGTERM action=controlled_stop" in j
     assert re.search(r"loop stopped after \d+ cycles in IDLE", j), j[-2000:]
+    # The controlled stop's shutdown, as the drive logged it: power stage off, no quick stop.
+    assert "CiA 402 OPERATION ENABLED -> READY TO SWITCH ON (shutdown)" in \
+        service["sim_journal"], service["sim_journal"][-2000:]
+    # Asked afterwards: no torque, power stage still off. Once the master has been silent
+    # for its heartbeat time (300 ms of plant time, 6 s of wall time here; one CI run's stop
+    # took 11 s) the drive's own reaction takes it on to SWITCH ON DISABLED.
     d = service["drive_stopped"]
     assert d["torque_per_mille"] == 0
-    # The controlled stop's shutdown: the power stage off, the drive waiting to be enabled.
-    assert cia402.power_state(d["statusword"]) == "READY TO SWITCH ON", hex(d["statusword"])
+    assert cia402.power_state(d["statusword"]) in ("READY TO SWITCH ON", "SWITCH ON DISABLED"
+                                                   ), hex(d["statusword"])
 
 
 def test_uninstall_takes_it_away_again(service):
