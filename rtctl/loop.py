@@ -4,10 +4,10 @@ t_k = t_0 + kT·S on CLOCK_MONOTONIC (S, the slowdown, is 1 on a rig; a slow VM 
 wall-clock period while the estimator and the supervisor keep plant time kT): sleep to
 `spin_us` before the deadline, spin the rest; SYNC goes out (or, with the kernel's
 broadcast manager, comes in); the TPDOs are read within a budget, a missing one is held
-by the estimator and counted, and its cycle's torque is zero; the estimator, u = Kx and
-the supervisor run on plain floats; the RPDO goes out; the cycle's record goes into the
-telemetry ring. In lockstep (tests, the fast demo)
-the clock is kT and nothing sleeps.
+by the estimator and counted (a cycle with only one of the two commands zero torque); the
+estimator, u = Kx and the supervisor run on plain floats; the RPDO goes out; the cycle's
+record goes into the telemetry ring. In lockstep (tests, the fast demo) the clock is kT
+and nothing sleeps.
 
 Commands from the control socket and gain swaps arrive on a queue and are taken at the
 cycle boundary, after the RPDO, so they never delay one.
@@ -336,13 +336,15 @@ class ControlLoop:
         g = self.gains
         K, P = g.K, g.P
         u = K[0] * x[0] + K[1] * x[1] + K[2] * x[2] + K[3] * x[3]
-        if not (got_drive and got_encoder):
-            # No fresh state, no feedback: zero torque this cycle. Fed back, a moving cart
-            # with a frozen stick is the cart's loop alone, which K makes unstable (x1.35 a
-            # cycle: ten misses ran the cart into the soft limit); the last torque held
-            # instead saturated at the limit when the readings came back (random bursts of
-            # misses in lockstep: 4 of 4 runs balanced with zero, 3 with the hold, 1 with
-            # the partial state). Past stale_cycles the supervisor stops the drive.
+        if got_drive != got_encoder:
+            # Half a fresh state is no state to feed back: zero torque this cycle. A moving
+            # cart with a frozen stick is the cart's loop alone, which K makes unstable
+            # (x1.35 a cycle: ten misses ran the cart into the soft limit); holding the last
+            # torque instead saturated at the limit when the readings came back (random
+            # bursts of one device's misses in lockstep: 4 of 4 runs balanced with zero, 3
+            # with the hold, 1 with the half state). With both missing (a late cycle) the
+            # estimate is the last one whole, and K x̂ its torque again, as the drive itself
+            # would keep it. Past stale_cycles the supervisor stops the drive.
             u = 0.0
         xPx = 0.0
         for i in range(4):
