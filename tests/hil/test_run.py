@@ -153,7 +153,8 @@ def test_balances_20_s_inside_the_track_and_ends_inside_the_ellipsoid(run):
 def test_a_good_gain_file_goes_in_while_running_and_a_bad_one_changes_nothing(run):
     assert run.good.returncode == 0, run.good.stderr
     assert "installed as version 2" in run.good.stdout
-    assert run.after_good["gains_version"] == 2 and run.after_good["mode"] == "RUNNING"
+    assert run.after_good["gains_version"] == 2 and run.after_good["mode"] == "RUNNING", (
+        run.after_good)
     assert run.bad.returncode == 1
     assert "refused" in run.bad.stderr and "(10) vertex" in run.bad.stderr, run.bad.stderr
     assert run.after_bad["gains_version"] == 2 and run.after_bad["mode"] == "RUNNING"
