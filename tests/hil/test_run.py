@@ -96,9 +96,9 @@ def run(tmp_path_factory) -> Run:
         time.sleep(2.0)  # the subscription reaches the rig's Zenoh peer
         installs, spoiled = None, []
         # In the first second from x0 the predicted stop is 11 mm inside the soft limit,
-        # and the slowed guest's timing (a stall: OVERRUN; a reply read behind the next
-        # SYNC: a false velocity, SOFT_TRACK) can trip it. The supervisor is right to, and
-        # the run is done again from x0, up to TRIES times; the causes are printed.
+        # and the slowed guest's timing (a stall: OVERRUN; late bursts early on: SOFT_TRACK)
+        # can trip it. The supervisor is right to, and the run is done again from x0, up to
+        # TRIES times; the causes are printed.
         for _ in range(TRIES):
             if spoiled:
                 rig.put_back()

@@ -124,11 +124,11 @@ def test_a_stalled_loop_trips_the_overrun_interlock(rig_factory):
             time.sleep(0.05)
         if stalled_at:
             break
-        while not rig.loop.request("reset", timeout=10)["ok"]:
-            assert time.monotonic() < end + 10, rig.daemon.events
-            time.sleep(0.05)
+        until = time.monotonic() + 10  # reset is refused while the cause lasts
         while rig.loop.sup.mode != Mode.IDLE:
-            time.sleep(0.01)
+            assert time.monotonic() < until, rig.daemon.events
+            rig.loop.request("reset", timeout=10)
+            time.sleep(0.05)
     assert stalled_at, f"no try reached RUNNING and its stall: {rig.daemon.events}"
     assert rig.loop.sup.mode == Mode.FAULT
     assert rig.loop.sup.cause == Cause.OVERRUN
