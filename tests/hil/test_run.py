@@ -38,7 +38,7 @@ from .hilrig import (
 
 pytestmark = pytest.mark.hil
 BALANCE_S = 20.0
-TRIES = 3
+TRIES = 5
 LISTENER = ROOT / "tests" / "integration" / "zenoh_listener.py"
 
 
@@ -95,14 +95,20 @@ def run(tmp_path_factory) -> Run:
         assert synth.returncode == 0, synth_out
         time.sleep(2.0)  # the subscription reaches the rig's Zenoh peer
         installs, spoiled = None, []
-        # In the first second from x0 the predicted stop is 11 mm inside the soft limit,
-        # and the slowed guest's timing (a stall: OVERRUN; late bursts early on: SOFT_TRACK)
-        # can trip it. The supervisor is right to, and the run is done again from x0, up to
-        # TRIES times; the causes are printed.
+        running = end = {"mode": "never RUNNING"}
+        # The slowed guest can spoil a try that is no fault of the loop's: a stall of the
+        # whole guest trips OVERRUN or ENCODER_STALE (in IDLE too, so even `arm` can be
+        # refused), and replies that cross into the next SYNC's cycle make a velocity
+        # spike that the soft limit's prediction, 11 mm from x0 in the first second, turns
+        # into SOFT_TRACK. The supervisor is right each time; the run is done again from
+        # x0, up to TRIES times, and the causes are printed.
         for _ in range(TRIES):
             if spoiled:
                 rig.put_back()
-            assert rig.command("arm")["ok"]
+            armed = rig.command("arm")
+            if not armed["ok"]:
+                spoiled.append(f"arm refused: {armed.get('error')}")
+                continue
             running = rig.wait(lambda s: s["mode"] != "ARMED", 60 * SLOWDOWN, "RUNNING")
             start = running["cycle"]
             if rig.wait_plant(2.0, "2 s of balancing")["mode"] == "RUNNING" and not installs:
