@@ -145,7 +145,7 @@ class HilRig:
 
     def put_back(self, catch: str = "catch") -> None:
         """The stick put back by `catch` (a jump of the reading, which the implausibility
-        check sees), the fault reset: IDLE."""
+        check sees), the fault reset: IDLE, in a loop that is on time again."""
         self.inject(catch)
         time.sleep(0.2 * SLOWDOWN)
         if self.status()["mode"] == "FAULT":
@@ -154,6 +154,8 @@ class HilRig:
                 assert time.monotonic() < end, reply
                 time.sleep(0.5)
             self.wait(lambda s: s["mode"] == "IDLE", 30 + SLOWDOWN, "IDLE after reset")
+        # Whatever spoiled the last try (a stalled guest) may not be over: arm on time.
+        wait_for_steady_loop(self.status, first_s=0.0)
 
     def inject(self, step: str) -> None:
         """A fault step into the running simulator: `FAULT[:name=value,...]`, due now."""

@@ -152,8 +152,9 @@ def test_balances_20_s_inside_the_track_and_ends_inside_the_ellipsoid(run):
     if run.spoiled:
         print(f"tries before this one ended in FAULT ({', '.join(run.spoiled)}); the run "
               "was done again from x0")
-    print(f"balanced {len(xc) / 1000:.1f} s of plant time: max |x_c| "
-          f"{max(abs(x) for x in xc):.4f} m, x'Px at the end {run.end['xPx']:.3f}")
+    print(f"balanced {(run.end['cycle'] - run.running['cycle']) / 1000:.1f} s of plant time "
+          f"in the last try, x'Px at the end {run.end['xPx']:.3f}; max |x_c| "
+          f"{max(abs(x) for x in xc):.4f} m over every RUNNING cycle heard")
 
 
 def test_a_good_gain_file_goes_in_while_running_and_a_bad_one_changes_nothing(run):
