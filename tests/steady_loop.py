@@ -10,15 +10,19 @@ from typing import Any
 def wait_for_steady_loop(status: Callable[[], dict[str, Any]], window_s: float = 5.0,
                          late_fraction: float = 0.02, first_s: float = 15.0,
                          limit_s: float = 180.0) -> None:
-    """Until a window of the loop's cycles is on time: a new process's first seconds (page
-    faults, imports over 9p: 10-15 s of mostly late cycles under TCG) are no time to arm."""
+    """Until a window of the loop's cycles is on time and answered: a new process's first
+    seconds (page faults, imports over 9p: 10-15 s of mostly late cycles under TCG) are no
+    time to arm, and nor is a phase in which the simulator's replies miss the read budget
+    (they are then read a cycle late, and the velocity estimate spikes)."""
     end = time.monotonic() + limit_s
     time.sleep(first_s)
     before = status()["loop"]
     while time.monotonic() < end:
         time.sleep(window_s)
         now = status()["loop"]
-        cycles, late = now["cycles"] - before["cycles"], now["late"] - before["late"]
-        if cycles > 0 and late <= late_fraction * cycles:
+        cycles = now["cycles"] - before["cycles"]
+        off = sum(now[k] - before[k] for k in ("late", "drive_tpdo_missing",
+                                               "encoder_tpdo_missing"))
+        if cycles > 0 and off <= late_fraction * cycles:
             return
         before = now
