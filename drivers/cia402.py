@@ -10,10 +10,16 @@ target the supervisor asks for, through `controlword_toward`.
 from __future__ import annotations
 
 import struct
+from typing import TYPE_CHECKING
 
 import canopen
 
-from drivers.device import Device, DeviceError
+from drivers.device import Device, DeviceError, Setting, heartbeat_settings
+
+if TYPE_CHECKING:  # rtctl.config checks its values with this module: no import cycle
+    from rtctl.config import RigConfig
+
+EDS = "cia402_drive.eds"
 
 MODE_CST = 10
 RPDO_MAP = [0x60400010, 0x60710010]  # controlword u16, target torque i16
@@ -62,31 +68,44 @@ def controlword_toward(sw: int, target: int) -> int:
     return CW_ENABLE
 
 
+def settings(cfg: RigConfig) -> list[Setting]:
+    """The drive's start-up SDO writes that come from the config, in the order written."""
+    c, rated_mNm = cfg.control, cfg.sensors.rated_torque_mNm
+    return [
+        Setting(0x1006, 0, 1e6 / c.rate_hz, f"[control] rate_hz = {c.rate_hz:g} Hz"),
+        Setting(0x1400, 5, cfg.bus.rpdo_timeout_ms,
+                f"[bus] rpdo_timeout_ms = {cfg.bus.rpdo_timeout_ms} ms"),
+        # 0x6072 is per mille of the rated torque 0x6076.
+        Setting(0x6072, 0, c.torque_limit_Nm / rated_mNm * 1e6,
+                f"[control] torque_limit_Nm = {c.torque_limit_Nm:g} N*m (per mille of "
+                f"[sensors] rated_torque_mNm = {rated_mNm} mN*m)"),
+        *heartbeat_settings(cfg.bus, watches_master=True),
+    ]
+
+
 class Cia402Drive(Device):
     def __init__(self, network: canopen.Network, node_id: int) -> None:
-        super().__init__(network, node_id, "cia402_drive.eds", "drive")
+        super().__init__(network, node_id, EDS, "drive")
 
-    def configure(self, *, sync_period_us: int, master_id: int, heartbeat_ms: int,
-                  heartbeat_timeout_ms: int, rpdo_timeout_ms: int, torque_limit_Nm: float,
-                  rated_torque_Nm: float, counts_per_rev: int) -> None:
+    def configure(self, cfg: RigConfig) -> None:
         """All start-up SDO configuration; raises DeviceError naming what is wrong."""
+        writes = settings(cfg)
+        self.check(writes)
         self.expect(0x1000, 0, lambda v: v & 0xFFFF == 402, "a CiA 402 drive (low word 402)")
         self.expect(0x6502, 0, lambda v: bool(v & (1 << (MODE_CST - 1))),
                     "bit 9 set: cyclic synchronous torque supported")
+        rated_torque_Nm = cfg.sensors.rated_torque_mNm / 1000.0
         rated = self.read(0x6076) / 1000.0
         if abs(rated - rated_torque_Nm) > 1e-9:
             raise DeviceError(f"{self.where(0x6076)}: motor rated torque is {rated:g} N*m but "
                               f"[sensors] rated_torque_mNm says {rated_torque_Nm:g} N*m")
-        cpr = self.read(0x608F, 1)
+        cpr, counts_per_rev = self.read(0x608F, 1), cfg.sensors.cart_counts_per_rev
         if cpr != counts_per_rev:
             raise DeviceError(f"{self.where(0x608F, 1)}: encoder resolution {cpr} counts/rev, "
                               f"[sensors] cart_counts_per_rev says {counts_per_rev}")
         self.ensure(0x6060, 0, MODE_CST)
-        self.ensure(0x1006, 0, sync_period_us)
         self.ensure(0x6007, 0, 3)  # abort connection: quick stop
         self.ensure(0x605A, 0, 2)  # quick stop, then SWITCH ON DISABLED
-        self.ensure(0x1400, 5, rpdo_timeout_ms)
-        self.ensure(0x6072, 0, min(0xFFFF, round(torque_limit_Nm / rated * 1000)))
+        self.apply(writes)
         self.ensure_pdo(0x1400, 0x1600, 0x200 + self.id, RPDO_MAP)
         self.ensure_pdo(0x1800, 0x1A00, 0x180 + self.id, TPDO_MAP)
-        self.heartbeats(master_id, heartbeat_ms, heartbeat_timeout_ms)

@@ -3,21 +3,35 @@
 from __future__ import annotations
 
 import struct
+from typing import TYPE_CHECKING
 
 import canopen
 
-from drivers.device import Device
+from drivers.device import Device, Setting, heartbeat_settings
+
+if TYPE_CHECKING:  # rtctl.config checks its values with this module: no import cycle
+    from rtctl.config import RigConfig
+
+EDS = "cia406_encoder.eds"
 
 TPDO_MAP = [0x60040020]  # position value u32
 TPDO = struct.Struct("<I")
 
 
+def settings(cfg: RigConfig) -> list[Setting]:
+    """The encoder's start-up SDO writes that come from the config, in the order written."""
+    cpr = cfg.sensors.stick_counts_per_rev
+    return [Setting(0x6001, 0, cpr, f"[sensors] stick_counts_per_rev = {cpr} counts/rev"),
+            *heartbeat_settings(cfg.bus, watches_master=False)]
+
+
 class Cia406Encoder(Device):
     def __init__(self, network: canopen.Network, node_id: int) -> None:
-        super().__init__(network, node_id, "cia406_encoder.eds", "stick encoder")
+        super().__init__(network, node_id, EDS, "stick encoder")
 
-    def configure(self, *, master_id: int, heartbeat_ms: int, counts_per_rev: int) -> None:
+    def configure(self, cfg: RigConfig) -> None:
+        writes = settings(cfg)
+        self.check(writes)
         self.expect(0x1000, 0, lambda v: v & 0xFFFF == 406, "a CiA 406 encoder (low word 406)")
-        self.ensure(0x6001, 0, counts_per_rev)
+        self.apply(writes)
         self.ensure_pdo(0x1800, 0x1A00, 0x180 + self.id, TPDO_MAP)
-        self.heartbeats(master_id, heartbeat_ms, None)

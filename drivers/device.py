@@ -4,15 +4,21 @@ PDO map checks, and a watch on the device's heartbeat and EMCY.
 
 from __future__ import annotations
 
+import functools
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import canopen
+from canopen.objectdictionary import ODVariable
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
 from rtctl.errors import RtctlError
+
+if TYPE_CHECKING:  # rtctl.config checks its values with this module: no import cycle
+    from rtctl.config import BusParams
 
 EDS_DIR = Path(__file__).resolve().parent / "eds"
 SDO_TIMEOUT_S = 0.5
@@ -20,6 +26,55 @@ SDO_TIMEOUT_S = 0.5
 
 class DeviceError(RtctlError):
     """A device that is absent or answers wrongly; the message names node, object, value."""
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One start-up SDO write that comes from the config: where it goes and which key it is.
+
+    `value` is in the object's unit before rounding; `bits` narrows the field to the low
+    bits of the object and `above` fills the rest (0x1016:01: node id << 16 | timeout ms).
+    """
+
+    index: int
+    sub: int
+    value: float
+    key: str  # "[bus] rpdo_timeout_ms = 100000 ms": the config key and value it comes from
+    bits: int | None = None
+    above: int = 0
+
+    @property
+    def raw(self) -> int:
+        return self.above | round(self.value)
+
+
+@functools.cache
+def _od(eds: str) -> canopen.ObjectDictionary:
+    return canopen.import_od(str(EDS_DIR / eds))
+
+
+def value_range(eds: str, index: int, sub: int = 0) -> tuple[str, int, int]:
+    """The data type of an object in `eds` and the range it holds: ("UNSIGNED16", 0, 65535)."""
+    obj = _od(eds)[index]
+    var = obj if isinstance(obj, ODVariable) else obj[sub]
+    st = ODVariable.STRUCT_TYPES[var.data_type]
+    bits, signed = 8 * st.size, st.format[-1].islower()
+    if signed:
+        return f"INTEGER{bits}", -(1 << (bits - 1)), (1 << (bits - 1)) - 1
+    return f"UNSIGNED{bits}", 0, (1 << bits) - 1
+
+
+def out_of_range(eds: str, label: str, settings: Iterable[Setting]) -> list[str]:
+    """What of `settings` the device's objects cannot hold, one line each; [] if all fit."""
+    problems = []
+    for s in settings:
+        kind, lo, hi = value_range(eds, s.index, s.sub)
+        if s.bits is not None:
+            kind, lo, hi = f"a {s.bits}-bit field of {kind}", 0, (1 << s.bits) - 1
+        if not lo <= s.value <= hi:
+            problems.append(f"{s.key} does not fit {label} 0x{s.index:04X}:{s.sub:02X} "
+                            f"({kind}, {lo}..{hi}): it would be {s.value:.6g}")
+    return problems
 
 
 @dataclass(frozen=True)
@@ -62,10 +117,18 @@ class Device:
 
     def __init__(self, network: canopen.Network, node_id: int, eds: str, label: str) -> None:
         self.label = label
+        self.eds = eds
         self.id = node_id
         self.node = canopen.RemoteNode(node_id, str(EDS_DIR / eds))
         self.node.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT_S
         network.add_node(self.node)
+
+    def check(self, settings: list[Setting]) -> None:
+        """Refuse the whole configuration before any SDO is written if one value cannot fit."""
+        problems = out_of_range(self.eds, self.label, settings)
+        if problems:
+            raise DeviceError(f"{self.label} (node {self.id}): nothing written: "
+                              + "; ".join(problems))
 
     def where(self, index: int, sub: int = 0) -> str:
         return f"{self.label} (node {self.id}) 0x{index:04X}:{sub:02X}"
@@ -123,7 +186,17 @@ class Device:
         self.ensure(comm, 2, 1)
         self.ensure(comm, 1, cob_id)
 
-    def heartbeats(self, master_id: int, heartbeat_ms: int, timeout_ms: int | None) -> None:
-        self.ensure(0x1017, 0, heartbeat_ms)
-        if timeout_ms is not None:
-            self.ensure(0x1016, 1, (master_id << 16) | timeout_ms)
+
+    def apply(self, settings: list[Setting]) -> None:
+        for s in settings:
+            self.ensure(s.index, s.sub, s.raw)
+
+
+def heartbeat_settings(bus: BusParams, watches_master: bool) -> list[Setting]:
+    """0x1017 (this device's heartbeat) and, if it watches the master's, 0x1016:01."""
+    out = [Setting(0x1017, 0, bus.heartbeat_ms, f"[bus] heartbeat_ms = {bus.heartbeat_ms} ms")]
+    if watches_master:
+        out.append(Setting(0x1016, 1, bus.heartbeat_timeout_ms,
+                           f"[bus] heartbeat_timeout_ms = {bus.heartbeat_timeout_ms} ms",
+                           bits=16, above=bus.master_node_id << 16))
+    return out

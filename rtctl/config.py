@@ -8,6 +8,7 @@ the table and the key named, so a typo never silently falls back to a default.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import sys
 import tomllib
@@ -15,7 +16,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_type_hints
 
+from drivers import cia402, cia406
+from drivers.bus import bits_per_cycle
+from drivers.device import out_of_range, value_range
 from rtctl.errors import RtctlError
+
+log = logging.getLogger("rtctl.config")
 
 
 def configs_dir() -> Path:
@@ -128,7 +134,8 @@ class BusParams:
                 raise ConfigError(f"[bus] {name} must be a CANopen node id 1..127")
         ids = {self.master_node_id, self.drive_node_id, self.encoder_node_id}
         if len(ids) != 3:
-            raise ConfigError("[bus] master, drive and encoder node ids must differ")
+            raise ConfigError("[bus] master_node_id, drive_node_id and encoder_node_id must "
+                              "differ")
         _require_positive(self, "bus")
 
 
@@ -207,6 +214,8 @@ class LoopParams:
                               f"{self.slowdown:g}")
         if self.spin_us < 0 or not 1 <= self.realtime_priority <= 99:
             raise ConfigError("[loop] spin_us must be >= 0 and realtime_priority in 1..99")
+        if self.cpu < -1:
+            raise ConfigError(f"[loop] cpu must be a CPU number or -1 (any), not {self.cpu}")
 
 
 @dataclass(frozen=True)
@@ -297,6 +306,24 @@ class RigConfig:
     paths: PathParams = field(default_factory=PathParams)
     telemetry: TelemetryParams = field(default_factory=TelemetryParams)
     source: str = ""  # the file this was read from (for relative paths in it)
+    # "[loop] spin_us = 200 us": each key the file left out, with the default it took.
+    defaulted: tuple[str, ...] = ()
+
+
+NOT_KEYS = {"source", "defaulted"}  # RigConfig fields that are not read from the file
+
+# Units of the key suffixes, longest first, for the defaults line.
+_UNITS = sorted({"_m": "m", "_s": "s", "_ms": "ms", "_us": "us", "_hz": "Hz", "_Nm": "N*m",
+                 "_mNm": "mN*m", "_kg": "kg", "_mps2": "m/s^2", "_mps": "m/s", "_rad": "rad",
+                 "_radps": "rad/s", "_mb": "MiB", "_kb": "KiB", "_m_per_rev": "m/rev",
+                 "_counts": "counts", "_counts_per_rev": "counts/rev",
+                 "_Nm_per_radps": "N*m/(rad/s)"}.items(), key=lambda kv: -len(kv[0]))
+
+
+def _with_unit(table: str, key: str, value: Any) -> str:
+    unit = next((u for suffix, u in _UNITS if key.endswith(suffix)), "")
+    shown = f"{value:g}" if isinstance(value, float) else repr(value)
+    return f"[{table}] {key} = {shown}" + (f" {unit}" if unit else "")
 
 
 def _require_positive(obj: Any, table: str) -> None:
@@ -312,31 +339,44 @@ def _is_number(value: Any) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool)
 
 
-def _build(cls: type, table: dict[str, Any], where: str) -> Any:
-    """Build dataclass `cls` from a TOML table, refusing unknown keys and wrong types."""
+def _build(cls: type, table: dict[str, Any], where: str, defaulted: list[str],
+           name_of_table: str = "") -> Any:
+    """Build dataclass `cls` from a TOML table, refusing unknown keys and wrong types;
+    every key left out is added to `defaulted` with the value it takes."""
     hints = get_type_hints(cls)
-    known = {f.name for f in dataclasses.fields(cls)} - {"source"}
+    fields = [f for f in dataclasses.fields(cls) if f.name not in NOT_KEYS]
+    known = {f.name for f in fields}
     unknown = sorted(set(table) - known)
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")
+    for f in fields:
+        if f.name in table:
+            continue
+        if dataclasses.is_dataclass(hints[f.name]):
+            _build(hints[f.name], {}, f"{where} [{f.name}]", defaulted, f.name)
+        else:
+            default = f.default_factory() if f.default is dataclasses.MISSING else f.default
+            defaulted.append(_with_unit(name_of_table, f.name, default))
     kwargs: dict[str, Any] = {}
     for name, value in table.items():
         expected = hints[name]
         if dataclasses.is_dataclass(expected):
             if not isinstance(value, dict):
                 raise ConfigError(f"{where}: [{name}] must be a table")
-            kwargs[name] = _build(expected, value, f"{where} [{name}]")
+            kwargs[name] = _build(expected, value, f"{where} [{name}]", defaulted, name)
         elif expected is float:
-            if not _is_number(value):
-                raise ConfigError(f"{where}: {name} must be a number, got {value!r}")
+            if not _is_number(value) or not math.isfinite(value):
+                raise ConfigError(f"{where}: {name} must be a finite number, got {value!r}")
             kwargs[name] = float(value)
         elif expected is int:
             if isinstance(value, bool) or not isinstance(value, int):
                 raise ConfigError(f"{where}: {name} must be an integer, got {value!r}")
             kwargs[name] = value
         elif expected == tuple[float, ...]:
-            if not isinstance(value, list) or not all(_is_number(v) for v in value):
-                raise ConfigError(f"{where}: {name} must be a list of numbers, got {value!r}")
+            if not isinstance(value, list) or not all(
+                    _is_number(v) and math.isfinite(v) for v in value):
+                raise ConfigError(f"{where}: {name} must be a list of finite numbers, got "
+                                  f"{value!r}")
             kwargs[name] = tuple(float(v) for v in value)
         elif not isinstance(value, expected):
             raise ConfigError(
@@ -361,8 +401,54 @@ def load_config(path: str | Path | None = None) -> RigConfig:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    cfg = _build(RigConfig, data, str(path))
-    return dataclasses.replace(cfg, source=str(path.resolve()))
+    defaulted: list[str] = []
+    cfg = _build(RigConfig, data, str(path), defaulted)
+    problems = check_config(cfg)
+    if problems:
+        raise ConfigError(f"{path}: " + "; ".join(problems))
+    if defaulted:
+        log.info("config %s: defaults used for %s", path, ", ".join(defaulted))
+    return dataclasses.replace(cfg, source=str(path.resolve()), defaulted=tuple(defaulted))
+
+
+def check_config(cfg: RigConfig) -> list[str]:
+    """What in `cfg` contradicts itself or the hardware (the track, the bus, the devices'
+    object types), one line each naming the keys and units; [] if nothing does."""
+    sup, plant, bus, c = cfg.supervisor, cfg.plant, cfg.bus, cfg.control
+    problems = []
+    if sup.hard_track_m > plant.track_half_length_m:
+        problems.append(f"[supervisor] hard_track_m = {sup.hard_track_m:g} m is beyond the end "
+                        f"of the track, [plant] track_half_length_m = "
+                        f"{plant.track_half_length_m:g} m (soft < hard <= track half-length)")
+    # Beyond horizontal the stick lies on the cart: the model and the limit mean nothing.
+    if sup.stick_angle_rad >= math.pi / 2:
+        problems.append(f"[supervisor] stick_angle_rad = {sup.stick_angle_rad:g} rad must be "
+                        f"below pi/2 = {math.pi / 2:.4f} rad (the stick horizontal)")
+    for key, timeout_ms in (("[supervisor] heartbeat_timeout_ms", sup.heartbeat_timeout_ms),
+                            ("[bus] heartbeat_timeout_ms", bus.heartbeat_timeout_ms)):
+        if timeout_ms <= bus.heartbeat_ms:
+            problems.append(f"{key} = {timeout_ms} ms must exceed [bus] heartbeat_ms = "
+                            f"{bus.heartbeat_ms} ms, or every heartbeat is late")
+    bits = bits_per_cycle(c.rate_hz, bus.heartbeat_ms)
+    if bits * c.rate_hz > bus.bitrate:
+        problems.append(f"[control] rate_hz = {c.rate_hz:g} Hz needs {bits * c.rate_hz:.4g} "
+                        f"bit/s ({bits:.0f} bits per cycle: SYNC, RPDO, 2 TPDOs, heartbeats; "
+                        f"worst-case stuffing) but [bus] bitrate = {bus.bitrate} bit/s carries "
+                        f"at most {bus.bitrate / bits:.0f} Hz")
+    if bus.bitrate > 1_000_000:
+        problems.append(f"[bus] bitrate = {bus.bitrate} bit/s: classical CAN runs at most "
+                        "1000000 bit/s")
+    # 0x6072 holds the limit, but torque is commanded through 0x6071: both must reach it.
+    per_mille = c.torque_limit_Nm / cfg.sensors.rated_torque_mNm * 1e6
+    kind, _, hi = value_range(cia402.EDS, 0x6071)
+    if per_mille > hi:
+        problems.append(f"[control] torque_limit_Nm = {c.torque_limit_Nm:g} N*m is "
+                        f"{per_mille:.6g} per mille of [sensors] rated_torque_mNm = "
+                        f"{cfg.sensors.rated_torque_mNm} mN*m: the drive's target torque "
+                        f"0x6071 ({kind}) reaches {hi} per mille")
+    problems += out_of_range(cia402.EDS, "the drive's", cia402.settings(cfg))
+    problems += out_of_range(cia406.EDS, "the encoder's", cia406.settings(cfg))
+    return problems
 
 
 def with_slowdown(cfg: RigConfig, slowdown: float | None) -> RigConfig:

@@ -92,13 +92,8 @@ class Daemon:
         encoder = Cia406Encoder(self._network, b.encoder_node_id)
         self._network.send_message(0, bytes([NMT_PRE_OPERATIONAL, 0]))
         sn, c = self.cfg.sensors, self.cfg.control
-        drive.configure(sync_period_us=round(1e6 / self.rate), master_id=b.master_node_id,
-                        heartbeat_ms=b.heartbeat_ms, heartbeat_timeout_ms=b.heartbeat_timeout_ms,
-                        rpdo_timeout_ms=b.rpdo_timeout_ms, torque_limit_Nm=c.torque_limit_Nm,
-                        rated_torque_Nm=sn.rated_torque_mNm / 1000,
-                        counts_per_rev=sn.cart_counts_per_rev)
-        encoder.configure(master_id=b.master_node_id, heartbeat_ms=b.heartbeat_ms,
-                          counts_per_rev=sn.stick_counts_per_rev)
+        drive.configure(self.cfg)
+        encoder.configure(self.cfg)
         tpdos = [0x180 + b.drive_node_id, 0x180 + b.encoder_node_id]
         if self.cfg.loop.sync_source == "bcm":
             if b.interface != "socketcan":

@@ -18,6 +18,7 @@ from typing import Any
 import can
 import numpy as np
 
+from drivers.bus import CYCLE_FRAMES, bits_per_cycle
 from rtctl.config import RigConfig, configs_dir, load_config
 from rtctl.daemon import Daemon
 from rtctl.sim.simulator import Simulator
@@ -228,12 +229,8 @@ def synthesis_section() -> dict[str, Any]:
 
 
 def bus_section(stats: dict[str, Any]) -> dict[str, Any]:
-    def bits(n: int) -> int:  # worst-case frame bits with stuffing, DESIGN.md §4
-        return 47 + 8 * n + (33 + 8 * n) // 4
-
-    frames = {"SYNC": 0, "RPDO1 drive": 4, "TPDO1 drive": 8, "TPDO1 encoder": 4}
-    total = sum(bits(n) for n in frames.values())
-    return {"frames_per_cycle": len(frames), "bits_per_cycle": total,
+    total = round(bits_per_cycle(1000.0, heartbeat_ms=0))  # the cycle's own frames
+    return {"frames_per_cycle": len(CYCLE_FRAMES), "bits_per_cycle": total,
             "bus_time_us_at_1Mbit": total, "bus_load_at_1kHz": total / 1000.0,
             "measured_sync_to_last_tpdo_p50_us": stats.get("p50")}
 
