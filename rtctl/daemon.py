@@ -143,7 +143,10 @@ class Daemon:
             args += ["--record-dir", t.record_dir or str(self.state_dir / "recordings")]
         proc = TelemetryProcess(args).start()
         if proc.recording:
-            self._event(f"recording to {proc.recording}")
+            self._event(f"recording to {proc.recording}", fields="event=recording state=on")
+        elif t.record:  # the loop runs on without a recording: said, not hidden
+            self._event(proc.first_line, level=logging.WARNING,
+                        fields="event=recording state=off")
         return proc
 
     def _initial_gains(self) -> StoredGain:

@@ -18,6 +18,7 @@ import argparse
 import json
 import logging
 import os
+import selectors
 import signal
 import subprocess
 import sys
@@ -34,6 +35,10 @@ from rtctl.telemetry.ring import Ring, RingReader
 
 log = logging.getLogger("rtctl.telemetry")
 POLL_S = 0.01
+# How often a stopped recording tries a new file, and an open one checks it still exists.
+RECORDING_RETRY_S = 1.0
+# The daemon's wait for the process's first line (its recording) before it goes on without.
+FIRST_LINE_TIMEOUT_S = 20.0
 
 
 class Telemetry:
@@ -50,6 +55,8 @@ class Telemetry:
         self.state_batch = state_batch
         self.status_period = 1.0 / status_hz
         self.recorder = Recorder(record_dir, rig, rotate_bytes, chunk_bytes) if record_dir else None
+        self._next_recording_check = 0.0
+        self._said_off = False  # one event per outage, not one a second
         self.session = None
         self._pubs: dict[str, Any] = {}
         self._last: np.void | None = None
@@ -89,6 +96,7 @@ class Telemetry:
             return 0
         if self._wall_minus_loop is None:
             self._wall_minus_loop = time.time() - float(recs[-1]["t_s"])
+        self._keep_recording(float(recs[-1]["t_s"]))
         self._events_of(recs)
         self._record(recs)
         self._publish_state(recs)
@@ -124,22 +132,20 @@ class Telemetry:
                "K": doc.get("K", []), "tau_inv": cert.get("tau_inv", 0.0),
                "P": cert.get("P", []), "file": text}
         self._gains_reply = text.encode() if text else b"{}"
-        if self.recorder is not None:
-            self._safe_record("/gains", float(r["t_s"]), msg)
+        self._safe_record("/gains", float(r["t_s"]), msg)
         if before >= 0:
             self._event(float(r["t_s"]), "gains", f"gains version {before} -> {version}")
 
     def _event(self, t_s: float, kind: str, text: str) -> None:
         msg = {"t_s": t_s, "kind": kind, "text": text}
-        log.info("%s: %s", kind, text)
+        # key=value first, as the daemon's own event lines (journald keeps them greppable)
+        log.log(logging.WARNING if kind in ("recording", "dropped") else logging.INFO,
+                "event=%s: %s", kind, text)
         if "events" in self._pubs:
             self._pubs["events"].put(schema.encode(msg))
-        if self.recorder is not None:
-            self._safe_record("/events", t_s, msg)
+        self._safe_record("/events", t_s, msg)
 
     def _record(self, recs: np.ndarray) -> None:
-        if self.recorder is None:
-            return
         for r in recs:
             t = float(r["t_s"])
             for topic, make in (("/state", schema.state), ("/command", schema.command),
@@ -148,17 +154,60 @@ class Telemetry:
                     return
 
     def _safe_record(self, topic: str, t_s: float, msg: dict) -> bool:
-        """Record, or stop recording (disk full, I/O error) and say so once."""
+        """Record, or end the file readable (disk full, I/O error) and say so once."""
+        if self.recorder is None or not self.recorder.is_open:
+            return False
         try:
             self.recorder.write(topic, self._ns(t_s), msg)
             return True
         except OSError as exc:
-            failed, self.recorder = self.recorder, None
-            with_path = failed.path
+            path = self.recorder.abort()
+            self._next_recording_check = time.monotonic() + RECORDING_RETRY_S
+            self._said_off = True
             self._event(t_s, "recording",
-                        f"recording stopped: {exc.strerror or exc} ({with_path}); "
-                        "Zenoh goes on")
+                        f"recording stopped: {exc.strerror or exc} ({path or self.recorder.dir}"
+                        f"); the file is closed and readable; Zenoh goes on; a new file is "
+                        f"tried every {RECORDING_RETRY_S:g} s")
             return False
+
+    def start_recording(self, t_s: float = 0.0) -> str:
+        """Open the first file; the line the daemon reads: where it records, or why not."""
+        assert self.recorder is not None
+        try:
+            path = self.recorder.open()
+        except OSError as exc:
+            self._said_off = True
+            self._next_recording_check = time.monotonic() + RECORDING_RETRY_S
+            reason = f"{exc.strerror or exc} ({exc.filename or self.recorder.dir})"
+            self._event(t_s, "recording", f"recording off: {reason}; the loop runs on; a "
+                        f"new file is tried every {RECORDING_RETRY_S:g} s")
+            return f"recording off: {reason}"
+        return f"recording to {path}"
+
+    def _keep_recording(self, t_s: float) -> None:
+        """Once a second: a deleted file is replaced; a stopped recording tries a new file."""
+        now = time.monotonic()
+        if self.recorder is None or now < self._next_recording_check:
+            return
+        self._next_recording_check = now + RECORDING_RETRY_S
+        if self.recorder.is_open:
+            if not self.recorder.gone():
+                return
+            path = self.recorder.abort()
+            self._event(t_s, "recording", f"recording file {path} was deleted (or its "
+                        f"directory {self.recorder.dir}): starting a new one")
+            self._said_off = False
+        try:
+            path = self.recorder.open()
+        except OSError as exc:
+            if not self._said_off:
+                self._said_off = True
+                self._event(t_s, "recording", f"recording stopped: cannot start a new file: "
+                            f"{exc.strerror or exc} ({exc.filename or self.recorder.dir}); "
+                            f"tried again every {RECORDING_RETRY_S:g} s")
+            return
+        self._said_off = False
+        self._event(t_s, "recording", f"recording resumed to {path}")
 
     def _ns(self, t_s: float) -> int:
         return int((t_s + (self._wall_minus_loop or 0.0)) * 1e9)
@@ -184,13 +233,16 @@ class Telemetry:
                "torque_cmd_Nm": float(r["torque_cmd_Nm"]), "xPx": float(r["xPx"])}
         if "status" in self._pubs:
             self._pubs["status"].put(schema.encode(msg))
-        if self.recorder is not None:
-            self._safe_record("/status", float(r["t_s"]), msg)
+        self._safe_record("/status", float(r["t_s"]), msg)
 
     def close(self) -> None:
         self.step()
-        if self.recorder is not None:
-            self.recorder.close()
+        if self.recorder is not None and self.recorder.is_open:
+            try:
+                self.recorder.close()
+            except OSError as exc:  # the summary did not fit: ended at its last whole write
+                log.warning("event=recording: closing %s: %s; the file ends at its last "
+                            "whole write", self.recorder.path, exc.strerror or exc)
         if self.session is not None:
             self.session.close()
 
@@ -223,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
                      args.state_batch, args.status_hz, int(args.rotate_mb * 2**20),
                      int(args.chunk_kb * 2**10), skip_backlog=args.skip_backlog)
     if tele.recorder is not None:
-        print(f"recording to {tele.recorder.open()}", flush=True)
+        print(tele.start_recording(), flush=True)
     daemon_pid = os.getppid()
     while not stop.is_set():
         if tele.step() == 0:
@@ -245,6 +297,7 @@ class TelemetryProcess:
         self.proc: subprocess.Popen | None = None
         self.restarts = 0
         self.recording: str | None = None
+        self.first_line = ""
         self._stop = threading.Event()
         self._watch: threading.Thread | None = None
 
@@ -259,9 +312,23 @@ class TelemetryProcess:
         extra = ["--skip-backlog"] if self.restarts else []
         self.proc = subprocess.Popen([sys.executable, "-m", "rtctl.telemetry.process",
                                       *self.args, *extra], stdout=subprocess.PIPE, text=True)
-        line = self.proc.stdout.readline() if "--record-dir" in self.args else ""
-        if line.startswith("recording to "):
-            self.recording = line.removeprefix("recording to ").strip()
+        if "--record-dir" in self.args:
+            self.first_line = self._first_line()
+            path = self.first_line.removeprefix("recording to ")
+            self.recording = path if path != self.first_line else None
+
+    def _first_line(self) -> str:
+        """The process's "recording to PATH" or "recording off: why"; or, if it says nothing
+        in FIRST_LINE_TIMEOUT_S or dies first, a line saying so (start-up never hangs here)."""
+        assert self.proc is not None and self.proc.stdout is not None
+        with selectors.DefaultSelector() as sel:
+            sel.register(self.proc.stdout, selectors.EVENT_READ)
+            if not sel.select(FIRST_LINE_TIMEOUT_S):
+                return (f"recording unknown: the telemetry process (pid {self.proc.pid}) said "
+                        f"nothing in {FIRST_LINE_TIMEOUT_S:g} s")
+        line = self.proc.stdout.readline().strip()
+        return line or (f"recording off: the telemetry process (pid {self.proc.pid}) exited "
+                        f"with {self.proc.wait()} before it started recording")
 
     def _watchdog(self) -> None:
         while not self._stop.wait(self.restart_delay_s):

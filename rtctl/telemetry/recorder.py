@@ -2,22 +2,56 @@
 
 Chunks are written as they fill, so a killed recorder loses at most the open chunk; the
 file then lacks its summary and footer, and `read_recording` recovers every complete
-chunk before the cut.
+chunk before the cut. A write that fails (disk full, I/O error) leaves the file at its
+last whole write; `abort` then ends it with a footer in the space a small reserve file
+kept, so that any MCAP reader reads what was written.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
+import os
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from mcap.data_stream import RecordBuilder
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
-from mcap.writer import CompressionType, Writer
+from mcap.records import DataEnd, Footer
+from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from rtctl.telemetry.schema import SCHEMAS, TOPICS, encode
+
+# Kept allocated beside the open file and freed to end it after a failed write: a footer
+# is 50 bytes, and a full filesystem may have no block left for them.
+RESERVE_BYTES = 64 << 10
+
+
+class _WholeWrites:
+    """The file under the MCAP writer: a write either lands whole or not at all (the file
+    is cut back to where it was), so the file always ends at a record boundary."""
+
+    def __init__(self, path: Path) -> None:
+        self.file = io.FileIO(path, "w")
+
+    def write(self, data: bytes) -> int:
+        start = self.file.tell()
+        view = memoryview(data)
+        try:
+            while view:
+                view = view[self.file.write(view):]
+        except OSError:
+            self.file.truncate(start)
+            self.file.seek(start)
+            raise
+        return len(data)
+
+    def tell(self) -> int:
+        return self.file.tell()
 
 
 class Recorder:
@@ -29,7 +63,8 @@ class Recorder:
         self.chunk_bytes = chunk_bytes
         self.files: list[Path] = []
         self._writer: Writer | None = None
-        self._stream = None
+        self._stream: _WholeWrites | None = None
+        self._reserve: Path | None = None
         self._channels: dict[str, int] = {}
         self._part = 0
 
@@ -37,28 +72,47 @@ class Recorder:
     def path(self) -> Path | None:
         return self.files[-1] if self.files else None
 
+    @property
+    def is_open(self) -> bool:
+        return self._writer is not None
+
     def open(self) -> Path:
+        """A new file (and its reserve); an OSError leaves nothing open."""
         self.dir.mkdir(parents=True, exist_ok=True)
         stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
         suffix = f"-{self._part}" if self._part else ""
         path = self.dir / f"{self.rig}-{stamp}{suffix}.mcap"
-        self._stream = open(path, "wb")  # noqa: SIM115 - closed in _finish
-        w = Writer(self._stream, chunk_size=self.chunk_bytes, compression=CompressionType.ZSTD)
-        w.start(profile="", library="rtctl")
-        schema_ids = {name: w.register_schema(name=name, encoding="jsonschema",
-                                              data=json.dumps(schema).encode())
-                      for name, schema in SCHEMAS.items()}
-        self._channels = {topic: w.register_channel(topic=topic, message_encoding="json",
-                                                    schema_id=schema_ids[name])
-                          for topic, name in TOPICS.items()}
+        while path in self.files:  # a new file after a failure, within the same second
+            self._part += 1
+            path = self.dir / f"{self.rig}-{stamp}-{self._part}.mcap"
+        self._reserve = self.dir / f".{path.name}.reserve"
+        try:
+            fd = os.open(self._reserve, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+            try:
+                os.posix_fallocate(fd, 0, RESERVE_BYTES)
+            finally:
+                os.close(fd)
+            self._stream = _WholeWrites(path)
+            w = Writer(self._stream, chunk_size=self.chunk_bytes,
+                       compression=CompressionType.ZSTD)
+            w.start(profile="", library="rtctl")
+            schema_ids = {name: w.register_schema(name=name, encoding="jsonschema",
+                                                  data=json.dumps(schema).encode())
+                          for name, schema in SCHEMAS.items()}
+            self._channels = {topic: w.register_channel(topic=topic, message_encoding="json",
+                                                        schema_id=schema_ids[name])
+                              for topic, name in TOPICS.items()}
+        except OSError:
+            self._close()
+            path.unlink(missing_ok=True)  # a file without its schemas is no recording
+            raise
         self._writer = w
         self.files.append(path)
         return path
 
     def write(self, topic: str, log_time_ns: int, obj: Any) -> None:
-        if self._writer is None:
-            self.open()
-        assert self._writer is not None
+        """One message into the open file; an OSError leaves it at its last whole write."""
+        assert self._writer is not None and self._stream is not None, "open() first"
         self._writer.add_message(self._channels[topic], log_time=log_time_ns,
                                  publish_time=log_time_ns, data=encode(obj))
         if self._stream.tell() >= self.rotate_bytes:
@@ -67,12 +121,46 @@ class Recorder:
             self.open()
 
     def _finish(self) -> None:
-        if self._writer is not None:
-            self._writer.finish()
-            self._writer = None
+        try:
+            if self._writer is not None:
+                self._writer.finish()
+        except OSError:
+            self.abort()
+            raise
+        self._close()
+
+    def _close(self) -> None:
+        self._writer = None
         if self._stream is not None:
-            self._stream.close()
+            self._stream.file.close()
             self._stream = None
+        self._drop_reserve()
+
+    def _drop_reserve(self) -> None:
+        if self._reserve is not None:
+            with contextlib.suppress(OSError):  # gone already, with its directory
+                self._reserve.unlink()
+            self._reserve = None
+
+    def abort(self) -> Path | None:
+        """After a failed write: free the reserve, end the file where its last whole write
+        ended with a footer (no summary: readers then read it through), close it."""
+        path = self.path if self._stream is not None else None
+        self._drop_reserve()
+        if self._stream is not None:
+            end = RecordBuilder()
+            DataEnd(data_section_crc=0).write(end)
+            Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(end)
+            # Not even the reserve's room: the file stays cut at a record; read_recording
+            # still reads it.
+            with contextlib.suppress(OSError):
+                self._stream.write(end.end() + MCAP0_MAGIC)
+        self._close()
+        return path
+
+    def gone(self) -> bool:
+        """The open file has been unlinked (its directory removed, say): writes go nowhere."""
+        return self._stream is not None and os.fstat(self._stream.file.fileno()).st_nlink == 0
 
     def close(self) -> None:
         self._finish()
