@@ -53,8 +53,11 @@ def run_daemon(args: argparse.Namespace) -> int:
         from rtctl.sim.simulator import Simulator
         cfg = dataclasses.replace(cfg, bus=dataclasses.replace(
             cfg.bus, interface="virtual", channel=f"rtctl-embedded-{os.getpid()}"))
+        # One clock for both: a lockstep loop with a wall-clock simulator sees the devices'
+        # heartbeats (100 ms of wall time) as many loop periods old: HEARTBEAT_LOST.
         sim = Simulator(cfg, can.Bus(interface="virtual", channel=cfg.bus.channel),
-                        tick_s=0.01, slowdown=cfg.loop.slowdown).start()
+                        lockstep=args.lockstep, tick_s=0.01,
+                        slowdown=cfg.loop.slowdown).start()
     daemon = Daemon(cfg, config_path=args.config, gains_file=args.gains,
                     lockstep=args.lockstep, state_dir=args.state_dir,
                     control_socket=args.socket, realtime=not args.no_realtime)
