@@ -54,7 +54,8 @@ def _od(eds: str) -> canopen.ObjectDictionary:
 
 
 def value_range(eds: str, index: int, sub: int = 0) -> tuple[str, int, int]:
-    """The data type of an object in `eds` and the range it holds: ("UNSIGNED16", 0, 65535)."""
+    """The integer type of an object in `eds` and the range it holds: ("UNSIGNED16", 0, 65535).
+    (Every object the config sets is an integer; struct's lower-case codes are signed.)"""
     obj = _od(eds)[index]
     var = obj if isinstance(obj, ODVariable) else obj[sub]
     st = ODVariable.STRUCT_TYPES[var.data_type]
@@ -185,7 +186,6 @@ class Device:
         self.ensure(mapping, 0, len(entries))
         self.ensure(comm, 2, 1)
         self.ensure(comm, 1, cob_id)
-
 
     def apply(self, settings: list[Setting]) -> None:
         for s in settings:

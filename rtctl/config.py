@@ -209,7 +209,7 @@ class LoopParams:
             raise ConfigError("[loop] sync_source must be 'loop' or 'bcm'")
         if not 0.05 <= self.read_budget_fraction <= 0.95:
             raise ConfigError("[loop] read_budget_fraction must be in [0.05, 0.95]")
-        if self.slowdown < 1:
+        if not (math.isfinite(self.slowdown) and self.slowdown >= 1):
             raise ConfigError(f"[loop] slowdown must be >= 1 (wall s per plant s), not "
                               f"{self.slowdown:g}")
         if self.spin_us < 0 or not 1 <= self.realtime_priority <= 99:
