@@ -6,28 +6,49 @@ A gain is judged on three things, each a list of named checks with a margin:
 - the discrete-time loop the daemon really runs: ZOH at the loop rate, the finite-difference
   velocity estimator, and the one-cycle actuation delay of the RPDO applied at the next SYNC;
 - saturation: the largest |Kx| on the certified set {xᵀPx ≤ 1}, √(K Q Kᵀ), against the
-  drive's torque limit (reported, not required).
+  drive's torque limit: a gain that asks for more than the drive gives is refused.
 
 Every strict inequality "v < 0" is checked as v ≤ −tol: a solver's "optimal" is never
 trusted on its own, and a certificate that only holds to the solver's tolerance fails.
+Arithmetic that overflows is a refusal (`NumericalRangeError`), never a warning.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.linalg import expm
 
+from rtctl.errors import RtctlError
 from rtctl.estimator import linear_estimator
-from rtctl.plant import Polytope
+from rtctl.plant import INPUT_NAMES, INPUT_UNITS, Polytope
 
 DEFAULT_TOL = 1e-7
+# The most a printed certificate's rounding may excuse, as a fraction of each check's own
+# scale. The paper's K* misses (10) by 1.48e-3 against ||M|| = 1.2e4, i.e. 1.2e-7 of it;
+# 1e-6 leaves it 8x room and no more.
+ROUNDING_SLACK_MAX_REL = 1e-6
 # The scan for the lowest stable rate, Hz; above the top the continuous loop decides.
 RATE_SCAN_HZ = (10.0, 100_000.0)
+
+
+class NumericalRangeError(RtctlError):
+    """The checks overflowed: a gain or certificate with numbers out of any usable range."""
+
+
+@contextmanager
+def _finite_arithmetic(what: str) -> Iterator[None]:
+    try:
+        with np.errstate(over="raise", invalid="raise", divide="raise"):
+            yield
+    except (FloatingPointError, np.linalg.LinAlgError) as exc:
+        raise NumericalRangeError(f"{what}: the arithmetic failed ({exc}); the gain or its "
+                                  "certificate holds numbers out of any usable range") from None
 
 
 @dataclass(frozen=True)
@@ -101,21 +122,30 @@ def lmi10_matrix(
 
 def _certificate_values(
     model: Polytope, K: np.ndarray, cert: Certificate
-) -> list[tuple[str, float, str]]:
-    """(name, value, detail) of every inequality of (8), (10), (32); each holds when < 0."""
+) -> list[tuple[str, float, float, str]]:
+    """(name, value, scale, detail) of every inequality of (8), (10), (32).
+
+    Each holds when value < 0; `scale` is the size of what the inequality compares (the
+    norm of an LMI's matrix), against which a rounding allowance is bounded.
+    """
     P = 0.5 * (cert.P + cert.P.T)
     Q = np.linalg.inv(P)
     Y = K @ Q
+    eigP = np.linalg.eigvalsh(P)
     eigQ = np.linalg.eigvalsh(Q)
+    tau, eps = cert.tau_inv, cert.eps
     out = [
-        ("(8) P > 0", -float(np.linalg.eigvalsh(P)[0]), "minus the smallest eigenvalue of P"),
-        ("(8) eps > 0", -cert.eps, "minus eps"),
-        ("(8) Q >= eps I", cert.eps - float(eigQ[0]), "eps minus the smallest eigenvalue of Q"),
-        ("(8) tau_inv > 0", -cert.tau_inv, "minus tau_inv"),
-        ("(8) tau_inv < 1", cert.tau_inv - 1.0, "tau_inv minus 1"),
+        ("(8) P > 0", -float(eigP[0]), float(np.max(np.abs(eigP))),
+         "minus the smallest eigenvalue of P"),
+        ("(8) eps > 0", -eps, abs(eps), "minus eps"),
+        ("(8) Q >= eps I", eps - float(eigQ[0]), max(abs(eps), abs(float(eigQ[0]))),
+         "eps minus the smallest eigenvalue of Q"),
+        ("(8) tau_inv > 0", -tau, abs(tau), "minus tau_inv"),
+        ("(8) tau_inv < 1", tau - 1.0, max(abs(tau), 1.0), "tau_inv minus 1"),
         (
             "(8) tau_inv + lmax(Q) < 2 gamma0",
-            cert.tau_inv + float(eigQ[-1]) - 2 * cert.gamma0,
+            tau + float(eigQ[-1]) - 2 * cert.gamma0,
+            max(abs(tau) + abs(float(eigQ[-1])), 2 * abs(cert.gamma0)),
             f"major semi-axis bound, gamma0 = {cert.gamma0:g} m",
         ),
     ]
@@ -123,9 +153,11 @@ def _certificate_values(
     for j in range(model.q):
         for l_, w in enumerate(corners, start=1):
             M = lmi10_matrix(model.A[j], model.Bu[j], model.Bw[j], Q, Y, w, cert.tau_inv, cert.eps)
+            eig = np.linalg.eigvalsh(0.5 * (M + M.T))
             out.append((
                 f"(10) vertex {j + 1} corner {l_}",
-                float(np.linalg.eigvalsh(0.5 * (M + M.T))[-1]),
+                float(eig[-1]),
+                float(np.max(np.abs(eig))),
                 f"largest eigenvalue, zdd_p = {model.zdd_vertices_mps2[j]:+.4f} m/s^2, w = {w}",
             ))
     phi = model.track_half_length_m
@@ -133,6 +165,7 @@ def _certificate_values(
     out.append((
         "(32) certified set inside the track",
         float(Q[0, 0]) - phi**2,
+        max(abs(float(Q[0, 0])), phi**2),
         f"x_c semi-axis of {{x'Px <= 1}} = {semi:.4f} m vs track +/-{phi:.3f} m (value in m^2)",
     ))
     return out
@@ -145,18 +178,21 @@ def certificate_checks(
     """Every LMI of Corollary 1 for (K, cert) as a named check.
 
     `rounding` gives the half-unit of the last printed digit of a published certificate
-    (keys K, P, tau_inv, eps). Each check then gets a first-order allowance: the sum over
-    printed numbers of |∂value/∂number| × half-unit, the most the value can move while the
-    numbers stay within their printed rounding. It answers "is the printed certificate
-    refuted by its own digits?", not "is it proven"; a fixed-K certificate search proves.
+    (keys K, P, tau_inv, eps; `gains` holds it to the digits the numbers have). Each check
+    then gets a first-order allowance: the sum over printed numbers of |∂value/∂number| ×
+    half-unit, the most the value can move while the numbers stay within their printed
+    rounding, and never more than ROUNDING_SLACK_MAX_REL of the check's own scale. It
+    answers "is the printed certificate refuted by its own digits?", not "is it proven"; a
+    fixed-K certificate search proves.
     """
-    values = _certificate_values(model, K, cert)
-    slack = (
-        _rounding_slack(model, K, cert, rounding) if rounding else np.zeros(len(values))
-    )
+    with _finite_arithmetic("certificate checks"):
+        values = _certificate_values(model, K, cert)
+        slack = (
+            _rounding_slack(model, K, cert, rounding) if rounding else np.zeros(len(values))
+        )
     return [
-        Check(name, value, tol, detail, float(s))
-        for (name, value, detail), s in zip(values, slack, strict=True)
+        Check(name, value, tol, detail, min(float(s), ROUNDING_SLACK_MAX_REL * scale))
+        for (name, value, scale, detail), s in zip(values, slack, strict=True)
     ]
 
 
@@ -165,7 +201,7 @@ def _rounding_slack(
 ) -> np.ndarray:
     def values(K_: np.ndarray, P_: np.ndarray, tau_inv: float, eps: float) -> np.ndarray:
         c = Certificate(P_, tau_inv, eps, cert.gamma0)
-        return np.array([v for _, v, _ in _certificate_values(model, K_, c)])
+        return np.array([v for _, v, _, _ in _certificate_values(model, K_, c)])
 
     base = (K, cert.P, cert.tau_inv, cert.eps)
     perturbations: list[Callable[[float], tuple]] = []
@@ -297,16 +333,29 @@ def verify(
     torque_limit_Nm: float | None = None, tol: float = DEFAULT_TOL,
     rounding: dict[str, float] | None = None, est: EstimatorSpec = PAPER_ESTIMATOR,
 ) -> Report:
-    """All installability checks of DESIGN.md §6 for one gain at one loop rate."""
+    """All installability checks of DESIGN.md §6 for one gain at one loop rate.
+
+    With a torque limit, |K_i x| on the certified set above it is a failing check: the drive
+    would clip the torque the certificate counts on.
+    """
     K = np.atleast_2d(np.asarray(K, float))
     report = Report(rate_hz=rate_hz, torque_limit_Nm=torque_limit_Nm)
     report.checks.extend(certificate_checks(model, K, cert, tol, rounding))
-    report.spectral_radius = spectral_radii(model, K, rate_hz, est)
+    with _finite_arithmetic(f"checks at {rate_hz:g} Hz"):
+        report.spectral_radius = spectral_radii(model, K, rate_hz, est)
+        report.min_stable_rate_hz = min_stable_rate(model, K, est)
+        report.saturation_Nm = [float(s) for s in saturation(K, cert.P)]
     for j, rho in enumerate(report.spectral_radius):
         report.checks.append(Check(
             f"discrete loop at {rate_hz:g} Hz, vertex {j + 1}", rho - 1.0, 1e-9,
             f"spectral radius {rho:.6f} (ZOH, {est.kind} velocities, one-cycle delay)",
         ))
-    report.min_stable_rate_hz = min_stable_rate(model, K, est)
-    report.saturation_Nm = [float(s) for s in saturation(K, cert.P)]
+    if torque_limit_Nm is not None:
+        for name, unit, sat in zip(INPUT_NAMES, INPUT_UNITS, report.saturation_Nm, strict=True):
+            report.checks.append(Check(
+                f"max |{name}| on the certified set <= {torque_limit_Nm:g} {unit}",
+                sat - torque_limit_Nm, 0.0,
+                f"max |Kx| over x'Px <= 1 is {sat:.3f} {unit}, the torque limit "
+                f"{torque_limit_Nm:g} {unit}",
+            ))
     return report

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -16,12 +17,29 @@ from rtctl.config import DEFAULT_CONFIG, load_config
 from rtctl.errors import RtctlError
 
 
-def _floats(text: str) -> list[float]:
+def _weights(text: str) -> list[float]:
     try:
-        return [float(x) for x in text.split(",")]
+        weights = [float(x) for x in text.split(",")]
     except ValueError:
         raise argparse.ArgumentTypeError(
-            f"expected comma-separated numbers, got {text!r}") from None
+            f"expected two comma-separated numbers w_tau_inv,w_Y, got {text!r}") from None
+    if len(weights) != 2 or not all(math.isfinite(w) and w >= 0 for w in weights):
+        raise argparse.ArgumentTypeError(
+            f"expected two finite numbers >= 0, w_tau_inv,w_Y, got {text!r}")
+    return weights
+
+
+def _positive(unit: str):
+    """An argparse type: a finite number > 0, in `unit` (0, negatives, nan and inf refused)."""
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number in {unit}, got {text!r}") from None
+        if not (math.isfinite(value) and value > 0):
+            raise argparse.ArgumentTypeError(f"must be a finite number > 0 {unit}, got {text!r}")
+        return value
+    return parse
 
 
 def _add_socket(p: argparse.ArgumentParser) -> None:
@@ -43,8 +61,6 @@ def cmd_gains_synth(args: argparse.Namespace) -> int:
     model = polytope(cfg.plant, cfg.platform)
     synth = load_synth()
     weights = args.weights or [cfg.design.weight_tau_inv, cfg.design.weight_Y]
-    if len(weights) != 2:
-        raise SystemExit("rtctl gains synth: --weights takes two numbers: w_tau_inv,w_Y")
     opts = synth.SynthOptions(
         gamma0=args.gamma0 if args.gamma0 is not None else cfg.design.gamma0,
         weight_tau_inv=weights[0], weight_Y=weights[1], track=not args.no_track,
@@ -72,7 +88,8 @@ def cmd_gains_synth(args: argparse.Namespace) -> int:
     j = judge(model, gain, rate, cfg.control.torque_limit_Nm, cfg.design.lmi_margin / 10)
     if not j.report.passed:
         print(format_judgement(j))
-        print(f"rtctl gains synth: the solver said {d.status} but the certificate does not hold;"
+        failed = "; ".join(c.name for c in j.report.failed())
+        print(f"rtctl gains synth: the solver said {d.status}, but the result fails: {failed};"
               f" {args.output} not written", file=sys.stderr)
         return 1
     gain.checks = checks_record(j)
@@ -88,12 +105,14 @@ def cmd_gains_verify(args: argparse.Namespace) -> int:
     from rtctl import gains
     from rtctl.certify import EstimatorSpec
     from rtctl.design import format_judgement, judge
+    from rtctl.gain_text import read_stream
     from rtctl.plant import polytope
 
     cfg = load_config(args.config)
     model = polytope(cfg.plant, cfg.platform)
     source = str(args.file)
-    gain = gains.parse(sys.stdin.read(), "<stdin>") if source == "-" else gains.load(args.file)
+    gain = (gains.parse(read_stream(sys.stdin.buffer), "<stdin>") if source == "-"
+            else gains.load(args.file))
     rate = args.rate if args.rate is not None else cfg.control.rate_hz
     torque = args.torque_limit if args.torque_limit is not None else cfg.control.torque_limit_Nm
     est = EstimatorSpec(cfg.estimator.kind, cfg.estimator.cutoff_hz)
@@ -167,9 +186,11 @@ def format_status(r: dict) -> str:
 
 
 def cmd_gains_install(args: argparse.Namespace) -> int:
+    from rtctl.gain_text import read_stream, read_text
+
     if args.offline:
         return install_offline(args)
-    text = args.file.read_text() if str(args.file) != "-" else sys.stdin.read()
+    text = read_stream(sys.stdin.buffer) if str(args.file) == "-" else read_text(args.file)
     reply = control.call(_socket(args), {"cmd": "gains_install", "file": text,
                                          "name": str(args.file)}, timeout=180)
     if reply.get("ok"):
@@ -288,12 +309,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_config(s)
     s.add_argument("-o", "--output", type=Path, required=True, metavar="K.json")
-    s.add_argument("--weights", type=_floats, metavar="W_TAU,W_Y",
+    s.add_argument("--weights", type=_weights, metavar="W_TAU,W_Y",
                    help="objective weights of tau_inv and ||Y|| (default from config: 50,1)")
-    s.add_argument("--gamma0", type=float, help="bound on the ultimate set's major semi-axis, m")
+    s.add_argument("--gamma0", type=_positive("m"),
+                   help="bound on the ultimate set's major semi-axis, m")
     s.add_argument("--free-disturbance", action="store_true",
                    help="problem (15): the disturbance bounds become decision variables")
-    s.add_argument("--torque-limit", type=float, metavar="N_M",
+    s.add_argument("--torque-limit", type=_positive("N*m"), metavar="N_M",
                    help="also require |Kx| <= N_M (N*m) on the certified set")
     s.add_argument("--no-track", action="store_true",
                    help="drop the track constraint (32): Theorem 1 alone")
@@ -308,9 +330,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_config(v)
     v.add_argument("file", type=Path, metavar="K.json", help="the gain file; - reads stdin")
-    v.add_argument("--rate", type=float, metavar="HZ", help="loop rate to check (default: config)")
-    v.add_argument("--torque-limit", type=float, metavar="N_M",
-                   help="torque limit to report saturation against (default: config)")
+    v.add_argument("--rate", type=_positive("Hz"), metavar="HZ",
+                   help="loop rate to check (default: config)")
+    v.add_argument("--torque-limit", type=_positive("N*m"), metavar="N_M",
+                   help="torque limit |Kx| on the certified set must keep to (default: config)")
     v.add_argument("--no-margin", action="store_true",
                    help="skip the disturbance-margin solve")
     v.add_argument("--json", action="store_true", help="machine-readable verdict on stdout")

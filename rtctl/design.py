@@ -58,12 +58,15 @@ def check_shape(model: Polytope, K: np.ndarray, source: str) -> None:
 def judge(model: Polytope, gain: GainFile, rate_hz: float, torque_limit_Nm: float,
           tol: float, with_margin: bool = True,
           est: certify.EstimatorSpec = certify.PAPER_ESTIMATOR) -> Judgement:
-    """All checks of a gain at a rate; a bare K first gets the best certificate we can find."""
+    """All checks of a gain at a rate; a bare K first gets the best certificate we can find
+    (one whose set keeps |Kx| within the torque limit, which the checks require)."""
     check_shape(model, gain.K, gain.name or "gain")
     searched = gain.cert is None
     cert = gain.cert
     if cert is None:
-        cert = load_synth().certificate_for_gain(model, gain.K).cert
+        synth = load_synth()
+        opts = synth.SynthOptions(torque_limit_Nm=torque_limit_Nm)
+        cert = synth.certificate_for_gain(model, gain.K, opts).cert
     report = certify.verify(model, gain.K, cert, rate_hz, torque_limit_Nm, tol, gain.rounding,
                             est)
     alpha, note = None, ""

@@ -6,7 +6,9 @@ bounds, constraints, weights), the solver and what it said, what was checked, an
 SHA-256 of its canonical content. A bare `{"K": [[...]]}` is also read: it carries no
 certificate, and `rtctl gains verify` then searches one for that fixed K.
 
-Every malformed input is refused with a `GainFileError` that names the file and the field.
+Every malformed input is refused with a `GainFileError` that names the file and the field,
+before anything is computed from it: reads and texts are bounded in size and nesting, numbers
+in magnitude, and the state and input must be the plant's, name for name and unit for unit.
 """
 
 from __future__ import annotations
@@ -15,15 +17,17 @@ import hashlib
 import json
 import math
 import os
+import re
 import tempfile
 from dataclasses import dataclass, field
+from decimal import Decimal
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from rtctl.certify import Certificate
-from rtctl.errors import RtctlError
+from rtctl.gain_text import MAX_FILE_BYTES, GainFileError, read_text
 from rtctl.plant import INPUT_NAMES, INPUT_UNITS, STATE_NAMES, STATE_UNITS
 
 SCHEMA = "rtctl.gains/1"
@@ -34,15 +38,16 @@ TOP_LEVEL_KEYS = {
 CERTIFICATE_KEYS = {"P", "tau_inv", "eps", "gamma0", "rounding"}
 ROUNDED_FIELDS = ("K", "P", "tau_inv", "eps")
 SYMMETRY_RTOL = 1e-9
-
-
-class GainFileError(RtctlError, ValueError):
-    """A gain file that cannot be used; `field` names the offending entry."""
-
-    def __init__(self, source: str, field_name: str, message: str) -> None:
-        super().__init__(f"{source}: {field_name}: {message}")
-        self.source = source
-        self.field = field_name
+MAX_JSON_DEPTH = 16  # nested arrays/objects; the format needs 5 (design.A is q x n x n)
+MAX_NAME_CHARS = 100
+# The least int-digits limit Python can be set to: int() never refuses within it, whatever
+# PYTHONINTMAXSTRDIGITS says, and a longer integer is refused before it is converted.
+MAX_INT_DIGITS = 640
+# |entry| of K, P and the certificate's scalars. The paper's are below 100; 1e9 is beyond any
+# gain this rig can use and keeps the checks' products (K Q K', A Q) far from overflow.
+MAX_MAGNITUDE = 1e9
+# A JSON string (skipped whole, escapes included) or a bracket: enough to count nesting.
+_JSON_NESTING = re.compile(r'"(?:[^"\\]++|\\.)*+"|[\[\]{}]')
 
 
 @dataclass
@@ -110,13 +115,19 @@ def save(gain: GainFile, path: str | Path) -> str:
     """Write atomically (temp file, fsync, rename); returns the content hash."""
     path = Path(path)
     text = dumps(gain)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent or ".")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent or ".")
+    except OSError as exc:
+        raise GainFileError(str(path), "file", f"cannot write: {exc.strerror}") from None
     try:
         with os.fdopen(fd, "w") as f:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as exc:
+        Path(tmp).unlink(missing_ok=True)
+        raise GainFileError(str(path), "file", f"cannot write: {exc.strerror}") from None
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
@@ -124,17 +135,18 @@ def save(gain: GainFile, path: str | Path) -> str:
 
 
 def load(path: str | Path) -> GainFile:
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise GainFileError(str(path), "file", f"cannot read: {exc.strerror}") from None
-    return parse(text, str(path))
+    return parse(read_text(path), str(path))
 
 
 def parse(text: str, source: str = "<gains>") -> GainFile:
+    """A gain file from its text (a file's, or what the control socket received)."""
+    if len(text) > MAX_FILE_BYTES:
+        raise GainFileError(source, "file", f"{len(text)} characters, over the limit of "
+                            f"{MAX_FILE_BYTES} for a gain file (a few kB)")
+    _check_nesting(text, source)
     try:
-        doc = json.loads(text, parse_constant=_reject_constant(source))
+        doc = json.loads(text, parse_constant=_reject_constant(source),
+                         parse_int=_bounded_int(source))
     except json.JSONDecodeError as exc:
         raise GainFileError(source, "json", f"not valid JSON: {exc}") from None
     if not isinstance(doc, dict):
@@ -142,6 +154,29 @@ def parse(text: str, source: str = "<gains>") -> GainFile:
     if set(doc) == {"K"}:
         return GainFile(K=_matrix(doc["K"], source, "K"), cert=None, name="bare K")
     return _parse_document(doc, source)
+
+
+def _check_nesting(text: str, source: str) -> None:
+    """Refuse deep nesting before json.loads, whose recursion would overflow the stack."""
+    depth = 0
+    for token in _JSON_NESTING.finditer(text):
+        bracket = token.group()
+        if bracket in "[{":
+            depth += 1
+            if depth > MAX_JSON_DEPTH:
+                raise GainFileError(source, "json", f"nested deeper than {MAX_JSON_DEPTH} levels"
+                                    f" (at character {token.start()})")
+        elif bracket in "]}":
+            depth -= 1
+
+
+def _bounded_int(source: str):
+    def parse_int(digits: str) -> int:
+        if len(digits) > MAX_INT_DIGITS:
+            raise GainFileError(source, "json", f"an integer of {len(digits)} digits; a gain "
+                                f"file's numbers have at most {MAX_INT_DIGITS}")
+        return int(digits)
+    return parse_int
 
 
 def _reject_constant(source: str):
@@ -175,8 +210,13 @@ def _parse_document(doc: dict[str, Any], source: str) -> GainFile:
         if not isinstance(doc.get(key, {}), dict):
             raise GainFileError(source, key, "must be an object")
     for key in ("name", "description"):
-        if not isinstance(doc.get(key, ""), str):
+        text = doc.get(key, "")
+        if not isinstance(text, str):
             raise GainFileError(source, key, "must be a string")
+        if not text.isprintable():  # the name goes into log lines: no newlines, no surrogates
+            raise GainFileError(source, key, "must be printable text on one line")
+    if len(doc.get("name", "")) > MAX_NAME_CHARS:
+        raise GainFileError(source, "name", f"longer than {MAX_NAME_CHARS} characters")
     try:
         actual = canonical_hash(doc)
     except ValueError:
@@ -192,11 +232,15 @@ def _parse_document(doc: dict[str, Any], source: str) -> GainFile:
     )
 
 
-def _number(value: Any, source: str, name: str) -> float:
+def _number(value: Any, source: str, name: str, limit: float = MAX_MAGNITUDE) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise GainFileError(source, name, f"must be a number, got {value!r}")
-    if not math.isfinite(value):
+    if isinstance(value, float) and not math.isfinite(value):
         raise GainFileError(source, name, f"must be finite, got {value!r}")
+    if abs(value) > limit:  # exact for any int, no float conversion yet
+        shown = f"an integer of {len(str(abs(value)))} digits" if isinstance(value, int) \
+            else f"{value:g}"
+        raise GainFileError(source, name, f"{shown} is over the magnitude limit of {limit:g}")
     return float(value)
 
 
@@ -205,23 +249,35 @@ def _matrix(value: Any, source: str, name: str) -> np.ndarray:
         raise GainFileError(source, name, "must be a non-empty list of rows (list of lists)")
     widths = {len(r) for r in value}
     if len(widths) != 1 or 0 in widths:
-        raise GainFileError(source, name, f"rows must be non-empty and equally long, got {widths}")
+        raise GainFileError(source, name, f"rows must be non-empty and equally long, got "
+                            f"{sorted(widths)[:8]}")
     return np.array([
         [_number(x, source, f"{name}[{i}][{j}]") for j, x in enumerate(row)]
         for i, row in enumerate(value)
     ])
 
 
-def _signal_list(value: Any, source: str, name: str, default_names: tuple[str, ...],
-                 default_units: tuple[str, ...]) -> list[dict[str, str]]:
+def _signal_list(value: Any, source: str, name: str, names: tuple[str, ...],
+                 units: tuple[str, ...]) -> list[dict[str, str]]:
+    """The state or input list: exactly the plant's names, in its order, in its units."""
     if value is None:
-        return _signals(default_names, default_units)
+        raise GainFileError(source, name, f"missing (expected {_signals(names, units)})")
     if not isinstance(value, list):
         raise GainFileError(source, name, "must be a list of {name, unit}")
     for i, item in enumerate(value):
         if (not isinstance(item, dict) or set(item) != {"name", "unit"}
                 or not all(isinstance(v, str) for v in item.values())):
             raise GainFileError(source, f"{name}[{i}]", "must be {\"name\": str, \"unit\": str}")
+    for i, (item, want_name, want_unit) in enumerate(zip(value, names, units, strict=False)):
+        if item["name"] != want_name:
+            raise GainFileError(source, f"{name}[{i}]",
+                                f"name {item['name']!r}, expected {want_name!r}")
+        if item["unit"] != want_unit:
+            raise GainFileError(source, f"{name}[{i}]",
+                                f"unit {item['unit']!r} of {want_name!r}, expected {want_unit!r}")
+    if len(value) != len(names):
+        raise GainFileError(source, name, f"{len(value)} entries, expected {len(names)}: "
+                            + ", ".join(names))
     return value
 
 
@@ -262,8 +318,19 @@ def _certificate(value: Any, source: str, K: np.ndarray
     return cert, rounding
 
 
+def printed_half_unit(values: Any) -> Decimal:
+    """Half a unit of the last digit printed among `values`: 0.005 for [4.78, 3.6].
+
+    Read off the values themselves (their shortest decimal form, as JSON writes them), so a
+    claim can be held against the digits the numbers really have. Zeros show no digit.
+    """
+    exponents = [Decimal(repr(float(v))).normalize().as_tuple().exponent
+                 for v in np.ravel(values) if v != 0]
+    return Decimal(5).scaleb(min(exponents, default=0) - 1)
+
+
 def _rounding(value: Any, source: str, printed: dict[str, Any]) -> dict[str, float]:
-    """Half-units of the last printed digit; each must match the digits the values have."""
+    """Half-units of the last printed digit; each at most what the values' digits allow."""
     where = "certificate.rounding"
     if not isinstance(value, dict):
         raise GainFileError(source, where, "must be an object of half-units")
@@ -271,12 +338,13 @@ def _rounding(value: Any, source: str, printed: dict[str, Any]) -> dict[str, flo
     for key, half in value.items():
         if key not in ROUNDED_FIELDS:
             raise GainFileError(source, f"{where}.{key}", f"unknown; known: {ROUNDED_FIELDS}")
-        h = _number(half, source, f"{where}.{key}")
+        h = _number(half, source, f"{where}.{key}", limit=math.inf)
         if h <= 0:
             raise GainFileError(source, f"{where}.{key}", f"must be > 0, got {h}")
-        steps = np.asarray(printed[key], float) / (2 * h)
-        if not np.allclose(steps, np.round(steps), rtol=0, atol=1e-6):
+        most = printed_half_unit(printed[key])
+        if Decimal(repr(h)) > most:
             raise GainFileError(source, f"{where}.{key}",
-                                f"half-unit {h} claims rounding the values do not have")
+                                f"half-unit {h:g} claims rounding the values do not have: "
+                                f"{key} is printed to digits of half-unit {most:g}")
         out[key] = h
     return out

@@ -100,5 +100,5 @@ def test_perturbed_gain_fails_where_it_should(model, ours):
 def test_non_finite_gain_fails_every_way(model, ours):
     K = ours.K.copy()
     K[0, 1] = np.nan
-    with pytest.raises(np.linalg.LinAlgError):
+    with pytest.raises(certify.NumericalRangeError):  # a refusal with a message, no traceback
         certify.verify(model, K, ours.cert, 1000.0)
