@@ -18,6 +18,7 @@ import json
 import math
 import os
 import re
+import sys
 import tempfile
 from dataclasses import dataclass, field
 from decimal import Decimal
@@ -338,7 +339,7 @@ def _rounding(value: Any, source: str, printed: dict[str, Any]) -> dict[str, flo
     for key, half in value.items():
         if key not in ROUNDED_FIELDS:
             raise GainFileError(source, f"{where}.{key}", f"unknown; known: {ROUNDED_FIELDS}")
-        h = _number(half, source, f"{where}.{key}", limit=math.inf)
+        h = _number(half, source, f"{where}.{key}", limit=sys.float_info.max)
         if h <= 0:
             raise GainFileError(source, f"{where}.{key}", f"must be > 0, got {h}")
         most = printed_half_unit(printed[key])
