@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from rtctl import certify, gains
+from rtctl import certify, control, gains
 from rtctl.config import load_config
 from rtctl.design import judge
 from rtctl.plant import polytope
@@ -125,7 +125,14 @@ def test_overflowing_certificate_is_a_refusal_not_a_warning(model, paper_gain, r
     assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
 
 
-def test_running_daemon_refuses_the_1e10_rounding_claim_and_keeps_its_gains(rig_factory):
+def _swapped_state() -> str:
+    doc = paper_doc()
+    doc["state"][2], doc["state"][3] = doc["state"][3], doc["state"][2]
+    return sealed(doc)
+
+
+def test_running_daemon_refuses_hostile_texts_and_keeps_its_gains(rig_factory):
+    """Through the control socket, as `rtctl gains install` sends a file's text."""
     rig = rig_factory()
     rig.run_async()
     assert rig.loop.request("arm")["ok"]
@@ -134,11 +141,17 @@ def test_running_daemon_refuses_the_1e10_rounding_claim_and_keeps_its_gains(rig_
         assert time.monotonic() < deadline, f"not RUNNING after 30 s: {rig.loop.sup.mode}"
         time.sleep(0.01)
     before = (rig.loop.gains, rig.daemon.store.versions(), rig.daemon.store.current().version)
-    from rtctl import control
-    reply = control.call(rig.daemon.socket_path, {
-        "cmd": "gains_install", "name": "degenerate.json",
-        "file": degenerate({"K": 1e10, "P": 1e10, "tau_inv": 1e10, "eps": 1e10})}, timeout=120)
-    assert not reply["ok"] and "certificate.rounding" in reply["error"], reply
-    assert (rig.loop.gains, rig.daemon.store.versions(),
-            rig.daemon.store.current().version) == before
-    assert rig.loop.sup.mode == Mode.RUNNING
+    texts = {
+        "certificate.rounding.K: half-unit 1e+10 claims rounding":
+            degenerate({"K": 1e10, "P": 1e10, "tau_inv": 1e10, "eps": 1e10}),
+        "json: nested deeper than 16 levels": '{"K": ' + "[" * 100_000 + "]" * 100_000 + "}",
+        "K[0][0]: an integer of 400 digits": PAPER_GAINS.read_text().replace("4.78", "9" * 400),
+        "state[2]: name 'thetadot', expected 'theta'": _swapped_state(),
+    }
+    for words, text in texts.items():
+        reply = control.call(rig.daemon.socket_path, {
+            "cmd": "gains_install", "name": "hostile.json", "file": text}, timeout=120)
+        assert not reply["ok"] and f"hostile.json: {words}" in reply["error"], reply
+        assert (rig.loop.gains, rig.daemon.store.versions(),
+                rig.daemon.store.current().version) == before
+        assert rig.loop.sup.mode == Mode.RUNNING
