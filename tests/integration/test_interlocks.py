@@ -192,7 +192,10 @@ def test_stop_request_is_a_controlled_stop(rig_factory):
 
 
 def test_torque_is_clamped_to_the_limit_and_counted(rig_factory):
-    rig = rig_factory(control={"torque_limit_Nm": 1.5})
+    # A daemon refuses gains whose certified set asks for more than its limit (K*: 7.2 of
+    # 8 N*m), so the clamp, the last line once the state leaves that set, is lowered here.
+    rig = rig_factory()
+    rig.loop.sup.torque_limit_Nm = 1.5
     records = running(rig, 200)
     sent = records["torque_cmd_Nm"][records["mode"] == Mode.RUNNING]
     assert np.max(np.abs(sent)) == pytest.approx(1.5)
