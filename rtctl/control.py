@@ -1,25 +1,62 @@
 """The local control socket: the daemon's only command path (DESIGN.md §8).
 
 A Unix stream socket (0660), one JSON object per line each way: `{"cmd": "status"}` →
-`{"ok": true, ...}`. The server thread sleeps in accept() unless spoken to; what it is
-asked is handed to a handler (the daemon), which takes loop commands at a cycle boundary.
+`{"ok": true, ...}`. One server thread multiplexes every connection (`selectors`,
+non-blocking sockets), so no client can starve another:
+
+- at most MAX_CONNECTIONS connections may be still sending their request; a newcomer
+  evicts the oldest of them, so a new client (`stop`) is always heard;
+- a request must be complete (its newline) within READ_DEADLINE_S of its connection, at
+  most MAX_REQUEST_BYTES and nested at most MAX_DEPTH deep, checked on the raw bytes
+  before the JSON parser sees them;
+- each complete request is answered from its own thread (at most MAX_IN_FLIGHT at once,
+  `stop` exempt), so a slow command (a gain install) never holds up another;
+- a request carries its sender's deadline (`"deadline_s"`: this host's CLOCK_MONOTONIC) and
+  is refused, never carried out, once it has passed;
+- anything a request breaks is answered (`{"ok": false, "error": ...}`) and logged, and the
+  server goes on. The thread stamps `heartbeat_s` at every wake-up (at least every
+  SELECT_TIMEOUT_S): the daemon pings the systemd watchdog only while it is recent.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import logging
+import math
 import os
+import queue
+import selectors
 import socket
+import stat
 import threading
+import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from rtctl.errors import RtctlError
 
-MAX_REQUEST_BYTES = 1 << 20  # a K.json is a few kB
+log = logging.getLogger("rtctl")
+
+MAX_REQUEST_BYTES = 1 << 16  # a K.json is 1.5 kB; parsing more holds the GIL against the loop
+MAX_DEPTH = 16  # a request is an object of strings and numbers: depth 1
+MAX_CONNECTIONS = 64  # still sending their request
+MAX_IN_FLIGHT = 32  # requests being answered, `stop` not counted
+READ_DEADLINE_S = 5.0  # connection to newline: the CLI sends its request in one write
+WRITE_DEADLINE_S = 5.0  # answer ready to answer read
+DEFAULT_DEADLINE_S = 5.0  # for a request that names no deadline of its own
+MAX_DEADLINE_S = 600.0  # further ahead is not this host's CLOCK_MONOTONIC
+SELECT_TIMEOUT_S = 0.25
+REPLY_GRACE_S = 0.5  # the client waits this long past its deadline for the answer to travel
 COMMANDS = ("status", "arm", "stop", "reset", "gains_install", "gains_list", "gains_rollback")
+
+# Bracket depth steps as int8 (+1 opens, -1 closes); every other byte is deleted.
+_STEPS = bytes.maketrans(b"[{]}", b"\x01\x01\xff\xff")
+_NOT_BRACKETS = bytes(b for b in range(256) if b not in b"[]{}")
 
 
 class ControlError(RtctlError):
@@ -29,31 +66,113 @@ class ControlError(RtctlError):
 Handler = Callable[[dict[str, Any]], dict[str, Any]]
 
 
+def nesting_depth(data: bytes) -> int:
+    """The deepest bracket nesting of a JSON text, brackets inside strings not counted."""
+    # Escapes gone (backslash pairs first, as a parser reads them), every quote is a real one.
+    plain = data.replace(b"\\\\", b"").replace(b'\\"', b"")
+    outside = b"".join(plain.split(b'"')[::2])  # the even pieces lie outside strings
+    steps = np.frombuffer(outside.translate(_STEPS, delete=_NOT_BRACKETS), dtype=np.int8)
+    return int(steps.cumsum(dtype=np.int64).max(initial=0))
+
+
+def parse_request(data: bytes, now_s: float) -> dict[str, Any]:
+    """One request line → a dict with "cmd" and an absolute "deadline_s"; ControlError if bad."""
+    if len(data) > MAX_REQUEST_BYTES:
+        raise ControlError(f"request larger than {MAX_REQUEST_BYTES} bytes")
+    depth = nesting_depth(data)
+    if depth > MAX_DEPTH:
+        raise ControlError(f"request nested {depth} deep; at most {MAX_DEPTH} is accepted")
+    try:
+        request = json.loads(data.decode("utf-8"))
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError, UnicodeDecodeError, digits
+        raise ControlError(f"request is not one JSON object per line: {exc}") from None
+    if not isinstance(request, dict) or request.get("cmd") not in COMMANDS:
+        raise ControlError(f"request needs \"cmd\" in {list(COMMANDS)}")
+    deadline = request.get("deadline_s")
+    if deadline is None:
+        deadline = now_s + DEFAULT_DEADLINE_S
+    elif isinstance(deadline, bool) or not isinstance(deadline, int | float) or \
+            not math.isfinite(deadline):
+        raise ControlError("\"deadline_s\" must be a finite number: CLOCK_MONOTONIC seconds")
+    elif deadline <= now_s:
+        raise ControlError(f"{request['cmd']}: its deadline passed {now_s - deadline:.3f} s "
+                           "before the request was read; not carried out")
+    elif deadline > now_s + MAX_DEADLINE_S:
+        raise ControlError(f"\"deadline_s\" {deadline:.3f} is more than {MAX_DEADLINE_S:g} s "
+                           f"after this host's CLOCK_MONOTONIC ({now_s:.3f} s)")
+    return {**request, "deadline_s": float(deadline)}
+
+
+@dataclass(eq=False)
+class _Conn:
+    sock: socket.socket
+    opened_s: float
+    inbox: bytearray = field(default_factory=bytearray)
+    outbox: bytes = b""
+    state: str = "reading"  # then "answering" (a thread has it), then "writing"
+
+
 class ControlServer:
     def __init__(self, path: str | Path, handler: Handler) -> None:
         self.path = Path(path)
         self.handler = handler
+        self.heartbeat_s = time.monotonic()
         self._sock: socket.socket | None = None
+        self._inode: int | None = None
         self._thread: threading.Thread | None = None
-        self._closing = False
+        self._closing = threading.Event()
+        self._conns: dict[int, _Conn] = {}  # by fd, oldest first
+        self._in_flight = 0
+        self._answers: queue.SimpleQueue[tuple[_Conn, dict[str, Any], bool]] = \
+            queue.SimpleQueue()
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
 
     def start(self) -> ControlServer:
+        return self.bind().serve()
+
+    def bind(self) -> ControlServer:
+        """Take the socket path (refused, nothing deleted, if it is not a stale socket)."""
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise ControlError(f"control socket {self.path}: cannot create its directory: "
                                f"{exc.strerror}") from None
-        if self.path.exists() or self.path.is_symlink():
+        try:
+            mode = self.path.lstat().st_mode
+        except FileNotFoundError:
+            mode = None
+        if mode is not None:
+            if not stat.S_ISSOCK(mode):
+                raise ControlError(f"control socket {self.path} exists and is not a socket: "
+                                   "refusing to replace it; remove it or pass another --socket")
             self._refuse_if_in_use()
             self.path.unlink()
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        sock.bind(str(self.path))
+        try:
+            sock.bind(str(self.path))
+        except OSError as exc:
+            sock.close()
+            raise ControlError(f"control socket {self.path}: cannot bind: {exc.strerror}"
+                               ) from None
         os.chmod(self.path, 0o660)
-        sock.listen(4)
+        self._inode = self.path.lstat().st_ino
+        sock.listen(MAX_CONNECTIONS)
+        sock.setblocking(False)
         self._sock = sock
+        return self
+
+    def serve(self) -> ControlServer:
+        """Answer requests from now on (in the server thread)."""
         self._thread = threading.Thread(target=self._serve, name="rtctl-control", daemon=True)
         self._thread.start()
         return self
+
+    def alive(self, max_age_s: float) -> bool:
+        """The server thread runs and woke up within `max_age_s`."""
+        return (self._thread is not None and self._thread.is_alive()
+                and time.monotonic() - self.heartbeat_s <= max_age_s)
 
     def _refuse_if_in_use(self) -> None:
         probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -66,83 +185,218 @@ class ControlServer:
         raise ControlError(f"control socket {self.path} is in use: is another rtctl running?")
 
     def stop(self) -> None:
-        self._closing = True
+        self._closing.set()
+        self._wake()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
         if self._sock is not None:
-            with contextlib.suppress(OSError):
-                self._sock.shutdown(socket.SHUT_RDWR)
             self._sock.close()
-        with contextlib.suppress(FileNotFoundError):
-            self.path.unlink()
+        with contextlib.suppress(OSError):
+            if self._inode is not None and self.path.lstat().st_ino == self._inode:
+                self.path.unlink()  # ours still: a socket put there since is not
+        self._wake_r.close()
+        self._wake_w.close()
 
+    def _wake(self) -> None:
+        with contextlib.suppress(OSError):  # full: a wake-up is pending anyway
+            self._wake_w.send(b"\0")
+
+    # -- the server thread -----------------------------------------------------------------
     def _serve(self) -> None:
+        try:
+            self._select_loop()
+        except Exception as exc:  # dead: the watchdog's pings stop, and systemd restarts us
+            log.critical("event=control_dead error=%s: %s", type(exc).__name__, exc)
+
+    def _select_loop(self) -> None:
         assert self._sock is not None
-        while not self._closing:
+        with selectors.DefaultSelector() as sel:
+            sel.register(self._sock, selectors.EVENT_READ)
+            sel.register(self._wake_r, selectors.EVENT_READ)
+            while not self._closing.is_set():
+                events = sel.select(SELECT_TIMEOUT_S)
+                self.heartbeat_s = now = time.monotonic()
+                for key, mask in events:
+                    if key.fileobj is self._sock:
+                        self._accept(sel, now)
+                    elif key.fileobj is self._wake_r:
+                        with contextlib.suppress(BlockingIOError):
+                            self._wake_r.recv(4096)
+                    else:
+                        conn = self._conns.get(key.fd)
+                        if conn is not None:
+                            self._guarded(sel, conn, mask, now)
+                self._take_answers(sel)
+                self._reap(sel, now)
+            for conn in list(self._conns.values()):
+                self._close(sel, conn)
+
+    def _guarded(self, sel: selectors.BaseSelector, conn: _Conn, mask: int, now: float
+                 ) -> None:
+        """One connection's event; whatever it breaks is answered and logged, not spread."""
+        try:
+            if mask & selectors.EVENT_READ and conn.state == "reading":
+                self._read(sel, conn, now)
+            elif mask & selectors.EVENT_WRITE and conn.state == "writing":
+                self._flush(sel, conn)
+        except Exception as exc:  # the server lives on; this client hears what broke
+            log.error("event=control_error error=%s: %s", type(exc).__name__, exc)
+            self._reply(sel, conn, {"ok": False, "error": f"internal error: "
+                                                         f"{type(exc).__name__}: {exc}"})
+
+    def _accept(self, sel: selectors.BaseSelector, now: float) -> None:
+        assert self._sock is not None
+        while True:
             try:
-                conn, _ = self._sock.accept()
-            except OSError:
+                sock, _ = self._sock.accept()
+            except (BlockingIOError, InterruptedError):
                 return
-            with conn:
-                conn.settimeout(10.0)
-                try:
-                    reply = self._answer(self._read_request(conn))
-                except ControlError as exc:
-                    reply = {"ok": False, "error": str(exc)}
-                with contextlib.suppress(OSError):
-                    conn.sendall((json.dumps(reply) + "\n").encode())
+            reading = [c for c in self._conns.values() if c.state == "reading"]
+            if len(reading) >= MAX_CONNECTIONS:
+                oldest = reading[0]
+                log.warning("event=control_evict age_s=%.3f connections=%d",
+                            now - oldest.opened_s, len(self._conns))
+                self._reply(sel, oldest, {"ok": False, "error": f"evicted: request incomplete "
+                                          f"while {MAX_CONNECTIONS} others waited"})
+            sock.setblocking(False)
+            conn = _Conn(sock, now)
+            self._conns[sock.fileno()] = conn
+            sel.register(sock, selectors.EVENT_READ)
 
-    def _read_request(self, conn: socket.socket) -> dict[str, Any]:
-        data = b""
-        while not data.endswith(b"\n"):
-            try:
-                chunk = conn.recv(65536)
-            except TimeoutError:
-                raise ControlError("request incomplete after 10 s") from None
-            if not chunk:
-                break
-            data += chunk
-            if len(data) > MAX_REQUEST_BYTES:
-                raise ControlError(f"request larger than {MAX_REQUEST_BYTES} bytes")
+    def _read(self, sel: selectors.BaseSelector, conn: _Conn, now: float) -> None:
         try:
-            request = json.loads(data)
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise ControlError(f"request is not one JSON object per line: {exc}") from None
-        if not isinstance(request, dict) or request.get("cmd") not in COMMANDS:
-            raise ControlError(f"request needs \"cmd\" in {list(COMMANDS)}")
-        return request
+            chunk = conn.sock.recv(65536)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            self._close(sel, conn)
+            return
+        conn.inbox += chunk
+        end = conn.inbox.find(b"\n")
+        if end < 0 and chunk and len(conn.inbox) <= MAX_REQUEST_BYTES:
+            return
+        if end < 0 and not chunk and not conn.inbox:
+            self._close(sel, conn)  # connected and left without a word
+            return
+        line = bytes(conn.inbox[:end] if end >= 0 else conn.inbox)
+        try:
+            request = parse_request(line, now)
+        except ControlError as exc:
+            self._reply(sel, conn, {"ok": False, "error": str(exc)})
+            return
+        if request["cmd"] != "stop" and self._in_flight >= MAX_IN_FLIGHT:
+            self._reply(sel, conn, {"ok": False, "error": f"busy: {MAX_IN_FLIGHT} requests "
+                                    "are being answered; not carried out"})
+            return
+        conn.state = "answering"
+        sel.unregister(conn.sock)
+        counted = request["cmd"] != "stop"
+        self._in_flight += counted
+        threading.Thread(target=self._answer, args=(conn, request, counted), daemon=True,
+                         name=f"rtctl-control-{request['cmd']}").start()
 
-    def _answer(self, request: dict[str, Any]) -> dict[str, Any]:
+    def _answer(self, conn: _Conn, request: dict[str, Any], counted: bool) -> None:
+        """A request's own thread: the handler's answer goes back to the server thread."""
         try:
-            return self.handler(request)
+            reply = self.handler(request)
         except RtctlError as exc:
-            return {"ok": False, "error": str(exc)}
+            reply = {"ok": False, "error": str(exc)}
         except Exception as exc:  # the daemon keeps running; the caller hears what broke
-            return {"ok": False, "error": f"internal error: {type(exc).__name__}: {exc}"}
+            log.error("event=control_error cmd=%s error=%s: %s", request["cmd"],
+                      type(exc).__name__, exc)
+            reply = {"ok": False, "error": f"internal error: {type(exc).__name__}: {exc}"}
+        self._answers.put((conn, reply, counted))
+        self._wake()
+
+    def _take_answers(self, sel: selectors.BaseSelector) -> None:
+        while True:
+            try:
+                conn, reply, counted = self._answers.get_nowait()
+            except queue.Empty:
+                return
+            self._in_flight -= counted
+            try:
+                sel.register(conn.sock, selectors.EVENT_READ)  # unregistered while answering
+                self._reply(sel, conn, reply)
+            except (OSError, ValueError) as exc:  # the client left meanwhile
+                log.warning("event=control_unanswered error=%s: %s", type(exc).__name__, exc)
+                self._close(sel, conn)
+
+    def _reply(self, sel: selectors.BaseSelector, conn: _Conn, reply: dict[str, Any]) -> None:
+        try:
+            text = json.dumps(reply)
+        except (TypeError, ValueError) as exc:
+            text = json.dumps({"ok": False, "error": f"internal error: the answer is not "
+                                                     f"JSON: {exc}"})
+        conn.outbox = (text + "\n").encode()
+        conn.state = "writing"
+        conn.opened_s = time.monotonic()  # the write deadline runs from here
+        self._flush(sel, conn)
+
+    def _flush(self, sel: selectors.BaseSelector, conn: _Conn) -> None:
+        try:
+            sent = conn.sock.send(conn.outbox)
+        except (BlockingIOError, InterruptedError):
+            sent = 0
+        except OSError:
+            self._close(sel, conn)  # the client left: nothing to answer
+            return
+        conn.outbox = conn.outbox[sent:]
+        if conn.outbox:
+            sel.modify(conn.sock, selectors.EVENT_WRITE)
+        else:
+            self._close(sel, conn)
+
+    def _reap(self, sel: selectors.BaseSelector, now: float) -> None:
+        for conn in list(self._conns.values()):
+            if conn.state == "reading" and now - conn.opened_s > READ_DEADLINE_S:
+                self._reply(sel, conn, {"ok": False, "error": f"request incomplete after "
+                                                             f"{READ_DEADLINE_S:g} s"})
+            elif conn.state == "writing" and now - conn.opened_s > WRITE_DEADLINE_S:
+                self._close(sel, conn)
+
+    def _close(self, sel: selectors.BaseSelector, conn: _Conn) -> None:
+        if conn.state != "answering":
+            with contextlib.suppress(KeyError, ValueError):
+                sel.unregister(conn.sock)
+        self._conns.pop(conn.sock.fileno(), None)
+        conn.sock.close()
 
 
 def call(path: str | Path, request: dict[str, Any], timeout: float = 30.0) -> dict[str, Any]:
-    """The CLI's side: one request, one answer."""
+    """The CLI's side: one request, one answer; the daemon carries it out by `timeout` or
+    not at all (the request says until when: "deadline_s" on this host's CLOCK_MONOTONIC)."""
+    deadline = time.monotonic() + timeout
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     sock.settimeout(timeout)
     try:
         sock.connect(str(path))
     except FileNotFoundError:
+        sock.close()
         raise ControlError(f"no rtctl daemon at {path} (no such socket): is `rtctl run` "
                            "running, and is --socket / [paths] control_socket right?") from None
     except PermissionError:
+        sock.close()
         raise ControlError(f"{path}: permission denied: be in the rtctl group") from None
     except OSError as exc:
-        raise ControlError(f"cannot connect to {path}: {exc.strerror}") from None
+        sock.close()
+        raise ControlError(f"cannot connect to {path}: {exc.strerror or exc}") from None
     with sock:
-        sock.sendall((json.dumps(request) + "\n").encode())
         data = b""
         try:
+            sock.sendall((json.dumps({**request, "deadline_s": deadline}) + "\n").encode())
             while not data.endswith(b"\n"):
+                sock.settimeout(max(1e-3, deadline + REPLY_GRACE_S - time.monotonic()))
                 chunk = sock.recv(65536)
                 if not chunk:
                     break
                 data += chunk
         except TimeoutError:
-            raise ControlError(f"the daemon did not answer within {timeout:g} s") from None
+            raise ControlError(f"the daemon did not answer within {timeout:g} s; what was "
+                               "asked is not carried out after that") from None
+        except OSError as exc:
+            raise ControlError(f"{path}: the connection broke: {exc.strerror or exc}"
+                               ) from None
     try:
         return json.loads(data)
     except json.JSONDecodeError:

@@ -4,7 +4,9 @@ Start-up: open two sockets on the bus, one for the loop (kernel-filtered to the 
 and one for canopen's services (SDO answers, heartbeats, EMCY), so that neither thread
 wakes for the other's frames; configure both devices by SDO; NMT start; then the loop.
 Installing gains is verified in a separate process, so a 50 ms numpy job never holds the
-GIL against the loop; the swap itself is one assignment at a cycle boundary.
+GIL against the loop; the swap itself is one assignment at a cycle boundary. An install
+runs in its own request thread of the control server (one at a time), never in the way of
+`status`, `stop` or `arm`; the store changes only once the loop has swapped the gain in.
 """
 
 from __future__ import annotations
@@ -28,13 +30,14 @@ from drivers.cia406 import Cia406Encoder
 from drivers.device import DeviceWatch
 from drivers.units import Units
 from rtctl import gains as gainfile
-from rtctl.certify import EstimatorSpec
+from rtctl.certify import Certificate, EstimatorSpec
 from rtctl.config import RigConfig
 from rtctl.control import ControlServer
 from rtctl.design import check_shape, format_judgement, judge
 from rtctl.errors import RtctlError
 from rtctl.estimator import Estimator
 from rtctl.gain_store import GainStore, StoredGain
+from rtctl.gains import GainFile
 from rtctl.loop import ActiveGains, ControlLoop
 from rtctl.plant import polytope
 from rtctl.realtime import RealtimeState, enter_realtime, freeze_heap
@@ -44,6 +47,9 @@ from rtctl.telemetry.ring import Ring, RingWriter
 
 log = logging.getLogger("rtctl")
 NMT_START, NMT_PRE_OPERATIONAL = 0x01, 0x80
+LOOP_COMMANDS = ("status", "arm", "stop", "reset")
+VERIFY_TIMEOUT_S = 120.0
+SWAP_RESERVE_S = 0.5  # of an install's deadline, kept for the swap after the verification
 
 
 class GainsRefusedError(RtctlError):
@@ -75,12 +81,16 @@ class Daemon:
         self.rt = RealtimeState()
         self.events: list[str] = []
         self._install_lock = threading.Lock()
+        self._verifier: subprocess.Popen[str] | None = None
         self._network: canopen.Network | None = None
         self._loop_bus: can.BusABC | None = None
 
     # -- start-up --------------------------------------------------------------------------
     def start(self) -> None:
         """Devices configured, loop built, control socket open; READY after this returns."""
+        # The socket path first: a bad --socket is refused before the store or the bus is
+        # touched.
+        self.server = ControlServer(self.socket_path, self.handle).bind()
         stored = self._initial_gains()
         b = self.cfg.bus
         self._network = canopen.Network(open_bus(self.cfg, [
@@ -126,7 +136,7 @@ class Daemon:
                                                 is_extended_id=False),
                                     period * self.cfg.loop.slowdown)
         self.telemetry = self._start_telemetry()
-        self.server = ControlServer(self.socket_path, self.handle).start()
+        self.server.serve()
         self._event(f"ready: drive node {b.drive_node_id} and encoder node "
                     f"{b.encoder_node_id} configured on {b.interface} {b.channel}; gains "
                     f"{self.loop.gains.id} at {self.rate:g} Hz; control socket "
@@ -156,6 +166,7 @@ class Daemon:
         if self.gains_file is not None:
             gain = gainfile.load(self.gains_file)
             self._verify_in_process(gain)
+            self._certificate(gain)
             if current is not None and current.gain.sha256 == gain.sha256:
                 return current
             return self.store.activate(self.store.add(gain))
@@ -175,12 +186,16 @@ class Daemon:
                                + "; ".join(c.name for c in j.report.failed())
                                + "\n" + format_judgement(j))
 
+    @staticmethod
+    def _certificate(gain: GainFile) -> Certificate:
+        if gain.cert is None:
+            raise GainsRefusedError(f"gains {gain.id} carry no certificate: run `rtctl gains "
+                                    "verify` on the bare K and install the file it certifies")
+        return gain.cert
+
     def _active(self, stored: StoredGain) -> ActiveGains:
         g = stored.gain
-        cert = g.cert
-        if cert is None:
-            raise GainsRefusedError(f"gains {g.id} carry no certificate: run `rtctl gains verify` "
-                               "on the bare K and install the file it certifies")
+        cert = self._certificate(g)
         return ActiveGains.of(g.K, cert.P, cert.tau_inv, stored.version, g.id)
 
     # -- running ---------------------------------------------------------------------------
@@ -201,6 +216,8 @@ class Daemon:
         self._event(f"loop stopped after {self.loop.k} cycles in {self.loop.sup.mode.name}")
 
     def close(self) -> None:
+        if (verifier := self._verifier) is not None:
+            verifier.kill()  # an install in progress ends refused; its thread returns soon
         if self.server is not None:
             self.server.stop()
         if self.telemetry is not None:
@@ -228,10 +245,16 @@ class Daemon:
 
     # -- the control socket ----------------------------------------------------------------
     def handle(self, request: dict[str, Any]) -> dict[str, Any]:
+        """A request from the control server (its own thread): carried out by its
+        "deadline_s" (CLOCK_MONOTONIC) or not at all."""
         assert self.loop is not None
-        cmd = request["cmd"]
-        if cmd in ("status", "arm", "stop", "reset"):
-            reply = self.loop.request(cmd)
+        cmd, deadline = request["cmd"], request["deadline_s"]
+        if cmd in LOOP_COMMANDS:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return {"ok": False, "error": f"{cmd}: its deadline passed {-left:.3f} s ago, "
+                                              "before the loop could take it; not carried out"}
+            reply = self.loop.request(cmd, timeout=left)
             if cmd == "status" and reply.get("ok"):
                 # In this thread, not the loop's: percentiles of arrays the loop keeps
                 # writing (a few entries may be one cycle newer; statistics do not mind).
@@ -243,43 +266,62 @@ class Daemon:
             return {"ok": True, "current": cur.version if cur else None,
                     "versions": [{"version": v, "file": self.store.path_of(v).name}
                                  for v in self.store.versions()]}
-        with self._install_lock:
+        if not self._install_lock.acquire(blocking=False):
+            return {"ok": False, "error": f"{cmd}: an install is in progress; nothing changed, "
+                                          "try again once it has finished"}
+        try:
             if cmd == "gains_install":
                 text = request.get("file")
                 if not isinstance(text, str):
                     return {"ok": False, "error": "gains_install needs \"file\": the K.json text"}
-                return self._install(gainfile.parse(text, request.get("name", "K.json")))
-            if cmd == "gains_rollback":
-                version = self.store.previous()
-                stored = self.store.load(version)
-                reply = self._install(stored.gain, version=version)
-                if reply["ok"]:
-                    self.store.rollback()
-                return reply
-        return {"ok": False, "error": f"unknown command {cmd!r}"}
+                name = request.get("name", "K.json")
+                return self._install(gainfile.parse(text, name if isinstance(name, str)
+                                                    else "K.json"), deadline)
+            version = self.store.previous()  # gains_rollback
+            return self._install(self.store.load(version).gain, deadline, version=version)
+        finally:
+            self._install_lock.release()
 
-    def _install(self, gain: gainfile.GainFile, version: int | None = None) -> dict[str, Any]:
-        """Verify in a subprocess at the daemon's rate, store, swap at a cycle boundary."""
+    def _install(self, gain: GainFile, deadline: float, version: int | None = None
+                 ) -> dict[str, Any]:
+        """Verify in a subprocess at the daemon's rate, swap at a cycle boundary, then store:
+        a new file (`version` None) made current, or the store rolled back to `version`."""
         assert self.loop is not None
         check_shape(self.model, gain.K, gain.name or "gain")
-        verdict = self._verify_subprocess(gain)
+        self._certificate(gain)
+        verdict = self._verify_subprocess(gain, deadline - SWAP_RESERVE_S)
         if not verdict["passed"]:
             failed = "; ".join(verdict["failed"])
             self._event(f"gains {gain.id} refused: {failed}", level=logging.WARNING)
             return {"ok": False, "error": f"refused at {self.rate:g} Hz: {failed}",
                     "report": verdict["report"]}
+        added = version is None
         if version is None:
-            version = self.store.add(gain)
+            version = self.store.add(gain)  # a file only: `current` and history unchanged
+        left = deadline - time.monotonic()
+        reply = ({"ok": False, "error": f"the request's deadline passed {-left:.3f} s ago "
+                                        "during the verification; not swapped"} if left <= 0
+                 else self.loop.request("swap_gains", timeout=left,
+                                        gains=self._active(self.store.load(version))))
+        if not reply.get("ok"):
+            if added:
+                self.store.discard(version)
+            return {**reply, "error": f"gains {gain.id} not swapped in, nothing changed: "
+                                      f"{reply.get('error')}", "report": verdict["report"]}
+        if added:
             self.store.activate(version)
-        stored = self.store.load(version)
-        reply = self.loop.request("swap_gains", gains=self._active(stored))
-        if reply.get("ok"):
-            self._event(f"gains swapped: {reply['message']}")
+        else:
+            self.store.rollback()
+        self._event(f"gains swapped: {reply['message']}")
         return {**reply, "version": version, "report": verdict["report"]}
 
-    def _verify_subprocess(self, gain: gainfile.GainFile) -> dict[str, Any]:
+    def _verify_subprocess(self, gain: GainFile, deadline: float) -> dict[str, Any]:
         # At the lowest CPU priority: seconds of numpy must not compete with anything that
         # keeps time (on a rig-less machine, the simulated devices).
+        timeout_s = min(VERIFY_TIMEOUT_S, deadline - time.monotonic())
+        if timeout_s <= 0:
+            raise GainsRefusedError("the request's deadline leaves no time to verify; nothing "
+                                    "changed")
         nice = ["nice", "-n", "19"] if shutil.which("nice") else []
         args = [*nice, sys.executable, "-m", "rtctl.cli", "gains", "verify", "-", "--json",
                 "--no-margin", "--rate", repr(self.rate),
@@ -287,13 +329,22 @@ class Daemon:
         if self.config_path is not None:
             args += ["--config", str(self.config_path)]
         t0 = time.monotonic()
-        done = subprocess.run(args, input=gainfile.dumps(gain), capture_output=True, text=True,
-                              timeout=120)
+        with subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) as proc:
+            self._verifier = proc
+            try:
+                out, err = proc.communicate(gainfile.dumps(gain), timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.communicate()
+                raise GainsRefusedError(f"verification unfinished after {timeout_s:.1f} s "
+                                        "(the request's deadline); nothing changed") from None
+            finally:
+                self._verifier = None
         try:
-            verdict = json.loads(done.stdout)
+            verdict = json.loads(out)
         except json.JSONDecodeError:
-            raise GainsRefusedError(f"verification failed to run: {done.stderr.strip()[-500:]}"
-                               ) from None
+            raise GainsRefusedError(f"verification failed to run (exit {proc.returncode}): "
+                                    f"{err.strip()[-500:]}") from None
         verdict["seconds"] = time.monotonic() - t0
         return verdict
-

@@ -1,6 +1,7 @@
 """The daemon's gain store (`<state dir>/gains/`): every installed K.json, versioned.
 
-Files are `NNNN-<name>-<sha12>.json`, written atomically and never changed; `current` is a
+Files are `NNNN-<name>-<sha12>.json` (the version zero-padded to 4 digits at least, any
+width past 9999), written atomically and never changed; `current` is a
 symlink to the active one, swapped by atomic rename; `history` lists the versions that
 were made current, oldest first, which is what rollback walks back along.
 """
@@ -17,7 +18,7 @@ from rtctl import gains
 from rtctl.errors import RtctlError
 from rtctl.gains import GainFile
 
-NAME = re.compile(r"^(\d{4})-.*\.json$")
+NAME = re.compile(r"^(\d+)-.*\.json$")
 
 
 class StoreError(RtctlError):
@@ -41,15 +42,19 @@ class GainStore:
         except OSError as exc:
             raise StoreError(f"gain store {self.root}: cannot create: {exc.strerror}") from None
 
-    def versions(self) -> list[int]:
+    def _files(self) -> dict[int, Path]:
         if not self.root.is_dir():
-            return []
-        return sorted(int(m.group(1)) for p in self.root.iterdir() if (m := NAME.match(p.name)))
+            return {}
+        return {int(m.group(1)): p for p in self.root.iterdir() if (m := NAME.match(p.name))}
+
+    def versions(self) -> list[int]:
+        return sorted(self._files())
 
     def path_of(self, version: int) -> Path:
-        for p in self.root.glob(f"{version:04d}-*.json"):
-            return p
-        raise StoreError(f"gain store {self.root}: no version {version}")
+        path = self._files().get(version)
+        if path is None:
+            raise StoreError(f"gain store {self.root}: no version {version}")
+        return path
 
     def load(self, version: int) -> StoredGain:
         path = self.path_of(version)
@@ -64,6 +69,14 @@ class GainStore:
         final = self.root / f"{version:04d}-{name}-{sha[:12]}.json"
         os.replace(self.root / f".{version:04d}.tmp", final)
         return version
+
+    def discard(self, version: int) -> None:
+        """Remove a file `add` wrote whose gain never became current (a refused swap)."""
+        cur = self.current()
+        if version in self.history() or (cur is not None and cur.version == version):
+            raise StoreError(f"gain store {self.root}: version {version} has been current; "
+                             "it stays")
+        self.path_of(version).unlink()
 
     def current(self) -> StoredGain | None:
         link = self.root / "current"

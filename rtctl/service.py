@@ -1,7 +1,8 @@
 """`rtctl run` as a process: signals, systemd notification, logging, the daemon's lifetime.
 
 systemd hears READY=1 once the drive and encoder are configured and the loop is built,
-WATCHDOG=1 (with STATUS=) from the loop itself while it meets its deadlines, and
+WATCHDOG=1 (with STATUS=) from the loop itself while it meets its deadlines and the control
+server's thread is awake (a daemon that cannot hear `stop` is restarted, not kept), and
 STOPPING=1 when SIGTERM starts the controlled stop.
 """
 
@@ -13,15 +14,19 @@ import logging
 import os
 import signal
 import threading
+from collections.abc import Callable
 
 import can
 import sdnotify
 
 from rtctl.config import load_config, with_slowdown
+from rtctl.control import SELECT_TIMEOUT_S
 from rtctl.daemon import Daemon
 from rtctl.loop import ControlLoop, stats_line
 
 log = logging.getLogger("rtctl")
+# The control server wakes at least every SELECT_TIMEOUT_S; older than this, it is dead.
+COMMAND_PATH_MAX_AGE_S = 4 * SELECT_TIMEOUT_S
 
 
 def watchdog_every_cycles(rate_hz: float) -> int:
@@ -31,6 +36,23 @@ def watchdog_every_cycles(rate_hz: float) -> int:
     if not usec or (pid and int(pid) != os.getpid()):
         return 0
     return max(1, round(int(usec) / 2e6 * rate_hz))
+
+
+def watchdog_ping(notifier: sdnotify.SystemdNotifier, daemon: Daemon
+                  ) -> Callable[[ControlLoop], None]:
+    """The loop's watchdog callback: WATCHDOG=1 only while the command path is alive too."""
+    max_age_s = COMMAND_PATH_MAX_AGE_S * daemon.cfg.loop.slowdown  # a slowed VM, slowed
+    silent = threading.Event()
+
+    def ping(lp: ControlLoop) -> None:
+        server = daemon.server
+        if server is None or not server.alive(max_age_s):
+            if not silent.is_set():
+                silent.set()
+                log.critical("event=watchdog action=silent reason=control_server_dead")
+            return
+        notifier.notify(f"WATCHDOG=1\nSTATUS={stats_line(lp)}")
+    return ping
 
 
 def run_daemon(args: argparse.Namespace) -> int:
@@ -64,9 +86,7 @@ def run_daemon(args: argparse.Namespace) -> int:
         assert loop is not None
         every = watchdog_every_cycles(cfg.control.rate_hz / cfg.loop.slowdown)
         if every:
-            def ping(lp: ControlLoop) -> None:
-                notifier.notify(f"WATCHDOG=1\nSTATUS={stats_line(lp)}")
-            loop.watchdog, loop.watchdog_every = ping, every
+            loop.watchdog, loop.watchdog_every = watchdog_ping(notifier, daemon), every
         notifier.notify(f"READY=1\nSTATUS=configured; gains {loop.gains.id}")
         if args.arm:
             def arm() -> None:  # once the loop runs: real-time set-up can take seconds
