@@ -47,7 +47,7 @@ MAX_DEPTH = 16  # a request is an object of strings and numbers: depth 1
 MAX_CONNECTIONS = 64  # still sending their request
 MAX_IN_FLIGHT = 32  # requests being answered, `stop` not counted
 READ_DEADLINE_S = 5.0  # connection to newline: the CLI sends its request in one write
-WRITE_DEADLINE_S = 5.0  # answer ready to answer read
+WRITE_DEADLINE_S = 5.0  # answer ready to the client's close
 DEFAULT_DEADLINE_S = 5.0  # for a request that names no deadline of its own
 MAX_DEADLINE_S = 600.0  # further ahead is not this host's CLOCK_MONOTONIC
 SELECT_TIMEOUT_S = 0.25
@@ -109,7 +109,10 @@ class _Conn:
     opened_s: float
     inbox: bytearray = field(default_factory=bytearray)
     outbox: bytes = b""
-    state: str = "reading"  # then "answering" (a thread has it), then "writing"
+    # "reading", "answering" (a thread has it), "writing", then "draining": the answer is
+    # out, and what the client still sends is read and dropped until it closes (closing
+    # on unread bytes would reset the connection before the client read the answer).
+    state: str = "reading"
 
 
 class ControlServer:
@@ -239,6 +242,8 @@ class ControlServer:
                 self._read(sel, conn, now)
             elif mask & selectors.EVENT_WRITE and conn.state == "writing":
                 self._flush(sel, conn)
+            elif mask & selectors.EVENT_READ and conn.state == "draining":
+                self._drain(sel, conn)
         except Exception as exc:  # the server lives on; this client hears what broke
             log.error("event=control_error error=%s: %s", type(exc).__name__, exc)
             self._reply(sel, conn, {"ok": False, "error": f"internal error: "
@@ -246,22 +251,25 @@ class ControlServer:
 
     def _accept(self, sel: selectors.BaseSelector, now: float) -> None:
         assert self._sock is not None
+        evicted = 0
         while True:
             try:
                 sock, _ = self._sock.accept()
             except (BlockingIOError, InterruptedError):
-                return
+                break
             reading = [c for c in self._conns.values() if c.state == "reading"]
             if len(reading) >= MAX_CONNECTIONS:
-                oldest = reading[0]
-                log.warning("event=control_evict age_s=%.3f connections=%d",
-                            now - oldest.opened_s, len(self._conns))
-                self._reply(sel, oldest, {"ok": False, "error": f"evicted: request incomplete "
-                                          f"while {MAX_CONNECTIONS} others waited"})
+                evicted += 1
+                self._reply(sel, reading[0], {"ok": False, "error": "evicted: request "
+                                              f"incomplete while {MAX_CONNECTIONS} others "
+                                              "waited"})
             sock.setblocking(False)
             conn = _Conn(sock, now)
             self._conns[sock.fileno()] = conn
             sel.register(sock, selectors.EVENT_READ)
+        if evicted:  # one line per wake-up, not per connection: a flood must not log a flood
+            log.warning("event=control_evict evicted=%d connections=%d", evicted,
+                        len(self._conns))
 
     def _read(self, sel: selectors.BaseSelector, conn: _Conn, now: float) -> None:
         try:
@@ -344,15 +352,32 @@ class ControlServer:
         conn.outbox = conn.outbox[sent:]
         if conn.outbox:
             sel.modify(conn.sock, selectors.EVENT_WRITE)
-        else:
+            return
+        try:
+            conn.sock.shutdown(socket.SHUT_WR)
+        except OSError:
             self._close(sel, conn)
+            return
+        conn.state = "draining"
+        sel.modify(conn.sock, selectors.EVENT_READ)
+
+    def _drain(self, sel: selectors.BaseSelector, conn: _Conn) -> None:
+        try:
+            if conn.sock.recv(65536):
+                return
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            pass
+        self._close(sel, conn)
 
     def _reap(self, sel: selectors.BaseSelector, now: float) -> None:
         for conn in list(self._conns.values()):
             if conn.state == "reading" and now - conn.opened_s > READ_DEADLINE_S:
                 self._reply(sel, conn, {"ok": False, "error": f"request incomplete after "
                                                              f"{READ_DEADLINE_S:g} s"})
-            elif conn.state == "writing" and now - conn.opened_s > WRITE_DEADLINE_S:
+            elif conn.state in ("writing", "draining") and \
+                    now - conn.opened_s > WRITE_DEADLINE_S:
                 self._close(sel, conn)
 
     def _close(self, sel: selectors.BaseSelector, conn: _Conn) -> None:

@@ -76,6 +76,7 @@ class Command:
     # "pending", then "taken" by the loop or "withdrawn" by a sender that gave up: whichever
     # comes first, under the lock.
     state: str = "pending"
+    deadline_s: float = math.inf  # CLOCK_MONOTONIC; not taken after it, however late the wait
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def wait(self, timeout: float) -> dict[str, Any]:
@@ -83,8 +84,10 @@ class Command:
             with self._lock:
                 if self.state == "pending":
                     self.state = "withdrawn"
-                    return {"ok": False, "error": f"the loop did not answer within "
-                                                  f"{timeout:g} s; the request was withdrawn"}
+                withdrawn = self.state == "withdrawn"  # by us, or by the loop past the deadline
+            if withdrawn:
+                return {"ok": False, "error": f"the loop did not answer within {timeout:g} s; "
+                                              "the request was withdrawn, not carried out"}
             self.done.wait()  # the loop has it: a cycle boundary's work, it ends soon
         return self.reply
 
@@ -92,7 +95,7 @@ class Command:
         """The loop's side: claim the command unless its sender has withdrawn it."""
         with self._lock:
             if self.state == "pending":
-                self.state = "taken"
+                self.state = "taken" if time.monotonic() < self.deadline_s else "withdrawn"
             return self.state == "taken"
 
 
@@ -470,7 +473,7 @@ class ControlLoop:
         """From another thread: queue a command and wait for the loop's answer."""
         if self.stopped.is_set():
             return {"ok": False, "error": "the loop is not running"}
-        cmd = Command(name, args)
+        cmd = Command(name, args, deadline_s=time.monotonic() + timeout)
         self.commands.put(cmd)
         return cmd.wait(timeout)
 

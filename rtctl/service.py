@@ -13,6 +13,7 @@ import dataclasses
 import logging
 import os
 import signal
+import sys
 import threading
 from collections.abc import Callable
 
@@ -25,6 +26,9 @@ from rtctl.daemon import Daemon
 from rtctl.loop import ControlLoop, stats_line
 
 log = logging.getLogger("rtctl")
+# Any other thread (the control server's, a request's) hands the GIL back to the loop within
+# this; Python's default, 5 ms, is five cycles at 1 kHz: an overrun.
+GIL_SWITCH_INTERVAL_S = 2e-4
 # The control server wakes at least every SELECT_TIMEOUT_S; older than this, it is dead.
 COMMAND_PATH_MAX_AGE_S = 4 * SELECT_TIMEOUT_S
 
@@ -67,6 +71,7 @@ def run_daemon(args: argparse.Namespace) -> int:
         log.info("event=signal signal=%s action=controlled_stop", signal.Signals(signum).name)
         stop.set()
 
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, on_signal)
     sim = None

@@ -1,0 +1,164 @@
+"""`stop` is heard whatever else the control socket is doing: a slow client (a byte every
+3 s), 200 held-open connections and a gain install verifying, against a daemon balancing
+on the clock (simulator and daemon in this process, python-can's virtual bus; the attacking
+clients in a process of their own, as they would be). Measured off the bus, as candump
+would see it: the first RPDO that commands the drive to stop."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+
+from drivers import cia402
+from rtctl import control
+from rtctl.safety import Mode
+from rtctl.service import GIL_SWITCH_INTERVAL_S
+from rtctl.telemetry.ring import FLAG_LATE
+
+from ..conftest import PAPER_GAINS, ROOT
+
+STOP_BUDGET_S = 0.100
+SLOW_CLIENT_EVERY_S = 3.0
+
+
+def bounded_wait(pred, timeout_s: float, what) -> None:
+    """`what` is a text, or a callable for one told as it stands at the timeout."""
+    end = time.monotonic() + timeout_s
+    while not pred():
+        assert time.monotonic() < end, \
+            f"timed out after {timeout_s:g} s waiting for {what() if callable(what) else what}"
+        time.sleep(0.005)
+
+
+# Another process, as clients are: 200 connections that begin a request and hold it open,
+# one client that sends a byte every few seconds (the old server gave each recv 10 s), and,
+# on "go", `rtctl stop` as the CLI sends it, timed on this host's wall clock.
+ATTACKERS = """
+import json, socket, sys, threading, time
+from rtctl import control
+path, every_s = sys.argv[1], float(sys.argv[2])
+held = []
+for _ in range(200):
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.connect(path)
+    s.sendall(b'{"cmd": "st')
+    held.append(s)
+slow = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+slow.connect(path)
+def trickle():
+    for byte in b'{"cmd": "status"}':
+        try:
+            slow.send(bytes([byte]))
+        except OSError:
+            return
+        time.sleep(every_s)
+threading.Thread(target=trickle, daemon=True).start()
+print("ready", flush=True)
+sys.stdin.readline()
+t_asked = time.time()
+reply = control.call(path, {"cmd": "stop"}, timeout=2.0)
+print(json.dumps({"t_asked": t_asked, "t_answered": time.time(), "reply": reply}), flush=True)
+sys.stdin.readline()
+"""
+
+
+def host_figures(rig) -> str:
+    st = rig.loop.stats
+    wake = st.percentiles()["wake_error_us"]
+    return (f"host: load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; loop "
+            f"{st.cycles} cycles, {st.late} late, {st.skipped} skipped deadlines, wake error "
+            f"p99 {wake.get('p99', float('nan')):.0f} us max {wake.get('max', float('nan')):.0f}"
+            " us")
+
+
+def test_stop_under_load_answered_and_acted_on_within_100_ms_unless_the_host_stalls(
+        rig_factory, observer):
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # as `rtctl run` does
+    try:
+        measure_stop_under_load(rig_factory(gains=PAPER_GAINS, lockstep=False), observer)
+    finally:
+        sys.setswitchinterval(switch)
+
+
+def measure_stop_under_load(rig, observer) -> None:
+    path = rig.daemon.socket_path
+    rig.run_async()
+    # The first second of a new loop here is late (imports, page faults): wait it out and
+    # clear what it tripped before arming.
+    bounded_wait(lambda: rig.loop.k > 1000, 30, "the loop's first 1000 cycles")
+    if rig.loop.sup.mode == Mode.FAULT:
+        bounded_wait(lambda: control.call(path, {"cmd": "reset"}, timeout=2)["ok"], 10,
+                     lambda: f"reset accepted ({rig.loop.sup.cause.name}; {host_figures(rig)})")
+        bounded_wait(lambda: rig.loop.sup.mode == Mode.IDLE, 10, "IDLE after reset")
+    assert control.call(path, {"cmd": "arm"}, timeout=10)["ok"]
+    bounded_wait(lambda: rig.loop.sup.mode == Mode.RUNNING, 30,
+                 lambda: f"RUNNING after arm (mode {rig.loop.sup.mode.name}; "
+                         f"{host_figures(rig)})")
+    time.sleep(0.5)  # past the capture's transient
+
+    install: list[dict] = []
+    installer = threading.Thread(target=lambda: install.append(control.call(
+        path, {"cmd": "gains_install", "file": PAPER_GAINS.read_text(), "name": "load.json"},
+        timeout=120)))
+    attackers = subprocess.Popen([sys.executable, "-c", ATTACKERS, str(path),
+                                  repr(SLOW_CLIENT_EVERY_S)], stdin=subprocess.PIPE,
+                                 stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        assert attackers.stdout is not None and attackers.stdin is not None
+        assert attackers.stdout.readline() == "ready\n", "the attacking clients did not start"
+        installer.start()
+        bounded_wait(lambda: rig.daemon._verifier is not None, 30,
+                     "the install's verification subprocess")
+        mode = rig.loop.sup.mode
+        assert mode == Mode.RUNNING, (
+            f"the loop was {mode.name} ({rig.loop.sup.cause.name}) before stop was asked: "
+            f"this host stalled it while the load was set up; {host_figures(rig)}")
+        k0 = rig.loop.k
+        attackers.stdin.write("go\n")
+        attackers.stdin.flush()
+        stop = json.loads(attackers.stdout.readline())
+        verifying = rig.daemon._verifier is not None
+        reply, t_asked, t_answered = stop["reply"], stop["t_asked"], stop["t_answered"]
+        bounded_wait(lambda: rig.loop.sup.mode != Mode.RUNNING, 5,
+                     f"the loop out of RUNNING after stop (reply {reply})")
+        time.sleep(0.05)  # a few cycles past it, to see that none was lost
+    finally:
+        attackers.kill()
+        attackers.wait(timeout=10)
+        installer.join(timeout=130)
+    assert reply["ok"], reply
+    rpdo = 0x200 + rig.cfg.bus.drive_node_id
+    on_bus = [m.timestamp for m in observer() if m.arbitration_id == rpdo
+              and m.timestamp >= t_asked
+              and cia402.RPDO.unpack_from(m.data)[0] == cia402.CW_SHUTDOWN]
+    records = rig.collect()
+    after = records[records["seq"] >= k0]
+    acted = after[after["controlword"] == cia402.CW_SHUTDOWN]
+    assert on_bus and len(acted), (
+        f"no RPDO with controlword 0x0006 (shutdown) after stop; the loop ended "
+        f"{rig.loop.sup.mode.name} ({rig.loop.sup.cause.name}); {host_figures(rig)}")
+    # The cycles from the request to five past the first one that commanded the stop.
+    window = after[after["seq"] <= acted["seq"][0] + 5]
+    late_in_window = int(np.count_nonzero(window["flags"] & FLAG_LATE))
+    answered_s, acted_s = t_answered - t_asked, on_bus[0] - t_asked
+    print(f"\nstop under load: answered {1e3 * answered_s:.1f} ms, acted on (first shutdown "
+          f"RPDO on the bus, cycle {int(acted['seq'][0])}) {1e3 * acted_s:.1f} ms after it was "
+          f"asked at cycle {k0}; {late_in_window} of {len(window)} cycles late or skipped in "
+          f"between; install still verifying when answered: {verifying}; {host_figures(rig)}")
+    assert verifying, "the install's verification ended before stop was answered: no load"
+    assert install and isinstance(install[0].get("ok"), bool), install
+    assert answered_s <= STOP_BUDGET_S and acted_s <= STOP_BUDGET_S, (
+        f"stop answered after {1e3 * answered_s:.1f} ms, acted on after {1e3 * acted_s:.1f} "
+        f"ms (budget {1e3 * STOP_BUDGET_S:.0f} ms); {host_figures(rig)}")
+    assert late_in_window == 0, (
+        f"{late_in_window} of the {len(window)} cycles from stop to its effect were late or "
+        f"skipped; if the host stalled (see its figures) that is the host's timing, not the "
+        f"command path: {host_figures(rig)}")
+    assert (np.diff(window["seq"]) == 1).all(), "a cycle is missing from the ring"
