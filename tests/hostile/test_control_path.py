@@ -19,7 +19,6 @@ from hypothesis import strategies as st
 from rtctl import control
 from rtctl.control import COMMANDS, MAX_CONNECTIONS, ControlError, ControlServer
 from rtctl.safety import Mode
-from rtctl.service import COMMAND_PATH_MAX_AGE_S, watchdog_ping
 
 from ..conftest import PAPER_GAINS, ROOT
 from .conftest import make_rig
@@ -236,6 +235,8 @@ def test_rtctl_run_with_socket_at_a_regular_file_exits_2_and_deletes_nothing(tmp
 def test_watchdog_pings_stop_when_the_control_server_thread_is_gone(tmp_path, monkeypatch):
     """What systemd would hear (a datagram socket named by NOTIFY_SOCKET, as in
     tests/integration/test_service.py): pings while loop and server live, none after."""
+    from rtctl.service import COMMAND_PATH_MAX_AGE_S, watchdog_ping
+
     from ..integration.test_service import NotifySocket
     notify = NotifySocket(tmp_path / "notify.sock")
     monkeypatch.setenv("NOTIFY_SOCKET", str(notify.path))
