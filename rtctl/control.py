@@ -161,7 +161,7 @@ class ControlServer:
                                ) from None
         os.chmod(self.path, 0o660)
         self._inode = self.path.lstat().st_ino
-        sock.listen(MAX_CONNECTIONS)
+        sock.listen(socket.SOMAXCONN)  # a flood waits in the kernel, not at the client
         sock.setblocking(False)
         self._sock = sock
         return self
@@ -388,25 +388,40 @@ class ControlServer:
         conn.sock.close()
 
 
+def connect(path: str | Path, timeout: float) -> socket.socket:
+    """A connection to the control socket, waiting (up to `timeout`) while its backlog is
+    full: a Unix socket refuses at once then (EAGAIN), where a TCP one would wait."""
+    deadline = time.monotonic() + timeout
+    while True:
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        sock.settimeout(timeout)
+        try:
+            sock.connect(str(path))
+            return sock
+        except BlockingIOError:
+            sock.close()
+            if time.monotonic() >= deadline:
+                raise ControlError(f"cannot connect to {path}: its backlog stayed full for "
+                                   f"{timeout:g} s") from None
+            time.sleep(0.005)
+        except FileNotFoundError:
+            sock.close()
+            raise ControlError(f"no rtctl daemon at {path} (no such socket): is `rtctl run` "
+                               "running, and is --socket / [paths] control_socket right?"
+                               ) from None
+        except PermissionError:
+            sock.close()
+            raise ControlError(f"{path}: permission denied: be in the rtctl group") from None
+        except OSError as exc:
+            sock.close()
+            raise ControlError(f"cannot connect to {path}: {exc.strerror or exc}") from None
+
+
 def call(path: str | Path, request: dict[str, Any], timeout: float = 30.0) -> dict[str, Any]:
     """The CLI's side: one request, one answer; the daemon carries it out by `timeout` or
     not at all (the request says until when: "deadline_s" on this host's CLOCK_MONOTONIC)."""
     deadline = time.monotonic() + timeout
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    sock.settimeout(timeout)
-    try:
-        sock.connect(str(path))
-    except FileNotFoundError:
-        sock.close()
-        raise ControlError(f"no rtctl daemon at {path} (no such socket): is `rtctl run` "
-                           "running, and is --socket / [paths] control_socket right?") from None
-    except PermissionError:
-        sock.close()
-        raise ControlError(f"{path}: permission denied: be in the rtctl group") from None
-    except OSError as exc:
-        sock.close()
-        raise ControlError(f"cannot connect to {path}: {exc.strerror or exc}") from None
-    with sock:
+    with connect(path, timeout) as sock:
         data = b""
         try:
             sock.sendall((json.dumps({**request, "deadline_s": deadline}) + "\n").encode())

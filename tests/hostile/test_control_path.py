@@ -28,9 +28,7 @@ ANSWER_TIMEOUT_S = 10.0  # bounded waits: a test that hits one fails and says so
 
 def exchange(path: Path, data: bytes, timeout_s: float = ANSWER_TIMEOUT_S) -> bytes:
     """Send raw bytes, read everything until the server closes: its whole answer."""
-    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-        s.settimeout(timeout_s)
-        s.connect(str(path))
+    with control.connect(path, timeout_s) as s:
         s.sendall(data)
         out = b""
         try:
@@ -57,9 +55,7 @@ def status_ok(path: Path, timeout_s: float = ANSWER_TIMEOUT_S) -> dict:
 
 
 def connected(path: Path) -> socket.socket:
-    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    s.connect(str(path))
-    return s
+    return control.connect(path, ANSWER_TIMEOUT_S)
 
 
 # -- reproductions ---------------------------------------------------------------------------
