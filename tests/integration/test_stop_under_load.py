@@ -96,7 +96,10 @@ def measure_stop_under_load(rig, observer) -> None:
     if rig.loop.sup.mode == Mode.FAULT:
         bounded_wait(lambda: control.call(path, {"cmd": "reset"}, timeout=2)["ok"], 10,
                      lambda: f"reset accepted ({rig.loop.sup.cause.name}; {host_figures(rig)})")
-        bounded_wait(lambda: rig.loop.sup.mode == Mode.IDLE, 10, "IDLE after reset")
+        bounded_wait(lambda: rig.loop.sup.mode == Mode.IDLE, 10,
+                     lambda: f"IDLE after reset (mode {rig.loop.sup.mode.name}, "
+                             f"{rig.loop.sup.cause.name}): this host's timing; "
+                             f"{host_figures(rig)}")
     assert control.call(path, {"cmd": "arm"}, timeout=10)["ok"]
     bounded_wait(lambda: rig.loop.sup.mode == Mode.RUNNING, 30,
                  lambda: f"RUNNING after arm (mode {rig.loop.sup.mode.name}; "
