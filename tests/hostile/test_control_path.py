@@ -17,7 +17,13 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from rtctl import control
-from rtctl.control import COMMANDS, MAX_CONNECTIONS, ControlError, ControlServer
+from rtctl.control import (
+    COMMANDS,
+    MAX_CONNECTIONS,
+    MAX_IN_FLIGHT,
+    ControlError,
+    ControlServer,
+)
 from rtctl.safety import Mode
 
 from ..conftest import PAPER_GAINS, ROOT
@@ -174,6 +180,45 @@ def test_arm_whose_sender_gave_up_while_the_loop_was_held_is_never_carried_out(h
         assert time.monotonic() < end, f"the loop ran {rig.loop.k - k} cycles once released"
         time.sleep(0.01)
     assert rig.loop.sup.mode == Mode.IDLE, "the rig armed behind the operator's back"
+
+
+def test_requests_past_the_in_flight_cap_are_refused_busy_but_stop_is_still_taken(held_rig):
+    """Lockstep, the loop held: MAX_IN_FLIGHT statuses wait on it; one more is refused at
+    once, a `stop` is not; released, the loop answers them all."""
+    rig, path = held_rig, held_rig.daemon.socket_path
+    held, release = threading.Event(), threading.Event()
+
+    def hold(_loop) -> None:
+        if not release.is_set():
+            held.set()
+            release.wait(ANSWER_TIMEOUT_S)
+
+    rig.loop.watchdog, rig.loop.watchdog_every = hold, 1
+    rig.run_async()
+    waiting = [connected(path) for _ in range(MAX_IN_FLIGHT)]
+    try:
+        assert held.wait(ANSWER_TIMEOUT_S), "the loop never reached its first cycle's end"
+        for s in waiting:
+            s.sendall(b'{"cmd": "status"}\n')
+        end = time.monotonic() + ANSWER_TIMEOUT_S
+        while rig.loop.commands.qsize() < MAX_IN_FLIGHT:
+            assert time.monotonic() < end, f"{rig.loop.commands.qsize()} statuses queued"
+            time.sleep(0.01)
+        assert "busy" in refusal(exchange(path, b'{"cmd": "status"}\n'))
+        with connected(path) as stop:
+            stop.sendall(b'{"cmd": "stop"}\n')
+            while rig.loop.commands.qsize() < MAX_IN_FLIGHT + 1:
+                assert time.monotonic() < end, "stop was not handed to the loop"
+                time.sleep(0.01)
+            release.set()
+            stop.settimeout(ANSWER_TIMEOUT_S)
+            assert json.loads(stop.recv(65536))["ok"]
+        for s in waiting:
+            assert json.loads(s.recv(65536))["ok"]
+    finally:
+        release.set()
+        for s in waiting:
+            s.close()
 
 
 def test_stop_and_status_answer_while_an_install_verifies_and_a_second_install_is_refused(
