@@ -13,7 +13,7 @@ from typing import BinaryIO
 
 from rtctl.errors import RtctlError
 
-MAX_FILE_BYTES = 1 << 20  # 1 MiB: a K.json with its design record is about 10 kB
+MAX_FILE_BYTES = 1 << 16  # 64 KiB: a K.json with its design record is about 10 kB
 
 
 class GainFileError(RtctlError, ValueError):

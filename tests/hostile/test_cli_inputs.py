@@ -102,9 +102,10 @@ def test_offline_install_of_a_hostile_file_leaves_the_store_as_it_was(tmp_path, 
 
 @pytest.mark.parametrize(("data", "words"), [
     (b'{"K": [[4.78, 11.38, 21.39, 4.44]], "x": "\xff"}', "<stdin>: file: not UTF-8 text"),
-    (b" " * (gains.MAX_FILE_BYTES + 10), "<stdin>: file: over the limit of 1048576 bytes"),
+    (b" " * (gains.MAX_FILE_BYTES + 10),
+     f"<stdin>: file: over the limit of {gains.MAX_FILE_BYTES} bytes"),
     (b"[" * 50_000, "<stdin>: json: nested deeper than 16 levels"),
-], ids=["invalid UTF-8", "over 1 MiB", "deep"])
+], ids=["invalid UTF-8", "over the size limit", "deep"])
 def test_gains_verify_from_stdin_is_bounded_and_checked(data, words):
     r = rtctl("gains", "verify", "-", "--no-margin", stdin=data)
     assert r.returncode == 2 and words in r.stderr
