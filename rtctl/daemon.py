@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import shutil
 import subprocess
 import sys
@@ -49,6 +50,7 @@ log = logging.getLogger("rtctl")
 NMT_START, NMT_PRE_OPERATIONAL = 0x01, 0x80
 LOOP_COMMANDS = ("status", "arm", "stop", "reset")
 VERIFY_TIMEOUT_S = 120.0
+BLAS_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 SWAP_RESERVE_S = 0.5  # of an install's deadline, kept for the swap after the verification
 
 
@@ -314,21 +316,24 @@ class Daemon:
         return {**reply, "version": version, "report": verdict["report"]}
 
     def _verify_subprocess(self, gain: GainFile, deadline: float) -> dict[str, Any]:
-        # At the lowest CPU priority: seconds of numpy must not compete with anything that
-        # keeps time (on a rig-less machine, the simulated devices).
+        # SCHED_IDLE (else nice 19) and one BLAS thread: seconds of numpy must not compete
+        # for a core with anything that keeps time (on a rig-less machine, the simulated
+        # devices); any woken thread preempts a SCHED_IDLE one at once, a nice one not.
         timeout_s = min(VERIFY_TIMEOUT_S, deadline - time.monotonic())
         if timeout_s <= 0:
             raise GainsRefusedError("the request's deadline leaves no time to verify; nothing "
                                     "changed")
-        nice = ["nice", "-n", "19"] if shutil.which("nice") else []
-        args = [*nice, sys.executable, "-m", "rtctl.cli", "gains", "verify", "-", "--json",
+        idle = (["chrt", "--idle", "0"] if shutil.which("chrt") else
+                ["nice", "-n", "19"] if shutil.which("nice") else [])
+        args = [*idle, sys.executable, "-m", "rtctl.cli", "gains", "verify", "-", "--json",
                 "--no-margin", "--rate", repr(self.rate),
                 "--torque-limit", repr(self.cfg.control.torque_limit_Nm)]
         if self.config_path is not None:
             args += ["--config", str(self.config_path)]
         t0 = time.monotonic()
+        env = {**os.environ, **dict.fromkeys(BLAS_THREAD_VARIABLES, "1")}
         with subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True) as proc:
+                              stderr=subprocess.PIPE, text=True, env=env) as proc:
             self._verifier = proc
             try:
                 out, err = proc.communicate(gainfile.dumps(gain), timeout=timeout_s)
