@@ -77,7 +77,7 @@ def host_figures(rig) -> str:
             " us")
 
 
-def test_stop_under_load_answered_and_acted_on_within_100_ms_unless_the_host_stalls_setup(
+def test_stop_under_load_is_answered_and_acted_on_within_100_ms_unless_the_host_stalls_the_set_up(
         rig_factory, observer):
     switch = sys.getswitchinterval()
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # as `rtctl run` does
