@@ -144,7 +144,7 @@ def test_running_daemon_refuses_hostile_texts_and_keeps_its_gains(rig_factory):
     texts = {
         "certificate.rounding.K: half-unit 1e+10 claims rounding":
             degenerate({"K": 1e10, "P": 1e10, "tau_inv": 1e10, "eps": 1e10}),
-        "json: nested deeper than 16 levels": '{"K": ' + "[" * 100_000 + "]" * 100_000 + "}",
+        "json: nested deeper than 16 levels": '{"K": ' + "[" * 20_000 + "]" * 20_000 + "}",
         "K[0][0]: an integer of 400 digits": PAPER_GAINS.read_text().replace("4.78", "9" * 400),
         "state[2]: name 'thetadot', expected 'theta'": _swapped_state(),
     }

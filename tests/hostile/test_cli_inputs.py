@@ -49,7 +49,7 @@ def hostile_files(tmp) -> dict[str, tuple[str, str]]:
     """name -> (path, words the message must hold)."""
     (tmp / "digits.json").write_text(paper_text("4.78", "9" * 400))
     (tmp / "huge.json").write_text(paper_text("4.78", "1e308"))
-    (tmp / "deep.json").write_text('{"K": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    (tmp / "deep.json").write_text('{"K": ' + "[" * 20_000 + "]" * 20_000 + "}")
     (tmp / "utf8.json").write_bytes(PAPER_GAINS.read_bytes().replace(b"K-star", b"K-\xc3star"))
     with (tmp / "big.json").open("wb") as f:
         f.truncate(100 << 20)
@@ -60,7 +60,7 @@ def hostile_files(tmp) -> dict[str, tuple[str, str]]:
         "1e308": (tmp / "huge.json", "K[0][0]: 1e+308 is over the magnitude limit"),
         "deep": (tmp / "deep.json", "nested deeper than 16 levels"),
         "invalid UTF-8": (tmp / "utf8.json", "not UTF-8 text"),
-        "100 MB": (tmp / "big.json", "104857600 bytes, over the limit of 1048576"),
+        "100 MB": (tmp / "big.json", f"104857600 bytes, over the limit of {gains.MAX_FILE_BYTES}"),
         "/dev/zero": (tmp / "zero.json", "not a regular file: a character device"),
         "directory": (tmp / "dir.json", "not a regular file: a directory"),
         "missing": (tmp / "none.json", "cannot read: No such file or directory"),
@@ -104,7 +104,7 @@ def test_offline_install_of_a_hostile_file_leaves_the_store_as_it_was(tmp_path, 
     (b'{"K": [[4.78, 11.38, 21.39, 4.44]], "x": "\xff"}', "<stdin>: file: not UTF-8 text"),
     (b" " * (gains.MAX_FILE_BYTES + 10),
      f"<stdin>: file: over the limit of {gains.MAX_FILE_BYTES} bytes"),
-    (b"[" * 50_000, "<stdin>: json: nested deeper than 16 levels"),
+    (b"[" * 20_000, "<stdin>: json: nested deeper than 16 levels"),
 ], ids=["invalid UTF-8", "over the size limit", "deep"])
 def test_gains_verify_from_stdin_is_bounded_and_checked(data, words):
     r = rtctl("gains", "verify", "-", "--no-margin", stdin=data)

@@ -68,8 +68,16 @@ def connected(path: Path) -> socket.socket:
 def test_request_of_200000_brackets_is_answered_and_server_lives(live_rig):
     path = live_rig.daemon.socket_path
     error = refusal(exchange(path, b"[" * 200_000 + b"\n"))
-    assert f"request larger than {control.MAX_REQUEST_BYTES} bytes" in error, error
+    assert "nested 200000 deep" in error and f"at most {control.MAX_DEPTH}" in error, error
     assert live_rig.daemon.server.alive(max_age_s=2.0)
+    status_ok(path)
+    assert control.call(path, {"cmd": "stop"}, timeout=ANSWER_TIMEOUT_S)["ok"]
+
+
+def test_request_over_the_size_limit_is_refused_before_it_is_parsed(live_rig):
+    path = live_rig.daemon.socket_path
+    error = refusal(exchange(path, b" " * (control.MAX_REQUEST_BYTES + 1) + b"\n"))
+    assert f"request larger than {control.MAX_REQUEST_BYTES} bytes" in error, error
     status_ok(path)
     assert control.call(path, {"cmd": "stop"}, timeout=ANSWER_TIMEOUT_S)["ok"]
 

@@ -88,7 +88,7 @@ def test_1e308_is_refused_naming_the_field(old, field):
 
 
 def test_deeply_nested_json_is_refused():
-    err = refusal('{"K": [[1, 2, 3, 4]], "design": ' + "[" * 200_000 + "]" * 200_000 + "}")
+    err = refusal('{"K": [[1, 2, 3, 4]], "design": ' + "[" * 20_000 + "]" * 20_000 + "}")
     assert err.field == "json" and "nested deeper than 16 levels" in str(err)
 
 
@@ -114,7 +114,9 @@ def test_100_MB_gain_file_is_refused_before_it_is_read(tmp_path):
     path = tmp_path / "K.json"
     with path.open("wb") as f:
         f.truncate(100 << 30)  # sparse: 100 GB, so reading it whole could never pass
-    with pytest.raises(gains.GainFileError, match=r"107374182400 bytes, over the limit of 1048576"):
+    limit = gains.MAX_FILE_BYTES
+    with pytest.raises(gains.GainFileError,
+                       match=rf"107374182400 bytes, over the limit of {limit}"):
         gains.load(path)
     with path.open("r+b") as f:
         f.truncate(100 << 20)

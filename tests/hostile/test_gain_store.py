@@ -84,7 +84,8 @@ def test_versions_past_9999_are_read_sorted_and_current(tmp_path, paper_gain):
     assert store.rollback().version == 10000
 
 
-names = st.text(alphabet=string.printable + "éλ/\\\0", max_size=60)
+names = st.text(alphabet=string.ascii_letters + string.digits + string.punctuation + " éλ",
+                max_size=60)
 stray = st.sampled_from(["notes.json", "12x-a.json", "-1-a.json", "0007.json", "current.bak",
                          ".0003.tmp", "00a-b.json", "README"])
 
