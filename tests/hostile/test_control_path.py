@@ -162,10 +162,9 @@ def test_a_deadline_that_is_no_monotonic_time_is_refused(live_rig, deadline):
     assert "deadline_s" in error, error
 
 
-def test_arm_whose_sender_gave_up_while_the_loop_was_held_is_never_carried_out(held_rig):
-    """Lockstep: the loop is held at a cycle's end (in its watchdog callback) while the CLI
-    waits for `arm`, the CLI's deadline passes, then the loop runs on."""
-    rig = held_rig
+def run_held(rig) -> tuple[threading.Event, threading.Event]:
+    """Lockstep: the loop runs, and stops at its first cycle's end (in its watchdog
+    callback, `held` set) until `release` is set."""
     held, release = threading.Event(), threading.Event()
 
     def hold(_loop) -> None:
@@ -175,6 +174,14 @@ def test_arm_whose_sender_gave_up_while_the_loop_was_held_is_never_carried_out(h
 
     rig.loop.watchdog, rig.loop.watchdog_every = hold, 1
     rig.run_async()
+    return held, release
+
+
+def test_arm_whose_sender_gave_up_while_the_loop_was_held_is_never_carried_out(held_rig):
+    """Lockstep: the loop is held at a cycle's end (in its watchdog callback) while the CLI
+    waits for `arm`, the CLI's deadline passes, then the loop runs on."""
+    rig = held_rig
+    held, release = run_held(rig)
     try:
         assert held.wait(ANSWER_TIMEOUT_S), "the loop never reached its first cycle's end"
         assert rig.loop.sup.mode == Mode.IDLE
@@ -194,15 +201,7 @@ def test_requests_past_the_in_flight_cap_are_refused_busy_but_stop_is_still_take
     """Lockstep, the loop held: MAX_IN_FLIGHT statuses wait on it; one more is refused at
     once, a `stop` is not; released, the loop answers them all."""
     rig, path = held_rig, held_rig.daemon.socket_path
-    held, release = threading.Event(), threading.Event()
-
-    def hold(_loop) -> None:
-        if not release.is_set():
-            held.set()
-            release.wait(ANSWER_TIMEOUT_S)
-
-    rig.loop.watchdog, rig.loop.watchdog_every = hold, 1
-    rig.run_async()
+    held, release = run_held(rig)
     waiting = [connected(path) for _ in range(MAX_IN_FLIGHT)]
     try:
         assert held.wait(ANSWER_TIMEOUT_S), "the loop never reached its first cycle's end"
@@ -286,7 +285,7 @@ def test_watchdog_pings_stop_when_the_control_server_thread_is_gone(tmp_path, mo
     tests/integration/test_service.py): pings while loop and server live, none after."""
     from rtctl.service import COMMAND_PATH_MAX_AGE_S, watchdog_ping
 
-    from ..integration.test_service import NotifySocket
+    from ..notify_socket import NotifySocket
     notify = NotifySocket(tmp_path / "notify.sock")
     monkeypatch.setenv("NOTIFY_SOCKET", str(notify.path))
     rig = make_rig(tmp_path, lockstep=False)

@@ -7,10 +7,8 @@ import logging
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -24,8 +22,9 @@ from rtctl.control import call
 from rtctl.telemetry.process import RECORDING_RETRY_S, Telemetry
 from rtctl.telemetry.ring import Ring, RingWriter
 
-ROOT = Path(__file__).resolve().parents[2]
-PAPER_GAINS = ROOT / "configs" / "gains" / "paper.json"
+from ..conftest import PAPER_GAINS, ROOT
+from ..notify_socket import NotifySocket
+
 # Zenoh on loopback at a port of its own choosing: the telemetry process as in production,
 # without a fixed port that other runs on this machine may hold.
 ZENOH_INLINE = ('{ mode: "peer", listen: { endpoints: ["tcp/127.0.0.1:0"] }, '
@@ -69,35 +68,6 @@ def unwritable_dir(where: Path) -> Iterator[Path]:
             yield where
         finally:
             where.chmod(0o700)
-
-
-class NotifySocket:
-    """What systemd would hear on NOTIFY_SOCKET."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.sock.bind(str(path))
-        self.sock.settimeout(0.2)
-        self.messages: list[str] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                self.messages.append(self.sock.recv(4096).decode())
-            except TimeoutError:
-                continue
-
-    def heard(self, key: str) -> bool:
-        return any(line.startswith(key) for m in self.messages for line in m.splitlines())
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join()
-        self.sock.close()
 
 
 def test_unwritable_recordings_directory_still_starts_ready_and_stops_on_sigterm(tmp_path):

@@ -6,7 +6,6 @@ import itertools
 import os
 import shutil
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -19,6 +18,7 @@ import pytest
 from rtctl.safety import Mode
 
 from ..conftest import PAPER_GAINS, ROOT
+from ..notify_socket import NotifySocket
 
 needs_analyze = pytest.mark.skipif(shutil.which("systemd-analyze") is None,
                                    reason="systemd-analyze not installed")
@@ -75,37 +75,6 @@ def test_install_puts_everything_in_place_and_uninstall_removes_it(tmp_path):
     assert not (root / "opt/rtctl").exists()
     assert not (root / "etc/systemd/system/rtctl.service").exists()
     assert (root / "etc/rtctl/rig.toml").exists()  # configs are the user's: kept
-
-
-class NotifySocket:
-    """What systemd would hear: a datagram socket, as NOTIFY_SOCKET names it."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.sock.bind(str(path))
-        self.sock.settimeout(0.2)
-        self.messages: list[tuple[float, str]] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                data = self.sock.recv(4096)
-            except TimeoutError:
-                continue
-            self.messages.append((time.monotonic(), data.decode()))
-
-    def with_(self, key: str) -> list[tuple[float, str]]:
-        return [(t, m) for t, m in self.messages if any(line.startswith(key)
-                                                        for line in m.splitlines())]
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join()
-        self.sock.close()
 
 
 def test_ready_watchdog_stopping_and_a_safe_drive(tmp_path):
