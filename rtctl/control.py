@@ -414,9 +414,22 @@ def connect(path: str | Path, timeout: float) -> socket.socket:
         except PermissionError:
             sock.close()
             raise ControlError(f"{path}: permission denied: be in the rtctl group") from None
+        except ConnectionRefusedError:
+            sock.close()
+            raise ControlError(f"no rtctl daemon at {path} ("
+                               + ("a stale socket: its daemon is gone" if _is_socket(path)
+                                  else "not a socket") + "): is `rtctl run` running, and is "
+                               "--socket / [paths] control_socket right?") from None
         except OSError as exc:
             sock.close()
             raise ControlError(f"cannot connect to {path}: {exc.strerror or exc}") from None
+
+
+def _is_socket(path: str | Path) -> bool:
+    try:
+        return stat.S_ISSOCK(os.stat(path).st_mode)
+    except OSError:
+        return False
 
 
 def call(path: str | Path, request: dict[str, Any], timeout: float = 30.0) -> dict[str, Any]:

@@ -351,3 +351,16 @@ def test_known_commands_with_bad_deadlines_are_refused_and_change_nothing(live_r
     status_ok(path)
     assert live_rig.loop.sup.mode not in (Mode.ARMED, Mode.RUNNING)  # no arm carried out
     assert (live_rig.loop.gains, live_rig.daemon.store.versions()) == before
+
+
+def test_a_client_at_a_regular_file_or_a_stale_socket_hears_there_is_no_daemon(tmp_path):
+    regular = tmp_path / "regular"
+    regular.write_text("not a socket")
+    with pytest.raises(control.ControlError, match=r"no rtctl daemon at .* \(not a socket\)"):
+        control.call(regular, {"cmd": "status"}, timeout=1.0)
+    stale = tmp_path / "stale.sock"
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.bind(str(stale))  # bound, never listening: what a daemon that died leaves
+        with pytest.raises(control.ControlError, match=r"\(a stale socket: its daemon is gone"):
+            control.call(stale, {"cmd": "status"}, timeout=1.0)
+    assert regular.read_text() == "not a socket"
