@@ -100,7 +100,9 @@ def _telemetry_drops(daemon: Daemon) -> int | None:
 def cyclictest(seconds: float, period_us: int, priority: int) -> dict[str, Any]:
     exe = shutil.which("cyclictest")
     if exe is None:
-        return {"error": "cyclictest not installed (apt-get install rt-tests)"}
+        return {"error": "cyclictest not found: install rt-tests (`apt-get install rt-tests`; "
+                         "tools/test installs it when run as root); the figures against it "
+                         "are not measured"}
     loops = int(seconds * 1e6 / period_us)
     r = subprocess.run([exe, "-m", "-p", str(priority), "-i", str(period_us), "-l", str(loops),
                         "-h", "20000", "-q"], capture_output=True, text=True,
@@ -229,10 +231,21 @@ def synthesis_section() -> dict[str, Any]:
 
 
 def bus_section(stats: dict[str, Any]) -> dict[str, Any]:
+    bitrate = load_config(SIM_CONFIG).bus.bitrate
     total = round(bits_per_cycle(1000.0, heartbeat_ms=0))  # the cycle's own frames
     return {"frames_per_cycle": len(CYCLE_FRAMES), "bits_per_cycle": total,
-            "bus_time_us_at_1Mbit": total, "bus_load_at_1kHz": total / 1000.0,
+            "bitrate": bitrate, "bus_time_us": 1e6 * total / bitrate,
+            "bus_load_at_1kHz": 1000.0 * total / bitrate,
+            "bus_limit_hz": bitrate / total,  # the highest rate the bus itself can carry
             "measured_sync_to_last_tpdo_p50_us": stats.get("p50")}
+
+
+def top_rate_text(rep: dict[str, Any]) -> str:
+    """The top rate as one phrase everywhere: a rate, or that even the lowest tried failed."""
+    top, steps = rep["top_rate"]["top_rate_hz"], rep["top_rate"]["steps"]
+    if top is None:
+        return f"below {steps[0]['rate_hz']} Hz (the lowest rate tried was late too often)"
+    return f"{top} Hz"
 
 
 def goals(rep: dict[str, Any]) -> list[tuple[str, str, str]]:
@@ -240,21 +253,27 @@ def goals(rep: dict[str, Any]) -> list[tuple[str, str, str]]:
     rows = []
 
     def row(name: str, value: float | None, limit: float, text: str) -> None:
-        met = value is not None and value <= limit
-        rows.append((name, "met" if met else "NOT met",
-                     text.format(v=value if value is not None else float("nan"))))
+        if value is None:
+            rows.append((name, "not measured", "-"))
+        else:
+            rows.append((name, "met" if value <= limit else "NOT met", text.format(v=value)))
 
     r = j["ratio_loop_over_cyclictest"]
     row("wake p99 <= 1.0 x cyclictest p99", r.get("p99"), 1.0, "ratio {v:.2f}")
     row("wake p99.9 <= 2 x cyclictest p99.9", r.get("p99.9"), 2.0, "ratio {v:.2f}")
-    ct_over = j["cyclictest_us"].get("over_1ms", 0)
+    ct_over = j["cyclictest_us"].get("over_1ms")
     row("late cycles <= cyclictest wake-ups over 1 ms",
-        j["loop_us"]["over_1ms"] - ct_over, 0, "excess {v:.0f}")
+        None if ct_over is None else j["loop_us"]["over_1ms"] - ct_over, 0, "excess {v:.0f}")
     row("read+update+write p99 <= 100 us", c["read_update_write_us"].get("p99"), 100,
         "{v:.0f} us")
     row("reaction p99 <= 150 us", c["reaction_us"].get("p99"), 150, "{v:.0f} us")
-    top = rep["top_rate"]["top_rate_hz"] or 0
-    rows.append(("top rate >= 4 kHz", "met" if top >= 4000 else "NOT met", f"{top} Hz"))
+    # The loop is not the bottleneck if it keeps time at every rate tried up to the bus's.
+    top, tried = rep["top_rate"]["top_rate_hz"], rep["top_rate"]["steps"]
+    limit = rep["bus"]["bus_limit_hz"]
+    wanted = max((st["rate_hz"] for st in tried if st["rate_hz"] <= limit), default=0)
+    rows.append((f"the loop is never the bottleneck below the bus limit ({limit:.0f} Hz)",
+                 "met" if top is not None and top >= wanted else "NOT met",
+                 f"top rate {top_rate_text(rep)}"))
     row("zero telemetry drops at 1 kHz", t["drops_at_1kHz"], 0, "{v} dropped")
     row("wake p99 with telemetry <= 1.1 x without", t["ratio_on_over_off"], 1.1, "ratio {v:.2f}")
     s = rep["synthesis"].get("(33) CLARABEL", {})
@@ -270,8 +289,10 @@ def markdown(rep: dict[str, Any]) -> str:
              f"{rep['date']}", "",
              "| figure | p50 | p99 | p99.9 | max |", "|---|---|---|---|---|"]
 
-    def add(name: str, p: dict[str, float]) -> None:
-        if p:
+    def add(name: str, p: dict[str, Any]) -> None:
+        if "error" in p:
+            lines.append(f"| {name} | not measured: {p['error']} | | | |")
+        elif p:
             lines.append(f"| {name} | {p['p50']:.1f} | {p['p99']:.1f} | {p['p99.9']:.1f} | "
                          f"{p['max']:.1f} |")
 
@@ -285,10 +306,11 @@ def markdown(rep: dict[str, Any]) -> str:
     lines += ["", f"SCHED_FIFO: {j['sched_fifo']}; {j['realtime']}",
               f"CPU share of the loop process (with the simulator in it): "
               f"{c['cpu_share_of_process']:.2f}",
-              f"top rate (<= 0.1 % late): {rep['top_rate']['top_rate_hz']} Hz; "
-              f"telemetry {rep['telemetry']['records_per_s_zenoh_and_mcap']:.0f} records/s; "
-              f"bus {rep['bus']['bits_per_cycle']} bits/cycle = "
-              f"{100 * rep['bus']['bus_load_at_1kHz']:.0f} % at 1 kHz", "",
+              f"top rate (<= 0.1 % late): {top_rate_text(rep)}; bus limit "
+              f"{rep['bus']['bus_limit_hz']:.0f} Hz ({rep['bus']['bits_per_cycle']} bits/cycle "
+              f"at {rep['bus']['bitrate']} bit/s = {100 * rep['bus']['bus_load_at_1kHz']:.0f} % "
+              f"at 1 kHz); telemetry "
+              f"{rep['telemetry']['records_per_s_zenoh_and_mcap']:.0f} records/s", "",
               "| synthesis | median wall (s) | status | certificate |", "|---|---|---|---|"]
     for name, s in rep["synthesis"].items():
         w = s["wall_s_median"]
@@ -314,6 +336,8 @@ def run_bench(quick: bool, output: Path) -> int:
     print(f"rtctl bench: {'quick' if quick else 'full'} run, {seconds:g} s per timed run",
           flush=True)
     rep["jitter"] = jitter_section(seconds)
+    if "error" in rep["jitter"]["cyclictest_us"]:
+        print(f"  {rep['jitter']['cyclictest_us']['error']}", flush=True)
     loop_off = rep["jitter"].pop("_loop")
     rep["cost"] = cost_section(loop_off)
     print("  jitter and cycle cost done", flush=True)

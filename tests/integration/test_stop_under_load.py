@@ -71,7 +71,8 @@ sys.stdin.readline()
 def host_figures(rig) -> str:
     st = rig.loop.stats
     wake = st.percentiles()["wake_error_us"]
-    return (f"host: load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; loop "
+    return (f"host: load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs, "
+            f"{threading.active_count()} threads in this interpreter; loop "
             f"{st.cycles} cycles, {st.late} late, {st.skipped} skipped deadlines, wake error "
             f"p99 {wake.get('p99', float('nan')):.0f} us max {wake.get('max', float('nan')):.0f}"
             " us")
@@ -92,19 +93,28 @@ def test_stop_under_load_is_answered_and_acted_on_within_100_ms_unless_the_host_
         sys.setswitchinterval(switch)
 
 
+def clear_fault(rig, during: str) -> None:
+    """A fault in IDLE (the interlocks that watch timing run in every mode) that this host's
+    stall tripped: said, reset once the loop is steady again, and IDLE before the arm."""
+    if rig.loop.sup.mode != Mode.FAULT:
+        return
+    cause = rig.loop.sup.cause.name
+    print(f"\n{cause} in IDLE during {during}: this host's timing; {host_figures(rig)}")
+    path = rig.daemon.socket_path
+    bounded_wait(lambda: control.call(path, {"cmd": "reset"}, timeout=2)["ok"], 10,
+                 lambda: f"reset accepted after {cause} ({host_figures(rig)})")
+    bounded_wait(lambda: rig.loop.sup.mode == Mode.IDLE, 10,
+                 lambda: f"IDLE after reset (mode {rig.loop.sup.mode.name}, "
+                         f"{rig.loop.sup.cause.name}): this host's timing; {host_figures(rig)}")
+
+
 def measure_stop_under_load(rig, observer) -> None:
     path = rig.daemon.socket_path
     rig.run_async()
     # The first second of a new loop here is late (imports, page faults): wait it out and
     # clear what it tripped before arming.
     bounded_wait(lambda: rig.loop.k > 1000, 30, "the loop's first 1000 cycles")
-    if rig.loop.sup.mode == Mode.FAULT:
-        bounded_wait(lambda: control.call(path, {"cmd": "reset"}, timeout=2)["ok"], 10,
-                     lambda: f"reset accepted ({rig.loop.sup.cause.name}; {host_figures(rig)})")
-        bounded_wait(lambda: rig.loop.sup.mode == Mode.IDLE, 10,
-                     lambda: f"IDLE after reset (mode {rig.loop.sup.mode.name}, "
-                             f"{rig.loop.sup.cause.name}): this host's timing; "
-                             f"{host_figures(rig)}")
+    clear_fault(rig, "the loop's start")
     install: list[dict] = []
     installer = threading.Thread(target=lambda: install.append(control.call(
         path, {"cmd": "gains_install", "file": PAPER_GAINS.read_text(), "name": "load.json"},
@@ -121,6 +131,8 @@ def measure_stop_under_load(rig, observer) -> None:
         installer.start()
         bounded_wait(lambda: rig.daemon._verifier is not None, 30,
                      "the install's verification subprocess")
+        time.sleep(0.2)  # the verifier's start-up, its heaviest part, while still IDLE
+        clear_fault(rig, "the load going in")
         armed = control.call(path, {"cmd": "arm"}, timeout=10)
         assert armed["ok"], f"arm refused under load: {armed}; {host_figures(rig)}"
         bounded_wait(lambda: rig.loop.sup.mode == Mode.RUNNING, 30,
