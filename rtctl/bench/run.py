@@ -100,9 +100,8 @@ def _telemetry_drops(daemon: Daemon) -> int | None:
 def cyclictest(seconds: float, period_us: int, priority: int) -> dict[str, Any]:
     exe = shutil.which("cyclictest")
     if exe is None:
-        return {"error": "cyclictest not found: install rt-tests (`apt-get install rt-tests`; "
-                         "tools/test installs it when run as root); the figures against it "
-                         "are not measured"}
+        return {"error": "cyclictest not found: install rt-tests (`apt-get install rt-tests` "
+                         "as root); the figures against it are not measured"}
     loops = int(seconds * 1e6 / period_us)
     r = subprocess.run([exe, "-m", "-p", str(priority), "-i", str(period_us), "-l", str(loops),
                         "-h", "20000", "-q"], capture_output=True, text=True,
