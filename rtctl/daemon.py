@@ -316,16 +316,15 @@ class Daemon:
         return {**reply, "version": version, "report": verdict["report"]}
 
     def _verify_subprocess(self, gain: GainFile, deadline: float) -> dict[str, Any]:
-        # SCHED_IDLE (else nice 19) and one BLAS thread: seconds of numpy must not compete
-        # for a core with anything that keeps time (on a rig-less machine, the simulated
-        # devices); any woken thread preempts a SCHED_IDLE one at once, a nice one not.
+        # nice 19 and one BLAS thread: seconds of numpy must not compete for both cores with
+        # anything that keeps time (on a rig-less machine, the simulated devices). Not
+        # SCHED_IDLE: under a busy TCG guest it never ran, and the install timed out.
         timeout_s = min(VERIFY_TIMEOUT_S, deadline - time.monotonic())
         if timeout_s <= 0:
             raise GainsRefusedError("the request's deadline leaves no time to verify; nothing "
                                     "changed")
-        idle = (["chrt", "--idle", "0"] if shutil.which("chrt") else
-                ["nice", "-n", "19"] if shutil.which("nice") else [])
-        args = [*idle, sys.executable, "-m", "rtctl.cli", "gains", "verify", "-", "--json",
+        nice = ["nice", "-n", "19"] if shutil.which("nice") else []
+        args = [*nice, sys.executable, "-m", "rtctl.cli", "gains", "verify", "-", "--json",
                 "--no-margin", "--rate", repr(self.rate),
                 "--torque-limit", repr(self.cfg.control.torque_limit_Nm)]
         if self.config_path is not None:
