@@ -25,6 +25,7 @@ from rtctl.config import configs_dir, load_config
 from rtctl.daemon import Daemon
 from rtctl.loop import ControlLoop, stats_line
 from rtctl.safety import Mode
+from rtctl.service import GIL_SWITCH_INTERVAL_S
 from rtctl.sim.service import SIM_CONFIG
 from rtctl.sim.simulator import Simulator
 
@@ -122,7 +123,7 @@ def run_demo(seconds: float, gains: Path | None, realtime: bool, quiet: bool = F
                     lockstep=lockstep, state_dir=work / "state",
                     control_socket=work / "control.sock", realtime=True,
                     telemetry_log_level="WARNING")
-    sys.setswitchinterval(2e-4)  # simulator and loop share one interpreter here
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # as `rtctl run` at full speed
     stop = threading.Event()
     sim.start()
     try:
