@@ -71,9 +71,7 @@ def run_daemon(args: argparse.Namespace) -> int:
         log.info("event=signal signal=%s action=controlled_stop", signal.Signals(signum).name)
         stop.set()
 
-    # A fraction of the wall period: slowed (a TCG guest), Python's default is that again,
-    # and 0.2 ms there only multiplies GIL hand-offs in an interpreter ~17x slower.
-    sys.setswitchinterval(min(GIL_SWITCH_INTERVAL_S * cfg.loop.slowdown, 5e-3))
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, on_signal)
     sim = None
