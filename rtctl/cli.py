@@ -174,7 +174,9 @@ def format_status(r: dict) -> str:
         f"x'Px {r['xPx']:.3f} (capture <= 1, ultimate bound {r['tau_inv']:.3g}); torque "
         f"{r['torque_cmd_Nm']:+.3f} N*m; drive {r['drive_state']} ({r['statusword']})",
         f"loop: {lp['cycles']} cycles, {lp['late']} late, TPDOs missing "
-        f"{lp['drive_tpdo_missing']}/{lp['encoder_tpdo_missing']}"
+        f"{lp['drive_tpdo_missing']}/{lp['encoder_tpdo_missing']} (drive/encoder), replies "
+        f"crossed into the next cycle {lp['replies_crossed']}, discarded "
+        f"{lp['replies_discarded']}"
         + (f"; wake error p50 {wake['p50']:.0f} us p99 {wake['p99']:.0f} us max "
            f"{wake['max']:.0f} us" if wake else ""),
         f"saturated cycles {r['saturated_cycles']}, left the certified set "

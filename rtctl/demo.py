@@ -60,7 +60,9 @@ class Summary:
             f"entered the ultimate bound x'Px <= tau_inv = {tau_inv:.3g} and stayed: {entered}",
             f"torque RMS {self.torque_rms_Nm:.3f} N*m",
             f"loop: {lp['cycles']} cycles, {lp['late']} late, TPDOs missing "
-            f"{lp['drive_tpdo_missing']}/{lp['encoder_tpdo_missing']} (drive/encoder)",
+            f"{lp['drive_tpdo_missing']}/{lp['encoder_tpdo_missing']} (drive/encoder), replies "
+            f"crossed into the next cycle {lp['replies_crossed']}, discarded "
+            f"{lp['replies_discarded']}",
         ]
         for name in ("wake_error_us", "sync_to_tpdo_us", "compute_us", "send_us"):
             p = lp.get(name) or {}

@@ -52,17 +52,19 @@ def linear_estimator(kind: str, period_s: float, cutoff_hz: float = 50.0) -> Lin
 class Channel:
     """One encoder: position as read, velocity by difference over the real elapsed time."""
 
-    __slots__ = ("cutoff_hz", "filtered", "last_t", "last_y", "min_dt", "v", "y")
+    __slots__ = ("cutoff_hz", "filtered", "last_t", "last_y", "min_dt", "t", "v", "y")
 
     def __init__(self, filtered: bool, cutoff_hz: float, min_dt: float) -> None:
         self.filtered = filtered
         self.cutoff_hz = cutoff_hz
         self.min_dt = min_dt
         self.y = self.v = 0.0
+        self.t = 0.0  # the sample time of y
         self.last_y: float | None = None
         self.last_t = 0.0
 
     def update(self, y: float, t: float) -> None:
+        self.t = t
         if self.last_y is None or t <= self.last_t:
             self.y, self.v, self.last_y, self.last_t = y, 0.0, y, t
             return
@@ -85,7 +87,7 @@ class Estimator:
     """The same recursions in plain floats, for the loop.
 
     Each reading is differenced against the last one that arrived, over the time between
-    their SYNCs: a missing reading holds the estimate (position and velocity) instead of
+    the SYNCs they answer: a missing reading holds the estimate (position and velocity) instead of
     producing a zero and then a doubled velocity, and a late SYNC does not scale the
     velocity by the jitter; a reading less than half a period after the last one updates
     the position only. On even SYNCs with no misses this is exactly `linear_estimator`,
@@ -105,12 +107,14 @@ class Estimator:
             ch.last_y = None
             ch.v = 0.0
 
-    def update(self, xc: float | None, th: float | None, t: float) -> list[float]:
-        """Readings of this cycle (None: missing, held) taken at SYNC time t (s)."""
+    def update(self, xc: float | None, th: float | None, t_cart: float, t_stick: float
+               ) -> list[float]:
+        """This cycle's readings (None: missing, held), each sampled at the time (s) of the
+        SYNC its reply answers."""
         if xc is not None:
-            self.cart.update(xc, t)
+            self.cart.update(xc, t_cart)
         if th is not None:
-            self.stick.update(th, t)
+            self.stick.update(th, t_stick)
         x = self.x
         x[0], x[1], x[2], x[3] = self.cart.y, self.cart.v, self.stick.y, self.stick.v
         return x

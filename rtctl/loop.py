@@ -3,8 +3,9 @@
 t_k = t_0 + kT·S on CLOCK_MONOTONIC (S, the slowdown, is 1 on a rig; a slow VM stretches the
 wall-clock period while the estimator and the supervisor keep plant time kT): sleep to
 `spin_us` before the deadline, spin the rest; SYNC goes out (or, with the kernel's
-broadcast manager, comes in); the TPDOs are read within a budget, a missing one is held
-by the estimator and counted (a cycle with only one of the two commands zero torque); the
+broadcast manager, comes in); the TPDOs are read within a budget, each paired with the
+SYNC it answers (`rtctl.sync_pairing`) and sampled at that SYNC's time; a missing one is
+held by the estimator and counted (a cycle with only one of the two commands zero torque); the
 estimator, u = Kx and the supervisor run on plain floats; the RPDO goes out; the cycle's
 record goes into the telemetry ring. In lockstep (tests, the fast demo) the clock is kT
 and nothing sleeps.
@@ -31,8 +32,12 @@ from drivers.device import DeviceWatch
 from drivers.units import Units
 from rtctl.estimator import Estimator
 from rtctl.safety import DESCRIPTIONS, Cause, Mode, Request, Slots, Supervisor
+from rtctl.sync_pairing import NONE, ReplyCount, SyncLog
 from rtctl.telemetry.ring import (
+    FLAG_DISCARDED,
+    FLAG_DRIVE_CROSSED,
     FLAG_DRIVE_MISSING,
+    FLAG_ENCODER_CROSSED,
     FLAG_ENCODER_MISSING,
     FLAG_LATE,
     FLAG_SATURATED,
@@ -110,7 +115,8 @@ class CycleStats:
         self.late = 0
         self.drive_missing = 0
         self.encoder_missing = 0
-        self.stale = 0  # TPDOs that arrived after their cycle, discarded
+        self.crossed = 0  # replies used in a later cycle than their SYNC's
+        self.discarded = 0  # replies never used: superseded by a newer one, or duplicates
         self.skipped = 0  # deadlines lost to a stall longer than a period
 
     def percentiles(self) -> dict[str, dict[str, float]]:
@@ -128,7 +134,8 @@ class CycleStats:
 
     def summary(self) -> dict[str, Any]:
         return {"cycles": self.cycles, "late": self.late, "drive_tpdo_missing": self.drive_missing,
-                "encoder_tpdo_missing": self.encoder_missing, "stale_tpdo_discarded": self.stale,
+                "encoder_tpdo_missing": self.encoder_missing, "replies_crossed": self.crossed,
+                "replies_discarded": self.discarded,
                 "skipped_deadlines": self.skipped, **self.percentiles()}
 
 
@@ -173,6 +180,10 @@ class ControlLoop:
                                  is_extended_id=False)
         self._heartbeat = can.Message(arbitration_id=0x700 + master_id, data=bytes([0x05]),
                                       is_extended_id=False)
+        self.syncs = SyncLog()
+        self._drive_count, self._encoder_count = ReplyCount(self.syncs), ReplyCount(self.syncs)
+        self._sync_pending = False  # bcm: a SYNC came during the last read; its cycle is due
+        self._crossed_flags = self._discarded_now = 0
         self._last_cart_counts: int | None = None
         self._last_stick_counts: int | None = None
         self._primed = False  # both devices have answered at least once
@@ -212,14 +223,14 @@ class ControlLoop:
         deadline = self.t0 + k * self.wall_period
         wake_error = self._wait(deadline)
         t_sync = time.monotonic()
-        # Frames carry wall-clock stamps (python-can: time.time(); SocketCAN: the kernel's
-        # receive time): a TPDO stamped before this SYNC answers an earlier one.
-        t_sync_wall = time.time()
         if self.sync_source == "loop":
+            # Frames carry wall-clock stamps (python-can: time.time(); SocketCAN: the
+            # kernel's receive time), and replies are paired with SYNCs by them.
+            self.syncs.sent(time.time(), self._plant_time(t_sync))
             self.bus.send(self._sync)
-        got_drive, got_encoder, t_last = self._read(t_sync, t_sync_wall)
+        got_drive, got_encoder, t_last = self._read(t_sync)
         t_read = time.monotonic()
-        torque_cmd, cw = self._update(got_drive, got_encoder, self._plant_time(t_sync))
+        torque_cmd, cw = self._update(got_drive, got_encoder)
         t_update = time.monotonic()
         self._write(cw, torque_cmd, k)
         t_sent = time.monotonic()
@@ -257,21 +268,32 @@ class ControlLoop:
 
     def _wait_for_sync(self, deadline: float) -> float:
         """With the kernel broadcast manager producing SYNC, the cycle starts when it comes."""
+        if self._sync_pending:
+            self._sync_pending = False
+            return time.monotonic() - deadline
         limit = deadline + self.wall_period
         while (left := limit - time.monotonic()) > 0:
             msg = self.bus.recv(timeout=left)
             if msg is not None and msg.arbitration_id == SYNC_ID:
+                self._log_sync(msg)
                 return time.monotonic() - deadline
         return time.monotonic() - deadline
 
+    def _log_sync(self, msg: can.Message) -> None:
+        self.syncs.sent(msg.timestamp, self._plant_time(time.monotonic()))
+
     # -- read ------------------------------------------------------------------------------
-    def _read(self, t_sync: float, t_sync_wall: float) -> tuple[bool, bool, float]:
-        t_sample = self._plant_time(t_sync)
-        got_drive = got_encoder = False
+    def _read(self, t_sync: float) -> tuple[bool, bool, float]:
+        """Read the TPDOs until both answer this cycle's SYNC or the budget is spent; each
+        device's newest reply is used, sampled at the time of the SYNC it answers."""
+        n = self.syncs.newest
+        drive = encoder = NONE  # the SYNC each device's newest reply in hand answers
+        drive_data = encoder_data = b""
+        discarded = 0
         t_last = t_sync
         limit = t_sync + (LOCKSTEP_READ_TIMEOUT_S if self.lockstep else self.budget)
-        u, bus = self.units, self.bus
-        while not (got_drive and got_encoder):
+        bus = self.bus
+        while drive < n or encoder < n:
             left = limit - time.monotonic()
             if left <= 0:
                 break
@@ -279,27 +301,41 @@ class ControlLoop:
             if msg is None:
                 break
             cob = msg.arbitration_id
-            if msg.timestamp < t_sync_wall:
-                self.stats.stale += 1  # it missed its own cycle; its data is old now
-                continue
             if cob == self.drive_cob and len(msg.data) == cia402.TPDO.size:
-                sw, pos, torque = cia402.TPDO.unpack_from(msg.data)
-                self._statusword = sw
-                self._torque_actual = u.torque_Nm(torque)
-                self._cart(pos, t_sample)
-                got_drive = True
+                j = self._drive_count.answers(msg.timestamp)
+                discarded += j == NONE or drive != NONE
+                if j != NONE:
+                    drive, drive_data = j, msg.data
             elif cob == self.encoder_cob and len(msg.data) == cia406.TPDO.size:
-                self._stick(cia406.TPDO.unpack_from(msg.data)[0], t_sample)
-                got_encoder = True
+                j = self._encoder_count.answers(msg.timestamp)
+                discarded += j == NONE or encoder != NONE
+                if j != NONE:
+                    encoder, encoder_data = j, msg.data
+            elif cob == SYNC_ID and self.sync_source == "bcm":
+                self._log_sync(msg)  # the next cycle's SYNC, already here: that cycle is due
+                self._sync_pending = True
+                continue
             else:
                 continue
             t_last = time.monotonic()
-        return got_drive, got_encoder, t_last
+        self._discarded_now = discarded
+        self._crossed_flags = 0
+        if drive != NONE:
+            sw, pos, torque = cia402.TPDO.unpack_from(drive_data)
+            self._statusword = sw
+            self._torque_actual = self.units.torque_Nm(torque)
+            self._cart(pos, self.syncs.plant_time(drive))
+            if drive < n:
+                self._crossed_flags |= FLAG_DRIVE_CROSSED
+        if encoder != NONE:
+            self._stick(cia406.TPDO.unpack_from(encoder_data)[0], self.syncs.plant_time(encoder))
+            if encoder < n:
+                self._crossed_flags |= FLAG_ENCODER_CROSSED
+        return drive != NONE, encoder != NONE, t_last
 
     # Two SYNCs can come close together after a late cycle: one count over 20 µs would
     # look like 30 rad/s. The implausibility check sees the motion beyond this many counts,
-    # over at least one period (a reply that crossed into the next cycle is read as that
-    # cycle's: two periods of motion over a gap of microseconds tripped it in a loaded run).
+    # over at least one period.
     QUANTIZATION_ALLOWANCE_COUNTS = 2
 
     def _cart(self, counts: int, t: float) -> None:
@@ -320,7 +356,7 @@ class ControlLoop:
         self._last_stick_counts, self._stick_t, self._th = counts, t, th
 
     # -- update ----------------------------------------------------------------------------
-    def _update(self, got_drive: bool, got_encoder: bool, t_sync: float) -> tuple[float, int]:
+    def _update(self, got_drive: bool, got_encoder: bool) -> tuple[float, int]:
         s = self.slots
         s.drive_missing = 0 if got_drive else s.drive_missing + 1
         s.encoder_missing = 0 if got_encoder else s.encoder_missing + 1
@@ -335,7 +371,7 @@ class ControlLoop:
             self._primed = self._last_cart_counts is not None and \
                 self._last_stick_counts is not None
         x = self.estimator.update(self._xc if got_drive else None,
-                                  self._th if got_encoder else None, t_sync)
+                                  self._th if got_encoder else None, self._cart_t, self._stick_t)
         g = self.gains
         K, P = g.K, g.P
         u = K[0] * x[0] + K[1] * x[1] + K[2] * x[2] + K[3] * x[3]
@@ -410,6 +446,13 @@ class ControlLoop:
         if not got_encoder:
             st.encoder_missing += 1
             flags |= FLAG_ENCODER_MISSING
+        if self._crossed_flags:
+            flags |= self._crossed_flags
+            st.crossed += (self._crossed_flags & FLAG_DRIVE_CROSSED != 0) + (
+                self._crossed_flags & FLAG_ENCODER_CROSSED != 0)
+        if self._discarded_now:
+            st.discarded += self._discarded_now
+            flags |= FLAG_DISCARDED
         if late:
             st.late += 1
             flags |= FLAG_LATE
@@ -488,4 +531,5 @@ def stats_line(loop: ControlLoop) -> str:
     return (f"t={loop.k * loop.period:7.2f} s  {loop.sup.mode.name:8s} x_c={s.xc:+.4f} m "
             f"theta={s.theta:+.4f} rad  tau={loop.sup.torque_Nm:+6.2f} N*m  "
             f"x'Px={s.xPx:5.2f}  wake p99={p99:6.0f} us  late={st.late} "
-            f"missing={st.drive_missing}/{st.encoder_missing}")
+            f"missing={st.drive_missing}/{st.encoder_missing} crossed={st.crossed} "
+            f"discarded={st.discarded}")

@@ -13,10 +13,12 @@ def wait_for_steady_loop(status: Callable[[], dict[str, Any]], window_s: float =
     """Until a window of the loop's cycles is on time and answered: a new process's first
     seconds (page faults, imports over 9p: 10-15 s of mostly late cycles under TCG) are no
     time to arm, and nor is a phase in which the simulator's replies miss the read budget
-    (they are then read a cycle late, and the velocity estimate spikes)."""
+    (the loop would arm into a stall). No such window in `limit_s`: AssertionError, with the
+    windows' figures."""
     end = time.monotonic() + limit_s
     time.sleep(first_s)
     before = status()["loop"]
+    windows = []
     while time.monotonic() < end:
         time.sleep(window_s)
         now = status()["loop"]
@@ -25,4 +27,9 @@ def wait_for_steady_loop(status: Callable[[], dict[str, Any]], window_s: float =
                                                "encoder_tpdo_missing"))
         if cycles > 0 and off <= late_fraction * cycles:
             return
+        windows.append(f"{off}/{cycles}")
         before = now
+    raise AssertionError(
+        f"the host never gave the loop a steady {window_s:g} s in {limit_s:g} s: late cycles "
+        f"and missing replies per window's cycles {', '.join(windows[-8:])} (at most "
+        f"{late_fraction:.0%} wanted)")

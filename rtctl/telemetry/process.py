@@ -222,10 +222,13 @@ class Telemetry:
 
     def _publish_status(self, recs: np.ndarray) -> None:
         r = recs[-1]
-        wake = recs["wake_error_us"]
+        wake, flags = recs["wake_error_us"], recs["flags"]
         msg = {"t_s": float(r["t_s"]), "rig": self.rig, "mode": schema.mode_name(r["mode"]),
                "cause": schema.cause_name(r["cause"]), "gains_version": int(r["gains_version"]),
-               "cycles": int(r["seq"]), "late": int(np.count_nonzero(recs["flags"] & 4)),
+               "cycles": int(r["seq"]), "late": int(np.count_nonzero(flags & 4)),
+               "replies_crossed": int(np.count_nonzero(flags & 16) + np.count_nonzero(flags & 32)),
+               "replies_missing": int(np.count_nonzero(flags & 1) + np.count_nonzero(flags & 2)),
+               "cycles_with_replies_discarded": int(np.count_nonzero(flags & 64)),
                "dropped_records": self.reader.lost,
                "wake_error_p50_us": float(np.percentile(wake, 50)),
                "wake_error_p99_us": float(np.percentile(wake, 99)),

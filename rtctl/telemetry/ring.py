@@ -40,6 +40,8 @@ FIELDS = (
     ("gains_version", "I", np.uint32),
 )
 FLAG_DRIVE_MISSING, FLAG_ENCODER_MISSING, FLAG_LATE, FLAG_SATURATED = 1, 2, 4, 8
+# The reply used answered an earlier SYNC than the cycle's; a reply was discarded.
+FLAG_DRIVE_CROSSED, FLAG_ENCODER_CROSSED, FLAG_DISCARDED = 16, 32, 64
 
 RECORD = struct.Struct("<" + "".join(f[1] for f in FIELDS))
 DTYPE = np.dtype({"names": [f[0] for f in FIELDS], "formats": [f[2] for f in FIELDS],

@@ -31,11 +31,14 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "rtctl.Timing": _object("rtctl.Timing", {
         "seq": INT, "t_s": NUM, "wake_error_us": NUM, "sync_to_tpdo_us": NUM,
         "compute_us": NUM, "send_us": NUM, "late": {"type": "boolean"},
-        "drive_tpdo_missing": {"type": "boolean"}, "encoder_tpdo_missing": {"type": "boolean"}}),
+        "drive_tpdo_missing": {"type": "boolean"}, "encoder_tpdo_missing": {"type": "boolean"},
+        "drive_reply_crossed": {"type": "boolean"}, "encoder_reply_crossed": {"type": "boolean"},
+        "reply_discarded": {"type": "boolean"}}),
     "rtctl.Event": _object("rtctl.Event", {"t_s": NUM, "kind": STR, "text": STR}),
     "rtctl.Status": _object("rtctl.Status", {
         "t_s": NUM, "rig": STR, "mode": STR, "cause": STR, "gains_version": INT,
-        "cycles": INT, "late": INT, "dropped_records": INT, "wake_error_p50_us": NUM,
+        "cycles": INT, "late": INT, "replies_crossed": INT, "replies_missing": INT,
+        "cycles_with_replies_discarded": INT, "dropped_records": INT, "wake_error_p50_us": NUM,
         "wake_error_p99_us": NUM, "x_c_m": NUM, "theta_rad": NUM, "torque_cmd_Nm": NUM,
         "xPx": NUM}),
     "rtctl.Gains": _object("rtctl.Gains", {
@@ -75,7 +78,10 @@ def timing(r: np.void) -> dict[str, Any]:
             "sync_to_tpdo_us": float(r["sync_to_tpdo_us"]), "compute_us": float(r["compute_us"]),
             "send_us": float(r["send_us"]), "late": bool(r["flags"] & 4),
             "drive_tpdo_missing": bool(r["flags"] & 1),
-            "encoder_tpdo_missing": bool(r["flags"] & 2)}
+            "encoder_tpdo_missing": bool(r["flags"] & 2),
+            "drive_reply_crossed": bool(r["flags"] & 16),
+            "encoder_reply_crossed": bool(r["flags"] & 32),
+            "reply_discarded": bool(r["flags"] & 64)}
 
 
 def encode(obj: Any) -> bytes:
