@@ -20,7 +20,6 @@ from drivers import cia402, cia406
 from drivers.bus import bits_per_cycle
 from drivers.device import out_of_range, value_range
 from rtctl.errors import RtctlError
-from rtctl.sync_pairing import MAX_LAG_SYNCS
 
 log = logging.getLogger("rtctl.config")
 
@@ -186,11 +185,6 @@ class SupervisorParams:
         _require_positive(self, "supervisor")
         if not self.soft_track_m < self.hard_track_m:
             raise ConfigError("[supervisor] soft_track_m must be below hard_track_m")
-        if self.stale_cycles > MAX_LAG_SYNCS:
-            raise ConfigError(f"[supervisor] stale_cycles must be at most {MAX_LAG_SYNCS}, not "
-                              f"{self.stale_cycles}: the loop pairs a reply with its SYNC up "
-                              f"to {MAX_LAG_SYNCS} SYNCs late, and a device silent longer "
-                              "must be stale by then")
 
 
 @dataclass(frozen=True)

@@ -180,8 +180,12 @@ class ControlLoop:
                                  is_extended_id=False)
         self._heartbeat = can.Message(arbitration_id=0x700 + master_id, data=bytes([0x05]),
                                       is_extended_id=False)
-        self.syncs = SyncLog()
-        self._drive_count, self._encoder_count = ReplyCount(self.syncs), ReplyCount(self.syncs)
+        # A reply is late, not lost, for as long as the supervisor does not call its device
+        # stale.
+        stale = supervisor.p.stale_cycles
+        self.syncs = SyncLog(max(32, 2 * stale))
+        self._drive_count = ReplyCount(self.syncs, stale)
+        self._encoder_count = ReplyCount(self.syncs, stale)
         self._sync_pending = False  # bcm: a SYNC came during the last read; its cycle is due
         self._crossed_flags = self._discarded_now = 0
         self._last_cart_counts: int | None = None
@@ -318,6 +322,11 @@ class ControlLoop:
             else:
                 continue
             t_last = time.monotonic()
+        if self.lockstep:  # the simulator answers at once here: what is not in is lost
+            if drive < n:
+                self._drive_count.lost(n)
+            if encoder < n:
+                self._encoder_count.lost(n)
         self._discarded_now = discarded
         self._crossed_flags = 0
         if drive != NONE:

@@ -3,12 +3,13 @@
 With transmission type 1 a device sends one TPDO per SYNC, in order, and the TPDO carries
 no SYNC counter: so the loop counts. A device's next reply answers the SYNC after the one
 its last reply answered. The bus's receive stamps bound the count: a reply cannot answer a
-SYNC sent after it arrived (more replies than SYNCs: a duplicate, discarded). Counting
-starts again from the newest SYNC before the reply when
-- the count would make the reply more than MAX_LAG_SYNCS SYNCs late: the device was
-  silent and its replies are lost, not late;
-- by the count, each of RESYNC_WINDOW_REPLIES replies in a row came at least one SYNC late: a
-  reply was lost and left the count behind (on a working bus no device is a whole period
+SYNC sent after it arrived (more replies than SYNCs: a duplicate, discarded). A count can
+only say "late" where a reply was in fact lost, so it starts again from the newest SYNC
+before the reply when
+- the count would make the reply `max_lag` SYNCs late or more: the supervisor's stale
+  limit, a silence it calls a stale device, whose replies are then lost, not late;
+- by the count, each of RESYNC_WINDOW_REPLIES replies in a row came at least one SYNC
+  late: a lost reply left the count behind (on a working bus no device is a whole period
   late for that long), and the count moves up by the smallest lag it saw.
 The stamps are wall-clock (python-can's time.time(), or the kernel's receive time on
 SocketCAN), the same clock as the SYNC's `wall_s`.
@@ -16,24 +17,23 @@ SocketCAN), the same clock as the SYNC's `wall_s`.
 
 from __future__ import annotations
 
-MAX_LAG_SYNCS = 16
 RESYNC_WINDOW_REPLIES = 64
-LOG_SIZE = 32  # SYNCs remembered: more than MAX_LAG_SYNCS, so a lagging reply's SYNC is here
 NONE = -1  # no SYNC: the reply answers none the loop still has (discarded)
 
 
 class SyncLog:
-    """The SYNCs sent (or, with the broadcast manager, seen), numbered from 0."""
+    """The last `size` SYNCs sent (or, with the broadcast manager, seen), numbered from 0."""
 
-    __slots__ = ("_plant", "_wall", "count")
+    __slots__ = ("_plant", "_wall", "count", "size")
 
-    def __init__(self) -> None:
+    def __init__(self, size: int) -> None:
+        self.size = size
         self.count = 0
-        self._wall = [0.0] * LOG_SIZE
-        self._plant = [0.0] * LOG_SIZE
+        self._wall = [0.0] * size
+        self._plant = [0.0] * size
 
     def sent(self, wall_s: float, plant_s: float) -> None:
-        i = self.count % LOG_SIZE
+        i = self.count % self.size
         self._wall[i], self._plant[i] = wall_s, plant_s
         self.count += 1
 
@@ -43,13 +43,13 @@ class SyncLog:
 
     def plant_time(self, index: int) -> float:
         """The plant time (s) of SYNC `index`: the sample time of the replies to it."""
-        return self._plant[index % LOG_SIZE]
+        return self._plant[index % self.size]
 
     def newest_before(self, stamp_s: float) -> int:
         """The newest SYNC sent at or before a frame's stamp, NONE if none still logged."""
-        oldest = max(0, self.count - LOG_SIZE)
+        oldest = max(0, self.count - self.size)
         n = self.count - 1
-        while n >= oldest and self._wall[n % LOG_SIZE] > stamp_s:
+        while n >= oldest and self._wall[n % self.size] > stamp_s:
             n -= 1
         return n if n >= oldest else NONE
 
@@ -57,12 +57,16 @@ class SyncLog:
 class ReplyCount:
     """One device's replies, each paired with the SYNC it answers."""
 
-    __slots__ = ("_min_lag", "_seen", "last", "log")
+    __slots__ = ("_min_lag", "_seen", "last", "log", "max_lag")
 
-    def __init__(self, log: SyncLog) -> None:
+    def __init__(self, log: SyncLog, max_lag: int) -> None:
+        if not 0 < max_lag < log.size:
+            raise ValueError(f"max_lag must be in 1..{log.size - 1} (the SYNCs logged), "
+                             f"not {max_lag}")
         self.log = log
+        self.max_lag = max_lag
         self.last = NONE  # the SYNC the last reply answered
-        self._min_lag = MAX_LAG_SYNCS
+        self._min_lag = max_lag
         self._seen = 0
 
     def answers(self, stamp_s: float) -> int:
@@ -73,7 +77,7 @@ class ReplyCount:
         j = newest if self.last == NONE else self.last + 1
         if j > newest:
             return NONE
-        if newest - j > MAX_LAG_SYNCS:
+        if newest - j >= self.max_lag:
             j = newest
         lag = newest - j
         if lag < self._min_lag:
@@ -81,6 +85,11 @@ class ReplyCount:
         self._seen += 1
         if self._seen >= RESYNC_WINDOW_REPLIES:
             j += self._min_lag
-            self._min_lag, self._seen = MAX_LAG_SYNCS, 0
+            self._min_lag, self._seen = self.max_lag, 0
         self.last = j
         return j
+
+    def lost(self, index: int) -> None:
+        """SYNC `index` went unanswered for good (in lockstep, where nothing is late)."""
+        if index > self.last:
+            self.last = index

@@ -2,19 +2,16 @@
 
 from __future__ import annotations
 
-from rtctl.sync_pairing import (
-    LOG_SIZE,
-    MAX_LAG_SYNCS,
-    NONE,
-    RESYNC_WINDOW_REPLIES,
-    ReplyCount,
-    SyncLog,
-)
+import pytest
+
+from rtctl.sync_pairing import NONE, RESYNC_WINDOW_REPLIES, ReplyCount, SyncLog
+
+LOG_SIZE, STALE = 32, 3
 
 
 def syncs(n: int) -> SyncLog:
     """SYNC i sent at wall time i s, plant time i ms."""
-    log = SyncLog()
+    log = SyncLog(LOG_SIZE)
     for i in range(n):
         log.sent(float(i), i * 1e-3)
     return log
@@ -22,14 +19,14 @@ def syncs(n: int) -> SyncLog:
 
 def test_a_reply_on_time_answers_the_sync_before_it():
     log = syncs(3)
-    r = ReplyCount(log)
+    r = ReplyCount(log, STALE)
     assert r.answers(2.1) == 2
     assert log.plant_time(2) == 2e-3
 
 
 def test_a_reply_that_lands_after_the_next_sync_still_answers_its_own():
     log = syncs(1)
-    r = ReplyCount(log)
+    r = ReplyCount(log, STALE)
     assert r.answers(0.1) == 0
     log.sent(1.0, 1e-3)
     log.sent(2.0, 2e-3)
@@ -39,7 +36,7 @@ def test_a_reply_that_lands_after_the_next_sync_still_answers_its_own():
 
 def test_more_replies_than_syncs_are_discarded():
     log = syncs(1)
-    r = ReplyCount(log)
+    r = ReplyCount(log, STALE)
     assert r.answers(0.1) == 0
     assert r.answers(0.2) == NONE  # a duplicate: no SYNC for it
     log.sent(1.0, 1e-3)
@@ -48,21 +45,38 @@ def test_more_replies_than_syncs_are_discarded():
 
 def test_a_reply_stamped_before_every_logged_sync_is_discarded():
     log = syncs(LOG_SIZE + 5)
-    assert ReplyCount(log).answers(3.0) == NONE
+    assert ReplyCount(log, STALE).answers(3.0) == NONE
 
 
-def test_a_device_silent_past_the_longest_lag_answers_the_newest_sync():
+def test_a_device_silent_below_the_stale_limit_is_late_and_at_it_lost():
     log = syncs(1)
-    r = ReplyCount(log)
+    r = ReplyCount(log, STALE)
     assert r.answers(0.1) == 0
-    for i in range(1, MAX_LAG_SYNCS + 3):
+    for i in range(1, STALE):
         log.sent(float(i), i * 1e-3)
-    assert r.answers(log.newest + 0.1) == log.newest
+    assert r.answers(log.newest + 0.1) == 1  # late: the rest of the burst follows
+    for i in range(STALE, 2 * STALE + 1):
+        log.sent(float(i), i * 1e-3)
+    assert r.answers(log.newest + 0.1) == log.newest  # stale: what it owed is lost
+
+
+def test_a_sync_given_up_in_lockstep_is_not_answered_late():
+    log = syncs(2)
+    r = ReplyCount(log, STALE)
+    assert r.answers(0.1) == 0
+    r.lost(1)
+    log.sent(2.0, 2e-3)
+    assert r.answers(2.1) == 2
+
+
+def test_a_lag_the_log_cannot_hold_is_refused():
+    with pytest.raises(ValueError, match=r"max_lag must be in 1\.\.31"):
+        ReplyCount(SyncLog(LOG_SIZE), LOG_SIZE)
 
 
 def test_a_lost_reply_stops_holding_the_count_back_after_the_window():
     log = syncs(1)
-    r = ReplyCount(log)
+    r = ReplyCount(log, STALE)
     assert r.answers(0.1) == 0
     log.sent(1.0, 1e-3)  # its reply is lost
     got = []
