@@ -194,7 +194,7 @@ def cmd_gains_install(args: argparse.Namespace) -> int:
         return install_offline(args)
     text = read_stream(sys.stdin.buffer) if str(args.file) == "-" else read_text(args.file)
     reply = control.call(_socket(args), {"cmd": "gains_install", "file": text,
-                                         "name": str(args.file)}, timeout=180)
+                                         "name": str(args.file)}, timeout=args.timeout_s)
     if reply.get("ok"):
         print(f"installed as version {reply['version']}: {reply['message']}")
         return 0
@@ -354,6 +354,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="no daemon: verify here and write the gain store directly")
     i.add_argument("--state-dir", type=Path, metavar="DIR",
                    help="with --offline: the state directory (default: [paths] state_dir)")
+    i.add_argument("--timeout-s", type=_positive("s"), default=180.0, metavar="S",
+                   help="how long the daemon may take to verify and swap, s (default 180; "
+                        "the daemon verifies for at most 120 s x its slowdown)")
     i.set_defaults(func=cmd_gains_install)
     li = gsub.add_parser("list", help="the gain store's versions; * marks the running one")
     _add_config(li)

@@ -316,14 +316,15 @@ class Daemon:
         return {**reply, "version": version, "report": verdict["report"]}
 
     def _verify_subprocess(self, gain: GainFile, deadline: float) -> dict[str, Any]:
-        # nice 19 and one BLAS thread: seconds of numpy must not compete for both cores with
-        # anything that keeps time (on a rig-less machine, the simulated devices). Not
-        # SCHED_IDLE: under a busy TCG guest it never ran, and the install timed out.
-        timeout_s = min(VERIFY_TIMEOUT_S, deadline - time.monotonic())
+        # nice 10 and one BLAS thread: seconds of numpy must not compete for both cores with
+        # anything that keeps time (on a rig-less machine, the simulated devices). Not nice
+        # 19 or SCHED_IDLE: in a busy TCG guest the verifier then hardly ran, and the install
+        # timed out. A slowed machine's seconds are slowdown times longer.
+        timeout_s = min(VERIFY_TIMEOUT_S * self.cfg.loop.slowdown, deadline - time.monotonic())
         if timeout_s <= 0:
             raise GainsRefusedError("the request's deadline leaves no time to verify; nothing "
                                     "changed")
-        nice = ["nice", "-n", "19"] if shutil.which("nice") else []
+        nice = ["nice", "-n", "10"] if shutil.which("nice") else []
         args = [*nice, sys.executable, "-m", "rtctl.cli", "gains", "verify", "-", "--json",
                 "--no-margin", "--rate", repr(self.rate),
                 "--torque-limit", repr(self.cfg.control.torque_limit_Nm)]
@@ -340,7 +341,9 @@ class Daemon:
                 proc.kill()
                 proc.communicate()
                 raise GainsRefusedError(f"verification unfinished after {timeout_s:.1f} s "
-                                        "(the request's deadline); nothing changed") from None
+                                        "(the request's deadline, or the daemon's limit of "
+                                        f"{VERIFY_TIMEOUT_S:g} s x its slowdown); nothing "
+                                        "changed") from None
             finally:
                 self._verifier = None
         try:

@@ -64,17 +64,10 @@ class Candump:
         self.proc.wait(timeout=30)
 
 
-def host_figures(status: dict[str, Any]) -> str:
-    """What the guest did to the loop, from a status reply: for a failure's message (a
-    stall trips OVERRUN or ENCODER_STALE; the supervisor is right, the guest is the cause)."""
-    lp = status.get("loop") or {}
-    wake = lp.get("wake_error_us") or {}
-    load = " ".join(f"{x:.2f}" for x in os.getloadavg())
-    return (f"guest at slowdown {SLOWDOWN:g}, load {load}: {lp.get('late')} of "
-            f"{lp.get('cycles')} cycles late, {lp.get('skipped_deadlines')} deadlines skipped, "
-            f"wake error max {wake.get('max', float('nan')) / 1000:.1f} ms; replies crossed "
-            f"{lp.get('replies_crossed')}, discarded {lp.get('replies_discarded')}, missing "
-            f"{lp.get('drive_tpdo_missing')}/{lp.get('encoder_tpdo_missing')} (drive/encoder)")
+def stalled(status: dict[str, Any]) -> bool:
+    """The supervisor tripped on an overrun streak: the guest stalled the loop for
+    overrun_streak periods. Its reaction was right, but whatever was being tested was not."""
+    return status.get("mode") == "FAULT" and status.get("cause") == "OVERRUN"
 
 
 # The paper's x0 with the cart at the centre: from x0 itself the cart sits 13 mm inside the
@@ -161,7 +154,7 @@ class HilRig:
                 assert time.monotonic() < end, reply
                 time.sleep(0.5)
             self.wait(lambda s: s["mode"] == "IDLE", 30 + SLOWDOWN, "IDLE after reset")
-        # The last trip's stall of the guest may not be over: arm on time.
+        # Whatever spoiled the last try (a stalled guest) may not be over: arm on time.
         wait_for_steady_loop(self.status, first_s=0.0)
 
     def inject(self, step: str) -> None:

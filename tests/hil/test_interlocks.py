@@ -19,7 +19,7 @@ import pytest
 
 from drivers import cia402
 
-from .hilrig import CENTRED_X0, DRIVE_TPDO, RPDO, SLOWDOWN, Candump, HilRig, host_figures
+from .hilrig import CENTRED_X0, DRIVE_TPDO, RPDO, SLOWDOWN, Candump, HilRig, stalled
 
 pytestmark = pytest.mark.hil
 
@@ -51,6 +51,7 @@ TRIPS = [
     Trip("soft track limit", "jump:node=drive,counts=-30000,over_s=0.03", "SOFT_TRACK",
          cia402.CW_QUICK_STOP, undo="jump:node=drive,counts=30000,over_s=0.03"),
 ]
+TRIES = 3
 
 
 @dataclass
@@ -59,18 +60,22 @@ class Tripped:
     injected_at: float  # wall clock, as candump stamps frames
     status: dict
     until: float = 0.0
+    stalls: int = 0  # tries the guest's stalls spoiled (an OVERRUN trip instead)
 
 
 def arm(rig: HilRig, balance: bool) -> None:
-    armed = rig.command("arm")
-    assert armed["ok"], f"arm refused: {armed}; {host_figures(rig.status())}\n{rig.tail()}"
     if not balance:
+        assert rig.command("arm")["ok"]
         return
-    rig.wait(lambda s: s["mode"] != "ARMED", 30 + 2 * SLOWDOWN, "RUNNING again")
-    status = rig.wait_plant(0.5, "half a second of balancing")
-    assert status["mode"] == "RUNNING", (
-        f"no half second of balancing before the fault went in: {status['cause']}; "
-        f"{host_figures(status)}\n{rig.tail()}")
+    # What is tested here is the reaction to the injected fault; a balance that a stalled
+    # guest spoils before the fault goes in is set up again (test_run tests the balance).
+    for _ in range(TRIES):
+        assert rig.command("arm")["ok"]
+        rig.wait(lambda s: s["mode"] != "ARMED", 30 + 2 * SLOWDOWN, "RUNNING again")
+        if rig.wait_plant(0.5, "half a second of balancing")["mode"] == "RUNNING":
+            return
+        rig.put_back()
+    pytest.fail(f"no half second of balancing in {TRIES} tries\n{rig.tail()}")
 
 
 def trip_once(rig: HilRig, trip: Trip) -> Tripped:
@@ -96,18 +101,20 @@ def tripped(tmp_path_factory):
     dump = Candump(work / "candump.log")
     rig = HilRig(work, telemetry=None, x0=CENTRED_X0)
     try:
-        out: dict[str, Tripped | str] = {}
+        out = []
         for trip in TRIPS:
-            # One trip that cannot be set up fails its own test, with why; the next goes on.
-            try:
-                out[trip.name] = trip_once(rig, trip)
-            except (AssertionError, pytest.fail.Exception) as exc:
-                out[trip.name] = f"{trip.name} could not be set up: {exc}"
+            # A stall of the guest that trips the overrun streak first is the machine, not
+            # the fault under test: that try is done again (and counted).
+            for stalls in range(TRIES):
+                t = trip_once(rig, trip)
+                t.stalls = stalls
+                if not stalled(t.status):
+                    break
+            out.append(t)
         dump.stop()
         frames = dump.frames()
-        yield {name: t if isinstance(t, str) else
-               (t, [f for f in frames if t.injected_at <= f[0] < t.until])
-               for name, t in out.items()}
+        yield {t.trip.name: (t, [f for f in frames if t.injected_at <= f[0] < t.until])
+               for t in out}
     finally:
         if dump.proc.poll() is None:
             dump.stop()
@@ -115,11 +122,12 @@ def tripped(tmp_path_factory):
 
 
 @pytest.mark.parametrize("name", [t.name for t in TRIPS])
-def test_on_the_guest_clock_the_interlock_trips_and_the_drive_stops(tripped, name):
-    if isinstance(tripped[name], str):
-        pytest.fail(tripped[name])
+def test_interlock_trips_and_the_drive_stops(tripped, name):
     t, frames = tripped[name]
-    assert t.status["cause"] == t.trip.cause, f"{t.status['cause']}; {host_figures(t.status)}"
+    if t.stalls:
+        print(f"{name}: {t.stalls} tr{'y' if t.stalls == 1 else 'ies'} before this one ended "
+              "on OVERRUN (the guest stalled); done again")
+    assert t.status["cause"] == t.trip.cause, t.status
     seen = {hex(c): sum(1 for _, cob, _ in frames if cob == c) for c in {f[1] for f in frames}}
     # The first RPDO that is none of arming's (shutdown, switch on, enable) is the reaction.
     rpdos = [struct.unpack("<Hh", d) for _, cob, d in frames if cob == RPDO]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import sys
 import threading
 from pathlib import Path
 
@@ -11,6 +12,7 @@ import numpy as np
 
 from rtctl.config import RigConfig, load_config
 from rtctl.daemon import Daemon
+from rtctl.service import GIL_SWITCH_INTERVAL_S
 from rtctl.sim.faults import parse_step
 from rtctl.sim.service import SIM_CONFIG
 from rtctl.sim.simulator import Simulator
@@ -37,6 +39,11 @@ class Rig:
                  faults: tuple[str, ...] = (), x0=None) -> None:
         self.cfg = cfg
         rate = cfg.control.rate_hz
+        # On the clock the loop, the simulated devices and their threads share one GIL, as
+        # in `rtctl run --embedded-sim`, which hands it over as often.
+        self._switch_interval = sys.getswitchinterval()
+        if not lockstep:
+            sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         self.sim = Simulator(cfg, can.Bus(interface="virtual", channel=cfg.bus.channel),
                              lockstep=lockstep, scenario=[parse_step(f) for f in faults],
                              x0=x0, tick_s=0.01, truth_capacity=int(40 * rate),
@@ -88,3 +95,4 @@ class Rig:
             self._thread.join(timeout=10)
         self.daemon.close()
         self.sim.stop()
+        sys.setswitchinterval(self._switch_interval)

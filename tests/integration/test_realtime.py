@@ -1,5 +1,5 @@
-"""The loop on the host clock (not lockstep): 20 s balancing at 1 kHz, and the overrun
-interlock.
+"""The loop on the host clock (not lockstep): 20 s balancing at 1 kHz (slowed 3x), and the
+overrun interlock.
 
 Simulator and daemon share one interpreter here (the HIL suite separates them), so a SYNC
 the loop sent on time can wait in the simulated drive's queue while the other threads hold
@@ -31,12 +31,15 @@ def host_figures(rig) -> str:
             f"{rig.daemon.events[-6:]}")
 
 
-def test_on_the_host_clock_a_1_kHz_run_balances_for_20_s(rig_factory, record_property):
-    rig = rig_factory(lockstep=False, supervisor={"stale_cycles": 10, "overrun_streak": 50},
+def test_on_the_host_clock_a_1_kHz_run_slowed_3x_balances_for_20_s(rig_factory, record_property):
+    # Slowed 3x: this host stalls the shared interpreter for up to 10 ms (measured at 1x:
+    # 9 cycles on time without replies, in 1 run of 3 a fault), 3.3 ms of plant time here.
+    rig = rig_factory(lockstep=False, loop={"slowdown": 3.0},
+                      supervisor={"stale_cycles": 10, "overrun_streak": 50},
                       bus={"rpdo_timeout_ms": 100})
     rig.run_async(20_400)
     assert rig.loop.request("arm", timeout=10)["ok"]
-    rig._thread.join(timeout=60)
+    rig._thread.join(timeout=180)
     stats = rig.loop.stats.summary()
     for name in ("wake_error_us", "sync_to_tpdo_us", "compute_us", "send_us"):
         record_property(name, {k: round(v, 1) for k, v in stats[name].items()})
