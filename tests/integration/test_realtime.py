@@ -75,8 +75,10 @@ def test_on_the_host_clock_a_slowed_loop_keeps_plant_time(rig_factory):
 
 def test_on_the_host_clock_a_stalled_loop_trips_the_overrun_interlock(rig_factory):
     # This machine's tolerances, as above: 3 cycles without replies on this shared
-    # interpreter tripped ENCODER_STALE while ARMED once, before the stall.
-    rig = rig_factory(lockstep=False, supervisor={"stale_cycles": 10},
+    # interpreter tripped ENCODER_STALE while ARMED once, before the stall, and the first
+    # cycles on the clock are late in runs of 5 (14 of the first 50 late, seen in CI):
+    # an overrun streak of 20, well under the stall's 50.
+    rig = rig_factory(lockstep=False, supervisor={"stale_cycles": 10, "overrun_streak": 20},
                       bus={"rpdo_timeout_ms": 100})
     stalled_at: list[int] = []
 
@@ -91,6 +93,10 @@ def test_on_the_host_clock_a_stalled_loop_trips_the_overrun_interlock(rig_factor
 
     rig.loop.watchdog, rig.loop.watchdog_every = stuck_watchdog, 100
     rig.run_async()
+    end = time.monotonic() + 10
+    while rig.loop.k < 500:  # past the start-up's late cycles
+        assert time.monotonic() < end, f"500 cycles not run in 10 s; {host_figures(rig)}"
+        time.sleep(0.05)
     assert rig.loop.request("arm", timeout=10)["ok"]
     end = time.monotonic() + 10
     while rig.loop.sup.mode != Mode.FAULT and time.monotonic() < end:
