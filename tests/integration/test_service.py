@@ -171,6 +171,9 @@ def test_watchdog_pings_stop_while_the_loop_is_stalled(rig_factory):
         while time.monotonic() < end:
             pass
 
+    # Python's default interval: the hog keeps the GIL 5 ms at a time (the rig on the clock
+    # hands it over every 0.2 ms, as `rtctl run` does, and the loop would keep up).
+    sys.setswitchinterval(5e-3)
     t0 = time.monotonic()
     t = threading.Thread(target=hog)
     t.start()
