@@ -42,6 +42,17 @@ def _positive(unit: str):
     return parse
 
 
+def _install_timeout(text: str) -> float:
+    """--timeout-s: > 0 and no further ahead than the daemon takes a deadline."""
+    from rtctl.control import MAX_DEADLINE_S
+
+    value = _positive("s")(text)
+    if value > MAX_DEADLINE_S:
+        raise argparse.ArgumentTypeError(f"at most {MAX_DEADLINE_S:g} s (the daemon refuses a "
+                                         f"deadline further ahead), got {text!r}")
+    return value
+
+
 def _add_socket(p: argparse.ArgumentParser) -> None:
     p.add_argument("--socket", type=Path, default=None, metavar="PATH",
                    help="the daemon's control socket (default: [paths] control_socket)")
@@ -354,9 +365,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="no daemon: verify here and write the gain store directly")
     i.add_argument("--state-dir", type=Path, metavar="DIR",
                    help="with --offline: the state directory (default: [paths] state_dir)")
-    i.add_argument("--timeout-s", type=_positive("s"), default=180.0, metavar="S",
-                   help="how long the daemon may take to verify and swap, s (default 180; "
-                        "the daemon verifies for at most 120 s x its slowdown)")
+    i.add_argument("--timeout-s", type=_install_timeout, default=180.0, metavar="S",
+                   help="how long the daemon may take to verify and swap, s (default 180, "
+                        "at most 600; the daemon verifies for at most 120 s x its slowdown)")
     i.set_defaults(func=cmd_gains_install)
     li = gsub.add_parser("list", help="the gain store's versions; * marks the running one")
     _add_config(li)

@@ -73,7 +73,7 @@ def install_good_and_bad(rig: HilRig, work: Path) -> tuple:
     the status after each)."""
     # The guest's Python is ~17x slower and shares its CPUs with the rig: the verifier's
     # seconds of numpy take minutes here.
-    wait = ("--timeout-s", repr(30.0 * SLOWDOWN))
+    wait = ("--timeout-s", repr(min(30.0 * SLOWDOWN, 590.0)))  # the daemon takes 600 s ahead
     good = rig.cli("gains", "install", str(work / "K.json"), *wait, timeout=40 * SLOWDOWN)
     after_good = rig.status()
     bad = rig.cli("gains", "install", str(bad_gain_file(work / "bad.json")), *wait,
