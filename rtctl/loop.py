@@ -5,7 +5,7 @@ wall-clock period while the estimator and the supervisor keep plant time kT): sl
 `spin_us` before the deadline, spin the rest; SYNC goes out (or, with the kernel's
 broadcast manager, comes in); the TPDOs are read within a budget, each paired with the
 SYNC it answers (`rtctl.sync_pairing`) and sampled at that SYNC's time; a missing one is
-held by the estimator and counted (a cycle with only one of the two commands zero torque); the
+held by the estimator and counted (a cycle without both commands zero torque); the
 estimator, u = Kx and the supervisor run on plain floats; the RPDO goes out; the cycle's
 record goes into the telemetry ring. In lockstep (tests, the fast demo) the clock is kT
 and nothing sleeps.
