@@ -31,7 +31,16 @@ import numpy as np
 
 from rtctl.telemetry import schema
 from rtctl.telemetry.recorder import Recorder
-from rtctl.telemetry.ring import Ring, RingReader
+from rtctl.telemetry.ring import (
+    FLAG_DISCARDED,
+    FLAG_DRIVE_CROSSED,
+    FLAG_DRIVE_MISSING,
+    FLAG_ENCODER_CROSSED,
+    FLAG_ENCODER_MISSING,
+    FLAG_LATE,
+    Ring,
+    RingReader,
+)
 
 log = logging.getLogger("rtctl.telemetry")
 POLL_S = 0.01
@@ -225,10 +234,12 @@ class Telemetry:
         wake, flags = recs["wake_error_us"], recs["flags"]
         msg = {"t_s": float(r["t_s"]), "rig": self.rig, "mode": schema.mode_name(r["mode"]),
                "cause": schema.cause_name(r["cause"]), "gains_version": int(r["gains_version"]),
-               "cycles": int(r["seq"]), "late": int(np.count_nonzero(flags & 4)),
-               "replies_crossed": int(np.count_nonzero(flags & 16) + np.count_nonzero(flags & 32)),
-               "replies_missing": int(np.count_nonzero(flags & 1) + np.count_nonzero(flags & 2)),
-               "cycles_with_replies_discarded": int(np.count_nonzero(flags & 64)),
+               "cycles": int(r["seq"]), "late": int(np.count_nonzero(flags & FLAG_LATE)),
+               "replies_crossed": int(np.count_nonzero(flags & FLAG_DRIVE_CROSSED)
+                                      + np.count_nonzero(flags & FLAG_ENCODER_CROSSED)),
+               "replies_missing": int(np.count_nonzero(flags & FLAG_DRIVE_MISSING)
+                                      + np.count_nonzero(flags & FLAG_ENCODER_MISSING)),
+               "cycles_with_replies_discarded": int(np.count_nonzero(flags & FLAG_DISCARDED)),
                "dropped_records": self.reader.lost,
                "wake_error_p50_us": float(np.percentile(wake, 50)),
                "wake_error_p99_us": float(np.percentile(wake, 99)),

@@ -12,6 +12,15 @@ from typing import Any
 import numpy as np
 
 from rtctl.safety import Cause, Mode
+from rtctl.telemetry.ring import (
+    FLAG_DISCARDED,
+    FLAG_DRIVE_CROSSED,
+    FLAG_DRIVE_MISSING,
+    FLAG_ENCODER_CROSSED,
+    FLAG_ENCODER_MISSING,
+    FLAG_LATE,
+    FLAG_SATURATED,
+)
 
 NUM, INT, STR = {"type": "number"}, {"type": "integer"}, {"type": "string"}
 
@@ -69,19 +78,19 @@ def command(r: np.void) -> dict[str, Any]:
             "torque_cmd_Nm": float(r["torque_cmd_Nm"]),
             "torque_actual_Nm": float(r["torque_actual_Nm"]),
             "controlword": int(r["controlword"]), "statusword": int(r["statusword"]),
-            "saturated": bool(r["flags"] & 8)}
+            "saturated": bool(r["flags"] & FLAG_SATURATED)}
 
 
 def timing(r: np.void) -> dict[str, Any]:
     return {"seq": int(r["seq"]), "t_s": float(r["t_s"]),
             "wake_error_us": float(r["wake_error_us"]),
             "sync_to_tpdo_us": float(r["sync_to_tpdo_us"]), "compute_us": float(r["compute_us"]),
-            "send_us": float(r["send_us"]), "late": bool(r["flags"] & 4),
-            "drive_tpdo_missing": bool(r["flags"] & 1),
-            "encoder_tpdo_missing": bool(r["flags"] & 2),
-            "drive_reply_crossed": bool(r["flags"] & 16),
-            "encoder_reply_crossed": bool(r["flags"] & 32),
-            "reply_discarded": bool(r["flags"] & 64)}
+            "send_us": float(r["send_us"]), "late": bool(r["flags"] & FLAG_LATE),
+            "drive_tpdo_missing": bool(r["flags"] & FLAG_DRIVE_MISSING),
+            "encoder_tpdo_missing": bool(r["flags"] & FLAG_ENCODER_MISSING),
+            "drive_reply_crossed": bool(r["flags"] & FLAG_DRIVE_CROSSED),
+            "encoder_reply_crossed": bool(r["flags"] & FLAG_ENCODER_CROSSED),
+            "reply_discarded": bool(r["flags"] & FLAG_DISCARDED)}
 
 
 def encode(obj: Any) -> bytes:
