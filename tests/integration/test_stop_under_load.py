@@ -2,12 +2,17 @@
 3 s), 200 held-open connections and a gain install verifying, against a daemon balancing
 on the clock (simulator and daemon in this process, python-can's virtual bus; the attacking
 clients in a process of their own, as they would be). Measured off the bus, as candump
-would see it: the first RPDO that commands the drive to stop."""
+would see it: the first RPDO that commands the drive to stop.
+
+The verifier is held (SIGSTOP) from just before stop until stop is answered, so that the
+install is still in progress whatever this host's speed (it takes 2-5 s here); a nice-10
+spinning process stands in for its CPU load meanwhile."""
 
 from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -25,6 +30,7 @@ from ..conftest import PAPER_GAINS, ROOT
 
 STOP_BUDGET_S = 0.100
 SLOW_CLIENT_EVERY_S = 3.0
+SPINNER = ["nice", "-n", "10", sys.executable, "-c", "while True: pass"]
 
 
 def bounded_wait(pred, timeout_s: float, what) -> None:
@@ -122,6 +128,8 @@ def measure_stop_under_load(rig, observer) -> None:
     attackers = subprocess.Popen([sys.executable, "-c", ATTACKERS, str(path),
                                   repr(SLOW_CLIENT_EVERY_S)], stdin=subprocess.PIPE,
                                  stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    verifier: subprocess.Popen[str] | None = None
+    spinner: subprocess.Popen[bytes] | None = None
     try:
         # The load goes in before the arm: the attackers' and the verifier's Python start-up
         # (imports, a core each for a second) would starve the simulated devices' threads,
@@ -143,16 +151,27 @@ def measure_stop_under_load(rig, observer) -> None:
         assert mode == Mode.RUNNING, (
             f"the loop was {mode.name} ({rig.loop.sup.cause.name}) before stop was asked: "
             f"this host stalled it while the load was set up; {host_figures(rig)}")
+        verifier = rig.daemon._verifier
+        assert verifier is not None, (
+            f"the install's verification ended before stop was asked; {host_figures(rig)}")
+        spinner = subprocess.Popen(SPINNER)
+        verifier.send_signal(signal.SIGSTOP)
         k0 = rig.loop.k
         attackers.stdin.write("go\n")
         attackers.stdin.flush()
         stop = json.loads(attackers.stdout.readline())
-        verifying = rig.daemon._verifier is not None
+        verifying = rig.daemon._verifier is verifier
+        verifier.send_signal(signal.SIGCONT)
         reply, t_asked, t_answered = stop["reply"], stop["t_asked"], stop["t_answered"]
         bounded_wait(lambda: rig.loop.sup.mode != Mode.RUNNING, 5,
                      f"the loop out of RUNNING after stop (reply {reply})")
         time.sleep(0.05)  # a few cycles past it, to see that none was lost
     finally:
+        if verifier is not None and verifier.poll() is None:
+            verifier.send_signal(signal.SIGCONT)
+        if spinner is not None:
+            spinner.kill()
+            spinner.wait(timeout=10)
         attackers.kill()
         attackers.wait(timeout=10)
         installer.join(timeout=130)
@@ -178,7 +197,7 @@ def measure_stop_under_load(rig, observer) -> None:
           f"asked at cycle {k0}; {late_in_window} of {len(window)} cycles late and "
           f"{skipped_in_window} deadlines skipped in between; install still verifying when "
           f"answered: {verifying}; {host_figures(rig)}")
-    assert verifying, "the install's verification ended before stop was answered: no load"
+    assert verifying, "the install's verification ended while it was held: a new one began?"
     assert install and isinstance(install[0].get("ok"), bool), install
     assert answered_s <= STOP_BUDGET_S and acted_s <= STOP_BUDGET_S, (
         f"stop answered after {1e3 * answered_s:.1f} ms, acted on after {1e3 * acted_s:.1f} "
