@@ -10,6 +10,8 @@ from rtctl import gains
 from rtctl.config import load_config
 from rtctl.plant import polytope
 
+from .host_clock import HostClock
+
 ROOT = Path(__file__).resolve().parent.parent
 PAPER_GAINS = ROOT / "configs" / "gains" / "paper.json"
 
@@ -41,3 +43,13 @@ def ours(model, opts):
     """Our optimum of problem (33)."""
     from rtctl import synth
     return synth.synthesize(model, opts)
+
+
+@pytest.fixture(scope="session")
+def host_clock(tmp_path_factory):
+    """cyclictest for the whole session (in the HIL suite, in the guest): what the host's clock
+    did, for the failure messages of the tests on it."""
+    clock = HostClock(tmp_path_factory.mktemp("clock") / "cyclictest.log")
+    yield clock
+    print(f"\nthe host's clock over this session: {clock.figures()}")
+    clock.close()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
 import platform
 import re
 import shutil
@@ -329,7 +330,7 @@ def run_bench(quick: bool, output: Path) -> int:
         "quick": quick, "seconds": seconds, "date": time.strftime("%Y-%m-%d %H:%M UTC",
                                                                   time.gmtime()),
         "machine": {"host": platform.node(), "kernel": platform.release(),
-                    "cpus": len(__import__("os").sched_getaffinity(0)),
+                    "cpus": len(os.sched_getaffinity(0)),
                     "python": platform.python_version()},
     }
     print(f"rtctl bench: {'quick' if quick else 'full'} run, {seconds:g} s per timed run",

@@ -24,6 +24,7 @@ import pytest
 
 from rtctl import control
 
+from ..host_clock import HostClock
 from ..steady_loop import wait_for_steady_loop
 
 ROOT = Path(__file__).resolve().parent.parent.parent
@@ -64,12 +65,6 @@ class Candump:
         self.proc.wait(timeout=30)
 
 
-def stalled(status: dict[str, Any]) -> bool:
-    """The supervisor tripped on an overrun streak: the guest stalled the loop for
-    overrun_streak periods. Its reaction was right, but whatever was being tested was not."""
-    return status.get("mode") == "FAULT" and status.get("cause") == "OVERRUN"
-
-
 # The paper's x0 with the cart at the centre: from x0 itself the cart sits 13 mm inside the
 # soft limit's predicted stop, which every other test's fault would race.
 CENTRED_X0 = (0.0, 0.0, -0.014, 0.128)
@@ -91,11 +86,13 @@ def for_a_slow_guest(sim_toml: str, x0: tuple[float, float, float, float] | None
 
 
 class HilRig:
-    def __init__(self, work: Path, *, telemetry: str | None,
+    def __init__(self, work: Path, *, telemetry: str | None, clock: HostClock,
                  x0: tuple[float, float, float, float] | None = None) -> None:
         """telemetry: an inline Zenoh json5 config (with recording), or None for none.
+        clock: the guest's cyclictest, for the figures a failure prints.
         x0: where the simulator starts (and `catch` puts) the plant, if not the paper's."""
         self.work = work
+        self.clock = clock
         self.socket = work / "control.sock"
         self.config = work / "hil.toml"
         tele = (f"[telemetry]\nzenoh_config = '{telemetry}'\nrecord = true\n" if telemetry
@@ -143,6 +140,15 @@ class HilRig:
                                     str(self.socket)),
                               cwd=ROOT, capture_output=True, text=True, timeout=timeout)
 
+    def figures(self) -> str:
+        """The guest's clock and load, and the loop's own count of its late cycles."""
+        try:
+            loop = self.status()["loop"]
+        except control.ControlError as exc:
+            return f"guest: {self.clock.figures()}; the daemon did not answer ({exc})"
+        return (f"guest: {self.clock.figures()}; loop: {loop['cycles']} cycles, {loop['late']} "
+                f"late, {loop['skipped_deadlines']} deadlines skipped (stalls over a period)")
+
     def put_back(self, catch: str = "catch") -> None:
         """The stick put back by `catch` (a jump of the reading, which the implausibility
         check sees), the fault reset: IDLE, in a loop that is on time again."""
@@ -154,7 +160,7 @@ class HilRig:
                 assert time.monotonic() < end, reply
                 time.sleep(0.5)
             self.wait(lambda s: s["mode"] == "IDLE", 30 + SLOWDOWN, "IDLE after reset")
-        # Whatever spoiled the last try (a stalled guest) may not be over: arm on time.
+        # Whatever the last trip left (a stalled guest) may not be over: arm on time.
         wait_for_steady_loop(self.status, first_s=0.0)
 
     def inject(self, step: str) -> None:

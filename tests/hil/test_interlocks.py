@@ -4,9 +4,12 @@ the torque the drive itself reported afterwards.
 
 One rig for all of them, the cart starting at the centre: after each trip the simulator's
 `catch` puts the stick back, the operator's reset and arm follow, and the next fault goes
-in. Not here (lockstep integration tests cover them): the hard track limit (the soft
-limit trips first by design), leaving the certified set and the overrun streak (no fault
-of the plant makes them).
+in. Each fault goes in once: a balance or a trip that the guest's timing spoiled fails,
+with the guest's figures (cyclictest, load, the loop's late cycles).
+
+Not here (lockstep integration tests cover them): the hard track limit (the soft limit
+trips first by design), leaving the certified set and the overrun streak (no fault of the
+plant makes them).
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ import pytest
 
 from drivers import cia402
 
-from .hilrig import CENTRED_X0, DRIVE_TPDO, RPDO, SLOWDOWN, Candump, HilRig, stalled
+from .hilrig import CENTRED_X0, DRIVE_TPDO, RPDO, SLOWDOWN, Candump, HilRig
 
 pytestmark = pytest.mark.hil
 
@@ -51,31 +54,25 @@ TRIPS = [
     Trip("soft track limit", "jump:node=drive,counts=-30000,over_s=0.03", "SOFT_TRACK",
          cia402.CW_QUICK_STOP, undo="jump:node=drive,counts=30000,over_s=0.03"),
 ]
-TRIES = 3
-
-
 @dataclass
 class Tripped:
     trip: Trip
     injected_at: float  # wall clock, as candump stamps frames
     status: dict
     until: float = 0.0
-    stalls: int = 0  # tries the guest's stalls spoiled (an OVERRUN trip instead)
+    guest: str = ""  # the guest's clock and load when it tripped
+    spoiled: str = ""  # the balance before the fault did not hold: why
 
 
-def arm(rig: HilRig, balance: bool) -> None:
-    if not balance:
-        assert rig.command("arm")["ok"]
-        return
-    # What is tested here is the reaction to the injected fault; a balance that a stalled
-    # guest spoils before the fault goes in is set up again (test_run tests the balance).
-    for _ in range(TRIES):
-        assert rig.command("arm")["ok"]
-        rig.wait(lambda s: s["mode"] != "ARMED", 30 + 2 * SLOWDOWN, "RUNNING again")
-        if rig.wait_plant(0.5, "half a second of balancing")["mode"] == "RUNNING":
-            return
-        rig.put_back()
-    pytest.fail(f"no half second of balancing in {TRIES} tries\n{rig.tail()}")
+def balance(rig: HilRig) -> str:
+    """Arm and balance half a second; "" if it held, else what ended it."""
+    assert rig.command("arm")["ok"]
+    rig.wait(lambda s: s["mode"] != "ARMED", 30 + 2 * SLOWDOWN, "RUNNING")
+    st = rig.wait_plant(0.5, "half a second of balancing")
+    if st["mode"] == "RUNNING":
+        return ""
+    return (f"the balance before the fault ended in {st['mode']} ({st.get('cause')}) on the "
+            f"guest's clock; {rig.figures()}")
 
 
 def trip_once(rig: HilRig, trip: Trip) -> Tripped:
@@ -83,34 +80,27 @@ def trip_once(rig: HilRig, trip: Trip) -> Tripped:
     if trip.before_arm:
         rig.put_back(trip.step)
         at = time.time()
-        arm(rig, balance=False)
+        assert rig.command("arm")["ok"]
     else:
-        arm(rig, balance=True)
+        if spoiled := balance(rig):
+            return Tripped(trip, time.time(), rig.status(), spoiled=spoiled)
         at = time.time()
         rig.inject(trip.step)
     status = rig.wait(lambda s: s["mode"] == "FAULT", 30 + 2 * SLOWDOWN, f"{trip.name} to trip")
+    guest = rig.figures()
     time.sleep(0.3 * SLOWDOWN)  # the drive's reaction, on the bus
     if trip.undo:
         rig.inject(trip.undo)
-    return Tripped(trip, at, status, until=time.time())
+    return Tripped(trip, at, status, until=time.time(), guest=guest)
 
 
 @pytest.fixture(scope="module")
-def tripped(tmp_path_factory):
+def tripped(tmp_path_factory, host_clock):
     work = tmp_path_factory.mktemp("interlocks")
     dump = Candump(work / "candump.log")
-    rig = HilRig(work, telemetry=None, x0=CENTRED_X0)
+    rig = HilRig(work, telemetry=None, x0=CENTRED_X0, clock=host_clock)
     try:
-        out = []
-        for trip in TRIPS:
-            # A stall of the guest that trips the overrun streak first is the machine, not
-            # the fault under test: that try is done again (and counted).
-            for stalls in range(TRIES):
-                t = trip_once(rig, trip)
-                t.stalls = stalls
-                if not stalled(t.status):
-                    break
-            out.append(t)
+        out = [trip_once(rig, trip) for trip in TRIPS]  # each once: a spoiled one fails
         dump.stop()
         frames = dump.frames()
         yield {t.trip.name: (t, [f for f in frames if t.injected_at <= f[0] < t.until])
@@ -122,12 +112,12 @@ def tripped(tmp_path_factory):
 
 
 @pytest.mark.parametrize("name", [t.name for t in TRIPS])
-def test_interlock_trips_and_the_drive_stops(tripped, name):
+def test_on_the_guest_clock_each_interlock_trips_and_the_drive_stops(tripped, name):
+    """The guest's timing can trip OVERRUN (a stall) before the fault: the failure says so."""
     t, frames = tripped[name]
-    if t.stalls:
-        print(f"{name}: {t.stalls} tr{'y' if t.stalls == 1 else 'ies'} before this one ended "
-              "on OVERRUN (the guest stalled); done again")
-    assert t.status["cause"] == t.trip.cause, t.status
+    assert not t.spoiled, t.spoiled
+    assert t.status["cause"] == t.trip.cause, (
+        f"{t.status.get('cause')} tripped, not {t.trip.cause}: {t.status}; {t.guest}")
     seen = {hex(c): sum(1 for _, cob, _ in frames if cob == c) for c in {f[1] for f in frames}}
     # The first RPDO that is none of arming's (shutdown, switch on, enable) is the reaction.
     rpdos = [struct.unpack("<Hh", d) for _, cob, d in frames if cob == RPDO]

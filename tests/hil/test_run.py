@@ -38,25 +38,29 @@ from .hilrig import (
 
 pytestmark = pytest.mark.hil
 BALANCE_S = 20.0
-TRIES = 5
 LISTENER = ROOT / "tests" / "integration" / "zenoh_listener.py"
+
+
+@dataclass
+class Installs:
+    good: subprocess.CompletedProcess
+    bad: subprocess.CompletedProcess
+    after_good: dict[str, Any]
+    after_bad: dict[str, Any]
 
 
 @dataclass
 class Run:
     running: dict[str, Any]
     end: dict[str, Any]
-    good: subprocess.CompletedProcess
-    bad: subprocess.CompletedProcess
-    after_good: dict[str, Any]
-    after_bad: dict[str, Any]
+    installs: Installs | None  # None: the balance ended before its first 2 s
     heard: dict[str, Any]
     frames: list[tuple[float, int, bytes]]
     killed_at: float
     after_kill: dict[str, int] = field(default_factory=dict)
     recording: Path | None = None
     log: str = ""  # the daemon's and the simulator's last lines, for a failure's message
-    spoiled: list[str] = field(default_factory=list)  # causes of the tries before
+    guest: str = ""  # the guest's clock and load at the balance's end
 
 
 def bad_gain_file(path: Path) -> Path:
@@ -68,9 +72,8 @@ def bad_gain_file(path: Path) -> Path:
     return path
 
 
-def install_good_and_bad(rig: HilRig, work: Path) -> tuple:
-    """Our synthesized K.json, then a bad file, into the running daemon: (both CLI results,
-    the status after each)."""
+def install_good_and_bad(rig: HilRig, work: Path) -> Installs:
+    """Our synthesized K.json, then a bad file, into the running daemon."""
     # The guest's Python is ~17x slower and shares its CPUs with the rig: the verifier's
     # seconds of numpy take minutes here.
     wait = ("--timeout-s", repr(min(30.0 * SLOWDOWN, 590.0)))  # the daemon takes 600 s ahead
@@ -78,18 +81,18 @@ def install_good_and_bad(rig: HilRig, work: Path) -> tuple:
     after_good = rig.status()
     bad = rig.cli("gains", "install", str(bad_gain_file(work / "bad.json")), *wait,
                   timeout=40 * SLOWDOWN)
-    return good, bad, after_good, rig.status()
+    return Installs(good, bad, after_good, rig.status())
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory) -> Run:
+def run(tmp_path_factory, host_clock) -> Run:
     work = tmp_path_factory.mktemp("run")
     port = free_port()
     dump = Candump(work / "candump.log")
     # The good file comes from our own synthesis, made while the rig starts up.
     synth = subprocess.Popen(rtctl("gains", "synth", "-o", str(work / "K.json")), cwd=ROOT,
                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    rig = HilRig(work, telemetry=zenoh_json5(port))
+    rig = HilRig(work, telemetry=zenoh_json5(port), clock=host_clock)
     listener = subprocess.Popen([sys.executable, str(LISTENER), f"tcp/127.0.0.1:{port}",
                                  "sim", "3600", str(work / "heard.json")],
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
@@ -98,33 +101,19 @@ def run(tmp_path_factory) -> Run:
         synth_out, _ = synth.communicate(timeout=START_S)
         assert synth.returncode == 0, synth_out
         time.sleep(2.0)  # the subscription reaches the rig's Zenoh peer
-        installs, spoiled = None, []
-        running = end = {"mode": "never RUNNING"}
-        # The slowed guest can spoil a try that is no fault of the loop's: a stall of the
-        # whole guest trips OVERRUN or ENCODER_STALE (in IDLE too, so even `arm` can be
-        # refused), and replies that cross into the next SYNC's cycle make a velocity
-        # spike that the soft limit's prediction, 11 mm from x0 in the first second, turns
-        # into SOFT_TRACK. The supervisor is right each time; the run is done again from
-        # x0, up to TRIES times, and the causes are printed.
-        for _ in range(TRIES):
-            if spoiled:
-                rig.put_back()
-            armed = rig.command("arm")
-            if not armed["ok"]:
-                spoiled.append(f"arm refused: {armed.get('error')}")
-                continue
-            running = rig.wait(lambda s: s["mode"] != "ARMED", 60 * SLOWDOWN, "RUNNING")
-            start = running["cycle"]
-            if rig.wait_plant(2.0, "2 s of balancing")["mode"] == "RUNNING" and not installs:
-                installs = install_good_and_bad(rig, work)
-            end = rig.wait(lambda s, start=start: s["cycle"] - start >= BALANCE_S * 1000
-                           or s["mode"] != "RUNNING",
-                           BALANCE_S * SLOWDOWN * 3 + 120, f"{BALANCE_S:g} s of plant time")
-            if end["mode"] == "RUNNING":
-                break
-            spoiled.append(end["cause"])
-        assert installs, f"every try faulted before the gain files went in: {spoiled}\n" \
-                         f"{rig.tail()}"
+        # Once, from the paper's x0. The guest's timing can spoil it (a stall of the whole
+        # guest trips OVERRUN or ENCODER_STALE): the tests then fail with its figures.
+        armed = rig.command("arm")
+        assert armed["ok"], f"arm refused: {armed.get('error')}; {rig.figures()}\n{rig.tail()}"
+        running = rig.wait(lambda s: s["mode"] != "ARMED", 60 * SLOWDOWN, "RUNNING")
+        start = running["cycle"]
+        installs = None
+        if rig.wait_plant(2.0, "2 s of balancing")["mode"] == "RUNNING":
+            installs = install_good_and_bad(rig, work)
+        end = rig.wait(lambda s: s["cycle"] - start >= BALANCE_S * 1000
+                       or s["mode"] != "RUNNING",
+                       BALANCE_S * SLOWDOWN * 3 + 120, f"{BALANCE_S:g} s of plant time")
+        guest = rig.figures()
         listener.stdin.close()
         listener.wait(timeout=120)
         heard = json.loads((work / "heard.json").read_text())
@@ -135,8 +124,8 @@ def run(tmp_path_factory) -> Run:
         time.sleep(max(2.0, 0.5 * SLOWDOWN))  # the drive's 20 ms (plant) deadline, and more
         after_kill = drive_word()  # asked by SDO, once the master is gone
         dump.stop()
-        yield Run(running, end, *installs, heard, dump.frames(), killed_at, after_kill,
-                  recording, rig.tail(40), spoiled)
+        yield Run(running, end, installs, heard, dump.frames(), killed_at, after_kill,
+                  recording, rig.tail(40), guest)
     finally:
         listener.kill()
         if dump.proc.poll() is None:
@@ -144,31 +133,34 @@ def run(tmp_path_factory) -> Run:
         rig.close()
 
 
-def test_balances_20_s_inside_the_track_and_ends_inside_the_ellipsoid(run):
+def test_on_the_guest_clock_balances_20_s_from_x0_inside_the_track_and_the_ellipsoid(run):
+    """The guest's timing can end it early (OVERRUN, a stale device): the failure says so."""
     assert run.running["mode"] == "RUNNING", run.log
-    assert run.end["mode"] == "RUNNING", f"{run.end}\n{run.log}"
+    assert run.end["mode"] == "RUNNING", (
+        f"the balance from x0 ended in {run.end['mode']} ({run.end.get('cause')}) after "
+        f"{(run.end['cycle'] - run.running['cycle']) / 1000:.1f} s of plant time; {run.guest}"
+        f"\n{run.log}")
     assert run.end["cycle"] - run.running["cycle"] >= BALANCE_S * 1000
     xc = [x for x, m in zip(run.heard["x_c_m"], run.heard["mode"], strict=True)
           if m == "RUNNING"]
     assert len(xc) > 0.9 * BALANCE_S * 1000
     assert max(abs(x) for x in xc) < 0.15
     assert run.end["xPx"] <= 1.0  # x'Px <= 1: inside the certified ellipsoid
-    if run.spoiled:
-        print(f"tries before this one ended in FAULT ({', '.join(run.spoiled)}); the run "
-              "was done again from x0")
     print(f"balanced {(run.end['cycle'] - run.running['cycle']) / 1000:.1f} s of plant time "
-          f"in the last try, x'Px at the end {run.end['xPx']:.3f}; max |x_c| "
+          f"from x0 in one try, x'Px at the end {run.end['xPx']:.3f}; max |x_c| "
           f"{max(abs(x) for x in xc):.4f} m over every RUNNING cycle heard")
 
 
 def test_a_good_gain_file_goes_in_while_running_and_a_bad_one_changes_nothing(run):
-    assert run.good.returncode == 0, run.good.stderr
-    assert "installed as version 2" in run.good.stdout
-    assert run.after_good["gains_version"] == 2 and run.after_good["mode"] == "RUNNING", (
-        run.after_good)
-    assert run.bad.returncode == 1
-    assert "refused" in run.bad.stderr and "(10) vertex" in run.bad.stderr, run.bad.stderr
-    assert run.after_bad["gains_version"] == 2 and run.after_bad["mode"] == "RUNNING"
+    i = run.installs
+    assert i is not None, f"the balance ended before the gain files went in: {run.end}"
+    assert i.good.returncode == 0, i.good.stderr
+    assert "installed as version 2" in i.good.stdout
+    assert i.after_good["gains_version"] == 2 and i.after_good["mode"] == "RUNNING", (
+        i.after_good)
+    assert i.bad.returncode == 1
+    assert "refused" in i.bad.stderr and "(10) vertex" in i.bad.stderr, i.bad.stderr
+    assert i.after_bad["gains_version"] == 2 and i.after_bad["mode"] == "RUNNING"
     assert run.end["gains_version"] == 2
 
 

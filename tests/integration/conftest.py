@@ -102,7 +102,7 @@ def frames(bus: can.BusABC, seconds: float) -> list[can.Message]:
 
 
 @pytest.fixture
-def rig_factory(channel, tmp_path):
+def rig_factory(channel, tmp_path, host_clock):
     """Build a Rig (simulator + daemon) on this test's channel; closed at teardown."""
     from ..conftest import PAPER_GAINS
     from .rig import Rig, sim_config
@@ -111,7 +111,7 @@ def rig_factory(channel, tmp_path):
 
     def make(gains=PAPER_GAINS, lockstep=True, faults=(), x0=None, **tables):
         rig = Rig(sim_config(channel, **tables), tmp_path, gains, lockstep=lockstep,
-                  faults=faults, x0=x0)
+                  faults=faults, x0=x0, clock=host_clock)
         made.append(rig)
         return rig
 

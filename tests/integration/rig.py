@@ -18,6 +18,8 @@ from rtctl.sim.service import SIM_CONFIG
 from rtctl.sim.simulator import Simulator
 from rtctl.telemetry.ring import RingReader
 
+from ..host_clock import HostClock
+
 
 def sim_config(channel: str, **tables) -> RigConfig:
     """configs/sim.toml on a virtual channel, with tables replaced field by field."""
@@ -36,8 +38,11 @@ def sim_config(channel: str, **tables) -> RigConfig:
 
 class Rig:
     def __init__(self, cfg: RigConfig, work: Path, gains: Path, *, lockstep: bool = True,
-                 faults: tuple[str, ...] = (), x0=None) -> None:
+                 faults: tuple[str, ...] = (), x0=None, clock: HostClock | None = None
+                 ) -> None:
+        """clock: the session's cyclictest, for host_figures (the tests on the host's clock)."""
         self.cfg = cfg
+        self.clock = clock
         rate = cfg.control.rate_hz
         # On the clock the loop, the simulated devices and their threads share one GIL, as
         # in `rtctl run --embedded-sim`, which hands it over as often.
@@ -82,6 +87,19 @@ class Rig:
         self.loop.commands.put(cmd)
         self.loop._take_commands()
         return cmd.reply
+
+    def host_figures(self) -> str:
+        """What the host did to the loop (late cycles, skipped deadlines, the longest stall,
+        replies), and to its own clock: for the failure of a test on the host's clock."""
+        st = self.loop.stats.summary()
+        stall_ms = st["wake_error_us"]["max"] / 1000 / self.loop.slowdown if st["cycles"] else 0
+        host = self.clock.figures() if self.clock else "(no cyclictest for this rig)"
+        return (f"host: {host}; loop: {st['late']} of {st['cycles']} cycles "
+                f"late, {st['skipped_deadlines']} deadlines skipped, longest stall "
+                f"{stall_ms:.1f} ms of plant time (the drive's deadline is "
+                f"{self.cfg.bus.rpdo_timeout_ms} ms); replies crossed {st['replies_crossed']}, "
+                f"discarded {st['replies_discarded']}, missing {st['drive_tpdo_missing']}/"
+                f"{st['encoder_tpdo_missing']}; events {self.daemon.events[-6:]}")
 
     def truth(self) -> np.ndarray:
         return self.sim.truth[:self.sim.truth_count]

@@ -19,18 +19,6 @@ import numpy as np
 from rtctl.safety import Cause, Mode
 
 
-def host_figures(rig) -> str:
-    """What the host did to the loop: late cycles, skipped deadlines, the longest stall."""
-    st = rig.loop.stats.summary()
-    stall_ms = st["wake_error_us"]["max"] / 1000 / rig.loop.slowdown if st["cycles"] else 0.0
-    return (f"host: {st['late']} of {st['cycles']} cycles late, {st['skipped_deadlines']} "
-            f"deadlines skipped, longest stall {stall_ms:.1f} ms of plant time (the drive's "
-            f"deadline is {rig.cfg.bus.rpdo_timeout_ms} ms); replies crossed "
-            f"{st['replies_crossed']}, discarded {st['replies_discarded']}, missing "
-            f"{st['drive_tpdo_missing']}/{st['encoder_tpdo_missing']}; events "
-            f"{rig.daemon.events[-6:]}")
-
-
 def test_on_the_host_clock_a_1_kHz_run_slowed_3x_balances_for_20_s(rig_factory, record_property):
     # Slowed 3x: this host stalls the shared interpreter for up to 10 ms (measured at 1x:
     # 9 cycles on time without replies, in 1 run of 3 a fault), 3.3 ms of plant time here.
@@ -46,7 +34,7 @@ def test_on_the_host_clock_a_1_kHz_run_slowed_3x_balances_for_20_s(rig_factory, 
     record_property("late", stats["late"])
     truth = rig.truth()
     released = truth[truth[:, 0] > 0]
-    assert rig.loop.sup.cause == Cause.NONE, host_figures(rig)
+    assert rig.loop.sup.cause == Cause.NONE, rig.host_figures()
     assert not rig.sim.crashed and not rig.sim.fallen
     assert released[-1, 0] > 19.5
     assert np.max(np.abs(released[:, 1])) < 0.15
@@ -64,7 +52,7 @@ def test_on_the_host_clock_a_slowed_loop_keeps_plant_time(rig_factory):
     rig._thread.join(timeout=60)
     rec, truth = rig.collect(), rig.truth()
     running = rec[rec["mode"] == int(Mode.RUNNING)]
-    assert rig.loop.sup.cause == Cause.NONE, host_figures(rig)
+    assert rig.loop.sup.cause == Cause.NONE, rig.host_figures()
     assert 7e-3 < np.median(np.diff(running["t_s"])) < 9e-3  # wall clock
     moving = truth[truth[:, 0] > 0]
     assert 0.8e-3 < np.median(np.diff(moving[:, 0])) < 1.2e-3  # plant clock
@@ -95,14 +83,14 @@ def test_on_the_host_clock_a_stalled_loop_trips_the_overrun_interlock(rig_factor
     rig.run_async()
     end = time.monotonic() + 10
     while rig.loop.k < 500:  # past the start-up's late cycles
-        assert time.monotonic() < end, f"500 cycles not run in 10 s; {host_figures(rig)}"
+        assert time.monotonic() < end, f"500 cycles not run in 10 s; {rig.host_figures()}"
         time.sleep(0.05)
     assert rig.loop.request("arm", timeout=10)["ok"]
     end = time.monotonic() + 10
     while rig.loop.sup.mode != Mode.FAULT and time.monotonic() < end:
         time.sleep(0.05)
     assert stalled_at, f"the run faulted ({rig.loop.sup.cause.name}) before its stall; " \
-                       f"{host_figures(rig)}"
+                       f"{rig.host_figures()}"
     assert rig.loop.sup.mode == Mode.FAULT
     assert rig.loop.sup.cause == Cause.OVERRUN
     assert rig.loop.stats.skipped >= 5

@@ -11,7 +11,6 @@ spinning process stands in for its CPU load meanwhile."""
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -74,16 +73,6 @@ sys.stdin.readline()
 """
 
 
-def host_figures(rig) -> str:
-    st = rig.loop.stats
-    wake = st.percentiles()["wake_error_us"]
-    return (f"host: load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs, "
-            f"{threading.active_count()} threads in this interpreter; loop "
-            f"{st.cycles} cycles, {st.late} late, {st.skipped} skipped deadlines, wake error "
-            f"p99 {wake.get('p99', float('nan')):.0f} us max {wake.get('max', float('nan')):.0f}"
-            " us")
-
-
 def test_stop_under_load_is_answered_and_acted_on_within_100_ms_unless_the_host_stalls_the_set_up(
         rig_factory, observer):
     switch = sys.getswitchinterval()
@@ -105,13 +94,13 @@ def clear_fault(rig, during: str) -> None:
     if rig.loop.sup.mode != Mode.FAULT:
         return
     cause = rig.loop.sup.cause.name
-    print(f"\n{cause} in IDLE during {during}: this host's timing; {host_figures(rig)}")
+    print(f"\n{cause} in IDLE during {during}: this host's timing; {rig.host_figures()}")
     path = rig.daemon.socket_path
     bounded_wait(lambda: control.call(path, {"cmd": "reset"}, timeout=2)["ok"], 10,
-                 lambda: f"reset accepted after {cause} ({host_figures(rig)})")
+                 lambda: f"reset accepted after {cause} ({rig.host_figures()})")
     bounded_wait(lambda: rig.loop.sup.mode == Mode.IDLE, 10,
                  lambda: f"IDLE after reset (mode {rig.loop.sup.mode.name}, "
-                         f"{rig.loop.sup.cause.name}): this host's timing; {host_figures(rig)}")
+                         f"{rig.loop.sup.cause.name}): this host's timing; {rig.host_figures()}")
 
 
 def measure_stop_under_load(rig, observer) -> None:
@@ -142,18 +131,18 @@ def measure_stop_under_load(rig, observer) -> None:
         time.sleep(0.2)  # the verifier's start-up, its heaviest part, while still IDLE
         clear_fault(rig, "the load going in")
         armed = control.call(path, {"cmd": "arm"}, timeout=10)
-        assert armed["ok"], f"arm refused under load: {armed}; {host_figures(rig)}"
+        assert armed["ok"], f"arm refused under load: {armed}; {rig.host_figures()}"
         bounded_wait(lambda: rig.loop.sup.mode == Mode.RUNNING, 30,
                      lambda: f"RUNNING after arm (mode {rig.loop.sup.mode.name}; "
-                             f"{host_figures(rig)})")
+                             f"{rig.host_figures()})")
         time.sleep(0.2)  # past the capture's transient
         mode = rig.loop.sup.mode
         assert mode == Mode.RUNNING, (
             f"the loop was {mode.name} ({rig.loop.sup.cause.name}) before stop was asked: "
-            f"this host stalled it while the load was set up; {host_figures(rig)}")
+            f"this host stalled it while the load was set up; {rig.host_figures()}")
         verifier = rig.daemon._verifier
         assert verifier is not None, (
-            f"the install's verification ended before stop was asked; {host_figures(rig)}")
+            f"the install's verification ended before stop was asked; {rig.host_figures()}")
         spinner = subprocess.Popen(SPINNER)
         verifier.send_signal(signal.SIGSTOP)
         k0 = rig.loop.k
@@ -185,7 +174,7 @@ def measure_stop_under_load(rig, observer) -> None:
     acted = after[after["controlword"] == cia402.CW_SHUTDOWN]
     assert on_bus and len(acted), (
         f"no RPDO with controlword 0x0006 (shutdown) after stop; the loop ended "
-        f"{rig.loop.sup.mode.name} ({rig.loop.sup.cause.name}); {host_figures(rig)}")
+        f"{rig.loop.sup.mode.name} ({rig.loop.sup.cause.name}); {rig.host_figures()}")
     # The cycles from the request to five past the first one that commanded the stop.
     window = after[after["seq"] <= acted["seq"][0] + 5]
     late_in_window = int(np.count_nonzero(window["flags"] & FLAG_LATE))
@@ -196,12 +185,12 @@ def measure_stop_under_load(rig, observer) -> None:
           f"RPDO on the bus, cycle {int(acted['seq'][0])}) {1e3 * acted_s:.1f} ms after it was "
           f"asked at cycle {k0}; {late_in_window} of {len(window)} cycles late and "
           f"{skipped_in_window} deadlines skipped in between; install still verifying when "
-          f"answered: {verifying}; {host_figures(rig)}")
+          f"answered: {verifying}; {rig.host_figures()}")
     assert verifying, "the install's verification ended while it was held: a new one began?"
     assert install and isinstance(install[0].get("ok"), bool), install
     assert answered_s <= STOP_BUDGET_S and acted_s <= STOP_BUDGET_S, (
         f"stop answered after {1e3 * answered_s:.1f} ms, acted on after {1e3 * acted_s:.1f} "
-        f"ms (budget {1e3 * STOP_BUDGET_S:.0f} ms); {host_figures(rig)}")
+        f"ms (budget {1e3 * STOP_BUDGET_S:.0f} ms); {rig.host_figures()}")
     # Late and skipped cycles are printed, not judged: with the simulated devices in this
     # interpreter and the load's processes on 2 cores, this host loses some at any time
     # (host_figures: a few % of cycles while the load runs), stop or no stop.
