@@ -199,10 +199,13 @@ class Daemon:
         return ActiveGains.of(g.K, cert.P, cert.tau_inv, stored.version, g.id)
 
     # -- running ---------------------------------------------------------------------------
-    def run(self, stop: threading.Event, cycles: int | None = None) -> None:
+    def run(self, stop: threading.Event, cycles: int | None = None,
+            whole_process: bool = False) -> None:
+        """The loop in this thread until `stop`; whole_process: the process is the daemon's
+        alone (`rtctl run`), and all its threads run SCHED_FIFO (rtctl/realtime.py)."""
         assert self.loop is not None
         self.rt = enter_realtime(self.cfg.loop.realtime_priority, self.cfg.loop.cpu,
-                                 self.realtime_wanted)
+                                 self.realtime_wanted, whole_process)
         slow = self.loop.slowdown
         clock = "lockstep" if self.lockstep else "real time" + (
             f", slowed {slow:g}x: SYNC every {1e3 * self.loop.wall_period:g} ms of wall time"
@@ -316,16 +319,18 @@ class Daemon:
         return {**reply, "version": version, "report": verdict["report"]}
 
     def _verify_subprocess(self, gain: GainFile, deadline: float) -> dict[str, Any]:
-        # nice 10 and one BLAS thread: seconds of numpy must not compete for both cores with
-        # anything that keeps time (on a rig-less machine, the simulated devices). Not nice
-        # 19 or SCHED_IDLE: in a busy TCG guest the verifier then hardly ran, and the install
+        # SCHED_OTHER (this thread may be SCHED_FIFO, and a child inherits it), nice 10 and
+        # one BLAS thread: seconds of numpy must not compete for both cores with anything
+        # that keeps time (on a rig-less machine, the simulated devices). Not nice 19 or
+        # SCHED_IDLE: in a busy TCG guest the verifier then hardly ran, and the install
         # timed out. A slowed machine's seconds are slowdown times longer.
         timeout_s = min(VERIFY_TIMEOUT_S * self.cfg.loop.slowdown, deadline - time.monotonic())
         if timeout_s <= 0:
             raise GainsRefusedError("the request's deadline leaves no time to verify; nothing "
                                     "changed")
+        other = ["chrt", "--other", "0"] if shutil.which("chrt") else []
         nice = ["nice", "-n", "10"] if shutil.which("nice") else []
-        args = [*nice, sys.executable, "-m", "rtctl.cli", "gains", "verify", "-", "--json",
+        args = [*other, *nice, sys.executable, "-m", "rtctl.cli", "gains", "verify", "-", "--json",
                 "--no-margin", "--rate", repr(self.rate),
                 "--torque-limit", repr(self.cfg.control.torque_limit_Nm)]
         if self.config_path is not None:

@@ -1,5 +1,9 @@
 """Real-time set-up of the loop's process: SCHED_FIFO, CPU affinity, mlockall, and
 /dev/cpu_dma_latency held at 0. Each is tried, and what was not permitted is said plainly.
+
+Where the daemon owns its process (`rtctl run`), its other threads go SCHED_FIFO too, one
+priority below the loop: the GIL is shared, and a SCHED_OTHER thread that held it while any
+busy process had its CPU would stall the loop thread waiting for it (priority inversion).
 """
 
 from __future__ import annotations
@@ -9,6 +13,7 @@ import ctypes.util
 import gc
 import os
 import struct
+import threading
 from dataclasses import dataclass, field
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
@@ -20,10 +25,14 @@ class RealtimeState:
     mlocked: bool = False
     dma_latency_fd: int | None = None
     cpu: int | None = None
+    helpers_fifo: int = 0  # the process's other threads made SCHED_FIFO (one priority below)
     notes: list[str] = field(default_factory=list)
 
     def summary(self) -> str:
-        parts = [f"SCHED_FIFO {'on' if self.fifo else 'off'}",
+        fifo = "on" if self.fifo else "off"
+        if self.helpers_fifo:
+            fifo += f" (and for the process's {self.helpers_fifo} other threads, one below)"
+        parts = [f"SCHED_FIFO {fifo}",
                  f"mlockall {'on' if self.mlocked else 'off'}",
                  f"cpu_dma_latency {'0' if self.dma_latency_fd is not None else 'not held'}"]
         if self.cpu is not None:
@@ -36,7 +45,11 @@ class RealtimeState:
             self.dma_latency_fd = None
 
 
-def enter_realtime(priority: int, cpu: int = -1, enable: bool = True) -> RealtimeState:
+def enter_realtime(priority: int, cpu: int = -1, enable: bool = True,
+                   whole_process: bool = False) -> RealtimeState:
+    """The calling thread (the loop's) real time; with whole_process (the process is the
+    daemon's alone), its other threads SCHED_FIFO at priority - 1, and the threads they start
+    inherit that."""
     state = RealtimeState()
     if not enable:
         state.notes.append("real-time set-up skipped (lockstep or --no-realtime)")
@@ -55,6 +68,8 @@ def enter_realtime(priority: int, cpu: int = -1, enable: bool = True) -> Realtim
             f"SCHED_FIFO priority {priority} not permitted ({exc.strerror}; needs "
             "CAP_SYS_NICE or LimitRTPRIO, and on CONFIG_RT_GROUP_SCHED kernels an RT budget "
             "for the cgroup): running SCHED_OTHER")
+    if state.fifo and whole_process:
+        state.helpers_fifo = _other_threads_fifo(priority - 1, state.notes)
     libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
     if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
         state.mlocked = True
@@ -69,6 +84,21 @@ def enter_realtime(priority: int, cpu: int = -1, enable: bool = True) -> Realtim
         state.notes.append(f"/dev/cpu_dma_latency not held at 0 ({exc.strerror}): deep "
                            "C-states may add wake-up latency")
     return state
+
+
+def _other_threads_fifo(priority: int, notes: list[str]) -> int:
+    own, done = threading.get_native_id(), 0
+    for tid in map(int, os.listdir("/proc/self/task")):
+        if tid == own:
+            continue
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            done += 1
+        except ProcessLookupError:
+            pass  # ended since the listing
+        except OSError as exc:
+            notes.append(f"thread {tid} not made SCHED_FIFO {priority} ({exc.strerror})")
+    return done
 
 
 def freeze_heap() -> None:

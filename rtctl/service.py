@@ -101,7 +101,7 @@ def run_daemon(args: argparse.Namespace) -> int:
                 loop.started.wait()
                 log.info("event=arm reply=%s", loop.request("arm", timeout=10))
             threading.Thread(target=arm, daemon=True).start()
-        daemon.run(stop)
+        daemon.run(stop, whole_process=True)
     finally:
         daemon.close()
         if sim is not None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -49,7 +50,11 @@ def ours(model, opts):
 def host_clock(tmp_path_factory):
     """cyclictest for the whole session (in the HIL suite, in the guest): what the host's clock
     did, for the failure messages of the tests on it."""
-    clock = HostClock(tmp_path_factory.mktemp("clock") / "cyclictest.log")
+    # In a slowed guest a stall worth telling is slowdown times longer, and each wake-up
+    # costs as much more: cyclictest wakes less often there.
+    slowdown = float(os.environ.get("RTCTL_HIL_SLOWDOWN", "1"))
+    clock = HostClock(tmp_path_factory.mktemp("clock") / "cyclictest.log",
+                      interval_us=int(10_000 * max(1.0, slowdown / 5)))
     yield clock
     print(f"\nthe host's clock over this session: {clock.figures()}")
     clock.close()
