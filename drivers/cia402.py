@@ -2,8 +2,8 @@
 
 Start-up by SDO (DESIGN.md §4): mode 10, SYNC period, heartbeats both ways, what the
 drive does when the master goes quiet (0x6007 = quick stop, 0x1400:05 RPDO deadline),
-the torque limit, and the PDO maps. The hot path is two struct calls: `unpack_tpdo` and
-`pack_rpdo`, on buffers allocated once. The power state machine is driven only by the
+the torque limit, and the PDO maps. The hot path is two struct calls: `TPDO.unpack_from`
+and `RPDO.pack_into`, on buffers allocated once. The power state machine is driven only by the
 target the supervisor asks for, through `controlword_toward`.
 """
 

@@ -7,9 +7,9 @@ One rig for all of them, the cart starting at the centre: after each trip the si
 in. Each fault goes in once: a balance or a trip that the guest's timing spoiled fails,
 with the guest's figures (cyclictest, load, the loop's late cycles).
 
-Not here (lockstep integration tests cover them): the hard track limit (the soft limit
-trips first by design), leaving the certified set and the overrun streak (no fault of the
-plant makes them).
+Not here: the hard track limit (the soft limit trips first by design) and leaving the
+certified set, which the lockstep integration tests trip, and the overrun streak, which the
+host-clock one does (tests/integration/test_realtime.py): no fault of the plant makes them.
 """
 
 from __future__ import annotations
