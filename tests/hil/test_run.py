@@ -149,6 +149,11 @@ def test_on_the_guest_clock_balances_20_s_from_x0_inside_the_track_and_the_ellip
     print(f"balanced {(run.end['cycle'] - run.running['cycle']) / 1000:.1f} s of plant time "
           f"from x0 in one try, x'Px at the end {run.end['xPx']:.3f}; max |x_c| "
           f"{max(abs(x) for x in xc):.4f} m over every RUNNING cycle heard")
+    lp = run.end["loop"]
+    print(f"replies over the daemon's {lp['cycles']} cycles: {lp['replies_crossed']} crossed "
+          f"into the next cycle, {lp['replies_discarded']} discarded, "
+          f"{lp['drive_tpdo_missing']}/{lp['encoder_tpdo_missing']} missing (drive/encoder); "
+          f"{lp['late']} cycles late, {lp['skipped_deadlines']} deadlines skipped; {run.guest}")
 
 
 def test_a_good_gain_file_goes_in_while_running_and_a_bad_one_changes_nothing(run):
