@@ -41,7 +41,7 @@ from rtctl.gain_store import GainStore, StoredGain
 from rtctl.gains import GainFile
 from rtctl.loop import ActiveGains, ControlLoop
 from rtctl.plant import polytope
-from rtctl.realtime import RealtimeState, enter_realtime, freeze_heap
+from rtctl.realtime import RealtimeState, enter_realtime, freeze_heap, ordinary
 from rtctl.safety import DESCRIPTIONS, Cause, Mode, Supervisor
 from rtctl.telemetry.process import TelemetryProcess
 from rtctl.telemetry.ring import Ring, RingWriter
@@ -146,7 +146,8 @@ class Daemon:
         args = ["--ring", self.ring.name, "--rig", self.cfg.rig.name,
                 "--gains-dir", str(self.store.root), "--state-batch", str(t.state_batch),
                 "--status-hz", str(t.status_hz), "--rotate-mb", str(t.rotate_mb),
-                "--chunk-kb", str(t.chunk_kb), "--log-level", self.telemetry_log_level]
+                "--chunk-kb", str(t.chunk_kb), "--log-level", self.telemetry_log_level,
+                "--slowdown", repr(self.cfg.loop.slowdown)]
         if t.zenoh_config:
             inline = t.zenoh_config.lstrip().startswith("{")
             base = Path(self.cfg.source).parent if self.cfg.source else Path.cwd()
@@ -328,16 +329,15 @@ class Daemon:
         if timeout_s <= 0:
             raise GainsRefusedError("the request's deadline leaves no time to verify; nothing "
                                     "changed")
-        other = ["chrt", "--other", "0"] if shutil.which("chrt") else []
         nice = ["nice", "-n", "10"] if shutil.which("nice") else []
-        args = [*other, *nice, sys.executable, "-m", "rtctl.cli", "gains", "verify", "-", "--json",
+        args = [*nice, sys.executable, "-m", "rtctl.cli", "gains", "verify", "-", "--json",
                 "--no-margin", "--rate", repr(self.rate),
                 "--torque-limit", repr(self.cfg.control.torque_limit_Nm)]
         if self.config_path is not None:
             args += ["--config", str(self.config_path)]
         t0 = time.monotonic()
         env = {**os.environ, **dict.fromkeys(BLAS_THREAD_VARIABLES, "1")}
-        with subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+        with subprocess.Popen(ordinary(args), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True, env=env) as proc:
             self._verifier = proc
             try:

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from rtctl.realtime import ordinary
 from rtctl.telemetry import schema
 from rtctl.telemetry.recorder import Recorder
 from rtctl.telemetry.ring import (
@@ -43,7 +44,7 @@ from rtctl.telemetry.ring import (
 )
 
 log = logging.getLogger("rtctl.telemetry")
-POLL_S = 0.01
+POLL_S = 0.01  # of plant time: x --slowdown on a slowed rig
 # How often a stopped recording tries a new file, and an open one checks it still exists.
 RECORDING_RETRY_S = 1.0
 # The daemon's wait for the process's first line (its recording) before it goes on without.
@@ -273,6 +274,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rotate-mb", type=float, default=256.0)
     p.add_argument("--chunk-kb", type=float, default=256.0)
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING"])
+    p.add_argument("--slowdown", type=float, default=1.0,
+                   help="the loop's wall s per plant s: the ring is polled every 10 ms and "
+                        "status sent at --status-hz, both of plant time")
     p.add_argument("--skip-backlog", action="store_true",
                    help="start at the ring's head (a restart after a crash)")
     args = p.parse_args(argv)
@@ -286,7 +290,8 @@ def main(argv: list[str] | None = None) -> int:
         text = str(args.zenoh_config)
         zenoh_text = text if text.lstrip().startswith("{") else Path(text).read_text()
     tele = Telemetry(ring, args.rig, zenoh_text, args.record_dir, args.gains_dir,
-                     args.state_batch, args.status_hz, int(args.rotate_mb * 2**20),
+                     args.state_batch, args.status_hz / args.slowdown,
+                     int(args.rotate_mb * 2**20),
                      int(args.chunk_kb * 2**10), skip_backlog=args.skip_backlog)
     if tele.recorder is not None:
         print(tele.start_recording(), flush=True)
@@ -296,7 +301,7 @@ def main(argv: list[str] | None = None) -> int:
             if os.getppid() != daemon_pid:  # orphaned: the daemon died without stopping us
                 log.warning("the daemon (pid %d) is gone: closing the recording", daemon_pid)
                 break
-            stop.wait(POLL_S)
+            stop.wait(POLL_S * args.slowdown)
     tele.close()
     ring.close()
     return 0
@@ -324,8 +329,10 @@ class TelemetryProcess:
 
     def _spawn(self) -> None:
         extra = ["--skip-backlog"] if self.restarts else []
-        self.proc = subprocess.Popen([sys.executable, "-m", "rtctl.telemetry.process",
-                                      *self.args, *extra], stdout=subprocess.PIPE, text=True)
+        # A restart comes from the watch thread, SCHED_FIFO under `rtctl run`: not inherited.
+        self.proc = subprocess.Popen(ordinary([sys.executable, "-m", "rtctl.telemetry.process",
+                                               *self.args, *extra]),
+                                     stdout=subprocess.PIPE, text=True)
         if "--record-dir" in self.args:
             self.first_line = self._first_line()
             path = self.first_line.removeprefix("recording to ")
