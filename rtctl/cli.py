@@ -161,7 +161,8 @@ def _print_reply(reply: dict) -> int:
 
 def cmd_control(args: argparse.Namespace) -> int:
     """status / arm / stop / reset over the control socket."""
-    reply = control.call(_socket(args), {"cmd": args.command})
+    request = {"cmd": args.command, **({"percentiles": True} if args.command == "status" else {})}
+    reply = control.call(_socket(args), request)
     if args.command == "status" and reply.get("ok"):
         if args.json:
             print(json.dumps(reply, indent=2))

@@ -90,6 +90,9 @@ def parse_request(data: bytes, now_s: float) -> dict[str, Any]:
         raise ControlError(f"request is not one JSON object per line: {exc}") from None
     if not isinstance(request, dict) or request.get("cmd") not in COMMANDS:
         raise ControlError(f"request needs \"cmd\" in {list(COMMANDS)}")
+    if not isinstance(request.get("percentiles", False), bool):
+        raise ControlError("\"percentiles\" must be true or false (status: the loop's timing "
+                           "percentiles too)")
     deadline = request.get("deadline_s")
     if deadline is None:
         deadline = now_s + DEFAULT_DEADLINE_S

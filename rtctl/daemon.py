@@ -262,7 +262,9 @@ class Daemon:
             if cmd == "status" and reply.get("ok"):
                 # In this thread, not the loop's: percentiles of arrays the loop keeps
                 # writing (a few entries may be one cycle newer; statistics do not mind).
-                reply["loop"] = self.loop.stats.summary()
+                # Only when asked: ~6 ms of numpy here, ~100 ms in a slowed TCG guest, for
+                # a client that polls the mode once a second.
+                reply["loop"] = self.loop.stats.summary(request.get("percentiles", False))
                 reply["realtime"] = self.rt.summary()
             return reply
         if cmd == "gains_list":

@@ -132,11 +132,12 @@ class CycleStats:
                          "max": float(a.max())}
         return out
 
-    def summary(self) -> dict[str, Any]:
+    def summary(self, percentiles: bool = True) -> dict[str, Any]:
+        """The counters, and (milliseconds of numpy over the window) the percentiles."""
         return {"cycles": self.cycles, "late": self.late, "drive_tpdo_missing": self.drive_missing,
                 "encoder_tpdo_missing": self.encoder_missing, "replies_crossed": self.crossed,
-                "replies_discarded": self.discarded,
-                "skipped_deadlines": self.skipped, **self.percentiles()}
+                "replies_discarded": self.discarded, "skipped_deadlines": self.skipped,
+                **(self.percentiles() if percentiles else {})}
 
 
 class ControlLoop:

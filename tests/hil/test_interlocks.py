@@ -35,6 +35,8 @@ class Trip:
     controlword: int
     undo: str = ""  # a step that puts the reading back once the fault has tripped
     before_arm: bool = False  # the step sets the scene; arming trips it
+    # Other causes the same event can be read as first, each with its reaction.
+    also: tuple[tuple[str, int], ...] = ()
 
 
 TRIPS = [
@@ -46,8 +48,10 @@ TRIPS = [
     # that tilts by itself makes the controller chase it into the soft track limit first.)
     Trip("stick angle", "catch:theta_rad=0.3", "STICK_ANGLE", cia402.CW_DISABLE_VOLTAGE,
          before_arm=True),
+    # A faulted drive says so twice: in its statusword (the loop's next TPDO) and by EMCY
+    # (canopen's thread). Whichever the daemon reads first is the cause.
     Trip("drive fault", "drive_fault:code=0x2310,duration_s=0.05", "DRIVE_FAULT",
-         cia402.CW_DISABLE_VOLTAGE),
+         cia402.CW_DISABLE_VOLTAGE, also=(("EMCY", cia402.CW_QUICK_STOP),)),
     Trip("drive heartbeat lost", "drive_silent:frames=heartbeat,duration_s=0.6",
          "HEARTBEAT_LOST", cia402.CW_DISABLE_VOLTAGE),
     Trip("EMCY", "emcy:code=0x4210", "EMCY", cia402.CW_QUICK_STOP),
@@ -66,7 +70,8 @@ class Tripped:
 
 def balance(rig: HilRig) -> str:
     """Arm and balance half a second; "" if it held, else what ended it."""
-    assert rig.command("arm")["ok"]
+    if not (armed := rig.command("arm"))["ok"]:
+        return f"arm refused: {armed.get('error')}; {rig.figures()}"
     rig.wait(lambda s: s["mode"] != "ARMED", 30 + 2 * SLOWDOWN, "RUNNING")
     st = rig.wait_plant(0.5, "half a second of balancing")
     if st["mode"] == "RUNNING":
@@ -80,7 +85,9 @@ def trip_once(rig: HilRig, trip: Trip) -> Tripped:
     if trip.before_arm:
         rig.put_back(trip.step)
         at = time.time()
-        assert rig.command("arm")["ok"]
+        if not (armed := rig.command("arm"))["ok"]:
+            return Tripped(trip, at, rig.status(),
+                           spoiled=f"arm refused: {armed.get('error')}; {rig.figures()}")
     else:
         if spoiled := balance(rig):
             return Tripped(trip, time.time(), rig.status(), spoiled=spoiled)
@@ -116,14 +123,16 @@ def test_on_the_guest_clock_each_interlock_trips_and_the_drive_stops(tripped, na
     """The guest's timing can trip OVERRUN (a stall) before the fault: the failure says so."""
     t, frames = tripped[name]
     assert not t.spoiled, t.spoiled
-    assert t.status["cause"] == t.trip.cause, (
-        f"{t.status.get('cause')} tripped, not {t.trip.cause}: {t.status}; {t.guest}")
+    reactions = {t.trip.cause: t.trip.controlword, **dict(t.trip.also)}
+    cause = t.status.get("cause")
+    assert cause in reactions, (
+        f"{cause} tripped, not {' or '.join(reactions)}: {t.status}; {t.guest}")
     seen = {hex(c): sum(1 for _, cob, _ in frames if cob == c) for c in {f[1] for f in frames}}
     # The first RPDO that is none of arming's (shutdown, switch on, enable) is the reaction.
     rpdos = [struct.unpack("<Hh", d) for _, cob, d in frames if cob == RPDO]
     arming = (cia402.CW_SHUTDOWN, cia402.CW_SWITCH_ON, cia402.CW_ENABLE)
     reaction = next(((cw, tq) for cw, tq in rpdos if cw not in arming), None)
-    assert reaction == (t.trip.controlword, 0), f"{reaction}; frames by COB-ID: {seen}"
+    assert reaction == (reactions[cause], 0), f"{reaction}; frames by COB-ID: {seen}"
     # And the drive says so itself: its last TPDOs report zero torque, power stage off or
     # quick-stopping.
     tpdos = [struct.unpack("<Hih", d) for _, cob, d in frames if cob == DRIVE_TPDO]

@@ -162,6 +162,21 @@ def test_a_deadline_that_is_no_monotonic_time_is_refused(live_rig, deadline):
     assert "deadline_s" in error, error
 
 
+@pytest.mark.parametrize("flag", ["yes", 1, None, [True]])
+def test_a_percentiles_flag_that_is_no_boolean_is_refused(live_rig, flag):
+    request = {"cmd": "status", "percentiles": flag}
+    error = refusal(exchange(live_rig.daemon.socket_path, json.dumps(request).encode() + b"\n"))
+    assert "\"percentiles\" must be true or false" in error, error
+
+
+def test_status_gives_the_timing_percentiles_only_when_asked(live_rig):
+    path = live_rig.daemon.socket_path
+    plain = status_ok(path)["loop"]
+    assert plain["cycles"] > 0 and "wake_error_us" not in plain
+    asked = control.call(path, {"cmd": "status", "percentiles": True})["loop"]
+    assert "p99" in asked["wake_error_us"] and asked["cycles"] >= plain["cycles"]
+
+
 def run_held(rig) -> tuple[threading.Event, threading.Event]:
     """Lockstep: the loop runs, and stops at its first cycle's end (in its watchdog
     callback, `held` set) until `release` is set."""
