@@ -30,14 +30,14 @@ class RealtimeState:
     notes: list[str] = field(default_factory=list)
 
     def summary(self) -> str:
-        fifo = "on" if self.fifo else "off"
-        if self.helpers_fifo:
-            fifo += f" (and for the process's {self.helpers_fifo} other threads, one below)"
-        parts = [f"SCHED_FIFO {fifo}",
+        parts = [f"SCHED_FIFO {'on' if self.fifo else 'off'}",
                  f"mlockall {'on' if self.mlocked else 'off'}",
                  f"cpu_dma_latency {'0' if self.dma_latency_fd is not None else 'not held'}"]
         if self.cpu is not None:
             parts.append(f"pinned to CPU {self.cpu}")
+        if self.helpers_fifo:
+            parts.append(f"the process's {self.helpers_fifo} other threads SCHED_FIFO one "
+                         "priority below")
         return ", ".join(parts) + ("; " + "; ".join(self.notes) if self.notes else "")
 
     def release(self) -> None:
