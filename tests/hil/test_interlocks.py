@@ -4,8 +4,8 @@ the torque the drive itself reported afterwards.
 
 One rig for all of them, the cart starting at the centre: after each trip the simulator's
 `catch` puts the stick back, the operator's reset and arm follow, and the next fault goes
-in. Each fault goes in once: a balance or a trip that the guest's timing spoiled fails,
-with the guest's figures (cyclictest, load, the loop's late cycles).
+in. Each fault goes in once, never again: where the arm or the balance before it did not
+hold, that trip's test fails with the guest's figures (cyclictest, load, late cycles).
 
 Not here: the hard track limit (the soft limit trips first by design) and leaving the
 certified set, which the lockstep integration tests trip, and the overrun streak, which the
@@ -65,13 +65,20 @@ class Tripped:
     status: dict
     until: float = 0.0
     guest: str = ""  # the guest's clock and load when it tripped
-    spoiled: str = ""  # the balance before the fault did not hold: why
+    not_set_up: str = ""  # why the arm or the balance before the fault did not hold
+
+
+def arm(rig: HilRig) -> str:
+    """Arm; "" if the daemon took it, else why not."""
+    if (armed := rig.command("arm"))["ok"]:
+        return ""
+    return f"arm refused: {armed.get('error')}; {rig.figures()}"
 
 
 def balance(rig: HilRig) -> str:
     """Arm and balance half a second; "" if it held, else what ended it."""
-    if not (armed := rig.command("arm"))["ok"]:
-        return f"arm refused: {armed.get('error')}; {rig.figures()}"
+    if refused := arm(rig):
+        return refused
     rig.wait(lambda s: s["mode"] != "ARMED", 30 + 2 * SLOWDOWN, "RUNNING")
     st = rig.wait_plant(0.5, "half a second of balancing")
     if st["mode"] == "RUNNING":
@@ -85,12 +92,11 @@ def trip_once(rig: HilRig, trip: Trip) -> Tripped:
     if trip.before_arm:
         rig.put_back(trip.step)
         at = time.time()
-        if not (armed := rig.command("arm"))["ok"]:
-            return Tripped(trip, at, rig.status(),
-                           spoiled=f"arm refused: {armed.get('error')}; {rig.figures()}")
+        if refused := arm(rig):
+            return Tripped(trip, at, rig.status(), not_set_up=refused)
     else:
-        if spoiled := balance(rig):
-            return Tripped(trip, time.time(), rig.status(), spoiled=spoiled)
+        if failed := balance(rig):
+            return Tripped(trip, time.time(), rig.status(), not_set_up=failed)
         at = time.time()
         rig.inject(trip.step)
     status = rig.wait(lambda s: s["mode"] == "FAULT", 30 + 2 * SLOWDOWN, f"{trip.name} to trip")
@@ -107,7 +113,7 @@ def tripped(tmp_path_factory, host_clock):
     dump = Candump(work / "candump.log")
     rig = HilRig(work, telemetry=None, x0=CENTRED_X0, clock=host_clock)
     try:
-        out = [trip_once(rig, trip) for trip in TRIPS]  # each once: a spoiled one fails
+        out = [trip_once(rig, trip) for trip in TRIPS]  # each once
         dump.stop()
         frames = dump.frames()
         yield {t.trip.name: (t, [f for f in frames if t.injected_at <= f[0] < t.until])
@@ -122,7 +128,7 @@ def tripped(tmp_path_factory, host_clock):
 def test_on_the_guest_clock_each_interlock_trips_and_the_drive_stops(tripped, name):
     """The guest's timing can trip OVERRUN (a stall) before the fault: the failure says so."""
     t, frames = tripped[name]
-    assert not t.spoiled, t.spoiled
+    assert not t.not_set_up, t.not_set_up
     reactions = {t.trip.cause: t.trip.controlword, **dict(t.trip.also)}
     cause = t.status.get("cause")
     assert cause in reactions, (
