@@ -1,9 +1,11 @@
 """Real-time set-up of the loop's process: SCHED_FIFO, CPU affinity, mlockall, and
 /dev/cpu_dma_latency held at 0. Each is tried, and what was not permitted is said plainly.
 
-Where the daemon owns its process (`rtctl run`), its other threads go SCHED_FIFO too, one
-priority below the loop: the GIL is shared, and a SCHED_OTHER thread that held it while any
-busy process had its CPU would stall the loop thread waiting for it (priority inversion).
+Where the daemon owns its process (`rtctl run`), its other threads go SCHED_FIFO too, at
+priority 1: the GIL is shared, and a SCHED_OTHER thread that held it while any busy process
+had its CPU would stall the loop thread waiting for it (priority inversion). At 1 they
+still yield to every other real-time task: PREEMPT_RT's IRQ threads (50), the simulated
+devices (70).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import threading
 from dataclasses import dataclass, field
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
+HELPER_PRIORITY = 1
 
 
 @dataclass
@@ -26,7 +29,7 @@ class RealtimeState:
     mlocked: bool = False
     dma_latency_fd: int | None = None
     cpu: int | None = None
-    helpers_fifo: int = 0  # the process's other threads made SCHED_FIFO (one priority below)
+    helpers_fifo: int = 0  # the process's other threads made SCHED_FIFO HELPER_PRIORITY
     notes: list[str] = field(default_factory=list)
 
     def summary(self) -> str:
@@ -36,8 +39,9 @@ class RealtimeState:
         if self.cpu is not None:
             parts.append(f"pinned to CPU {self.cpu}")
         if self.helpers_fifo:
-            parts.append(f"the process's {self.helpers_fifo} other threads SCHED_FIFO one "
-                         "priority below")
+            n = self.helpers_fifo
+            parts.append(f"the process's {n} other thread{'s' * (n != 1)} SCHED_FIFO "
+                         f"{HELPER_PRIORITY}")
         return ", ".join(parts) + ("; " + "; ".join(self.notes) if self.notes else "")
 
     def release(self) -> None:
@@ -49,7 +53,7 @@ class RealtimeState:
 def enter_realtime(priority: int, cpu: int = -1, enable: bool = True,
                    whole_process: bool = False) -> RealtimeState:
     """The calling thread (the loop's) real time; with whole_process (the process is the
-    daemon's alone), its other threads SCHED_FIFO at priority - 1, and the threads they start
+    daemon's alone), its other threads SCHED_FIFO HELPER_PRIORITY, and the threads they start
     inherit that."""
     state = RealtimeState()
     if not enable:
@@ -70,7 +74,7 @@ def enter_realtime(priority: int, cpu: int = -1, enable: bool = True,
             "CAP_SYS_NICE or LimitRTPRIO, and on CONFIG_RT_GROUP_SCHED kernels an RT budget "
             "for the cgroup): running SCHED_OTHER")
     if state.fifo and whole_process:
-        state.helpers_fifo = _other_threads_fifo(priority - 1, state.notes)
+        state.helpers_fifo = _other_threads_fifo(HELPER_PRIORITY, state.notes)
     libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
     if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
         state.mlocked = True
