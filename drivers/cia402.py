@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 import canopen
 
-from drivers.device import Device, DeviceError, Setting, heartbeat_settings
+from drivers.device import SDO_TIMEOUT_S, Device, DeviceError, Setting, heartbeat_settings
 
 if TYPE_CHECKING:  # rtctl.config checks its values with this module: no import cycle
     from rtctl.config import RigConfig
@@ -84,8 +84,9 @@ def settings(cfg: RigConfig) -> list[Setting]:
 
 
 class Cia402Drive(Device):
-    def __init__(self, network: canopen.Network, node_id: int) -> None:
-        super().__init__(network, node_id, EDS, "drive")
+    def __init__(self, network: canopen.Network, node_id: int,
+                 sdo_timeout_s: float = SDO_TIMEOUT_S) -> None:
+        super().__init__(network, node_id, EDS, "drive", sdo_timeout_s)
 
     def configure(self, cfg: RigConfig) -> None:
         """All start-up SDO configuration; raises DeviceError naming what is wrong."""

@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 
 import canopen
 
-from drivers.device import Device, Setting, heartbeat_settings
+from drivers.device import SDO_TIMEOUT_S, Device, Setting, heartbeat_settings
 
 if TYPE_CHECKING:  # rtctl.config checks its values with this module: no import cycle
     from rtctl.config import RigConfig
@@ -26,8 +26,9 @@ def settings(cfg: RigConfig) -> list[Setting]:
 
 
 class Cia406Encoder(Device):
-    def __init__(self, network: canopen.Network, node_id: int) -> None:
-        super().__init__(network, node_id, EDS, "stick encoder")
+    def __init__(self, network: canopen.Network, node_id: int,
+                 sdo_timeout_s: float = SDO_TIMEOUT_S) -> None:
+        super().__init__(network, node_id, EDS, "stick encoder", sdo_timeout_s)
 
     def configure(self, cfg: RigConfig) -> None:
         writes = settings(cfg)

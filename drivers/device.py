@@ -114,14 +114,18 @@ class DeviceWatch:
 
 
 class Device:
-    """One remote CANopen device, configured by SDO; `label` names it in every error."""
+    """One remote CANopen device, configured by SDO; `label` names it in every error.
+    `sdo_timeout_s`: how long an SDO answer may take (wall s; a slowed VM's devices are
+    slower by its slowdown)."""
 
-    def __init__(self, network: canopen.Network, node_id: int, eds: str, label: str) -> None:
+    def __init__(self, network: canopen.Network, node_id: int, eds: str, label: str,
+                 sdo_timeout_s: float = SDO_TIMEOUT_S) -> None:
         self.label = label
         self.eds = eds
         self.id = node_id
+        self.sdo_timeout_s = sdo_timeout_s
         self.node = canopen.RemoteNode(node_id, str(EDS_DIR / eds))
-        self.node.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT_S
+        self.node.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
         network.add_node(self.node)
 
     def check(self, settings: list[Setting]) -> None:
@@ -144,7 +148,7 @@ class Device:
             return self._var(index, sub).raw
         except SdoCommunicationError:
             raise DeviceError(f"{self.where(index, sub)}: no SDO answer within "
-                              f"{SDO_TIMEOUT_S:g} s: is the device powered and on the bus?"
+                              f"{self.sdo_timeout_s:g} s: is the device powered and on the bus?"
                               ) from None
         except SdoAbortedError as exc:
             raise DeviceError(f"{self.where(index, sub)}: read refused: {exc}") from None
@@ -153,8 +157,8 @@ class Device:
         try:
             self._var(index, sub).raw = value
         except SdoCommunicationError:
-            raise DeviceError(f"{self.where(index, sub)}: no SDO answer to a write of {value}"
-                              ) from None
+            raise DeviceError(f"{self.where(index, sub)}: no SDO answer to a write of {value} "
+                              f"within {self.sdo_timeout_s:g} s") from None
         except SdoAbortedError as exc:
             raise DeviceError(f"{self.where(index, sub)}: write of {value} (0x{value:X}) "
                               f"refused: {exc}") from None

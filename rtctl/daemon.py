@@ -28,7 +28,7 @@ import canopen
 from drivers.bus import open_bus
 from drivers.cia402 import Cia402Drive
 from drivers.cia406 import Cia406Encoder
-from drivers.device import DeviceWatch
+from drivers.device import SDO_TIMEOUT_S, DeviceWatch
 from drivers.units import Units
 from rtctl import gains as gainfile
 from rtctl.certify import Certificate, EstimatorSpec
@@ -100,8 +100,10 @@ class Daemon:
             0x700 + b.encoder_node_id, 0x80 + b.drive_node_id, 0x80 + b.encoder_node_id]))
         self._network.NOTIFIER_CYCLE = 0.1
         self._network.connect()
-        drive = Cia402Drive(self._network, b.drive_node_id)
-        encoder = Cia406Encoder(self._network, b.encoder_node_id)
+        # A slowed VM's simulated devices answer slowdown times later.
+        sdo_s = SDO_TIMEOUT_S * self.cfg.loop.slowdown
+        drive = Cia402Drive(self._network, b.drive_node_id, sdo_s)
+        encoder = Cia406Encoder(self._network, b.encoder_node_id, sdo_s)
         self._network.send_message(0, bytes([NMT_PRE_OPERATIONAL, 0]))
         sn, c = self.cfg.sensors, self.cfg.control
         drive.configure(self.cfg)

@@ -82,12 +82,6 @@ def for_a_slow_guest(sim_toml: str, x0: tuple[float, float, float, float] | None
         # streaks of 25 late or 10 missing cycles, not 5 and 3, before the supervisor
         # calls it an overrun or a stale encoder. The drive's own deadlines are unchanged.
         sim_toml += "\n[supervisor]\noverrun_streak = 25\nstale_cycles = 10\n"
-        # Half the period for the replies, half for the update and the sends, which take
-        # up to 10 ms of the guest's 30: a reply later than that is paired with its SYNC
-        # next cycle, while waiting 85 % of the period for it made the cycle late.
-        sim_toml, n = re.subn(r"(?m)^read_budget_fraction = .*$",
-                              "read_budget_fraction = 0.5", sim_toml)
-        assert n == 1, "the sim config has no one read_budget_fraction line to replace"
     return sim_toml
 
 
