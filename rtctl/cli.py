@@ -64,9 +64,15 @@ def _add_config(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_gains_synth(args: argparse.Namespace) -> int:
-    from rtctl import gains
-    from rtctl.design import checks_record, design_record, format_judgement, judge, load_synth
-    from rtctl.plant import polytope
+    from rtctl.design import gains
+    from rtctl.design.plant import polytope
+    from rtctl.design.workflow import (
+        checks_record,
+        design_record,
+        format_judgement,
+        judge,
+        load_synth,
+    )
 
     cfg = load_config(args.config)
     model = polytope(cfg.plant, cfg.platform)
@@ -113,11 +119,11 @@ def cmd_gains_synth(args: argparse.Namespace) -> int:
 def cmd_gains_verify(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from rtctl import gains
-    from rtctl.certify import EstimatorSpec
-    from rtctl.design import format_judgement, judge
-    from rtctl.gain_text import read_stream
-    from rtctl.plant import polytope
+    from rtctl.design import gains
+    from rtctl.design.certify import EstimatorSpec
+    from rtctl.design.gain_text import read_stream
+    from rtctl.design.plant import polytope
+    from rtctl.design.workflow import format_judgement, judge
 
     cfg = load_config(args.config)
     model = polytope(cfg.plant, cfg.platform)
@@ -200,7 +206,7 @@ def format_status(r: dict) -> str:
 
 
 def cmd_gains_install(args: argparse.Namespace) -> int:
-    from rtctl.gain_text import read_stream, read_text
+    from rtctl.design.gain_text import read_stream, read_text
 
     if args.offline:
         return install_offline(args)
@@ -215,11 +221,11 @@ def cmd_gains_install(args: argparse.Namespace) -> int:
 
 def install_offline(args: argparse.Namespace) -> int:
     """Provisioning a stopped rig: verify here, write the store directly."""
-    from rtctl import gains
-    from rtctl.certify import EstimatorSpec
-    from rtctl.design import format_judgement, judge
+    from rtctl.design import gains
+    from rtctl.design.certify import EstimatorSpec
+    from rtctl.design.plant import polytope
+    from rtctl.design.workflow import format_judgement, judge
     from rtctl.gain_store import GainStore
-    from rtctl.plant import polytope
 
     cfg = load_config(args.config)
     model = polytope(cfg.plant, cfg.platform)

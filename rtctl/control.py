@@ -38,8 +38,8 @@ from typing import Any
 
 import numpy as np
 
+from rtctl.design.gain_text import MAX_FILE_BYTES
 from rtctl.errors import RtctlError
-from rtctl.gain_text import MAX_FILE_BYTES
 
 log = logging.getLogger("rtctl")
 

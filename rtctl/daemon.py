@@ -30,17 +30,17 @@ from drivers.cia402 import Cia402Drive
 from drivers.cia406 import Cia406Encoder
 from drivers.device import SDO_TIMEOUT_S, DeviceWatch
 from drivers.units import Units
-from rtctl import gains as gainfile
-from rtctl.certify import Certificate, EstimatorSpec
 from rtctl.config import RigConfig
 from rtctl.control import ControlServer
-from rtctl.design import check_shape, format_judgement, judge
+from rtctl.design import gains as gainfile
+from rtctl.design.certify import Certificate, EstimatorSpec
+from rtctl.design.gains import GainFile
+from rtctl.design.plant import polytope
+from rtctl.design.workflow import check_shape, format_judgement, judge
 from rtctl.errors import RtctlError
 from rtctl.estimator import Estimator
 from rtctl.gain_store import GainStore, StoredGain
-from rtctl.gains import GainFile
 from rtctl.loop import ActiveGains, ControlLoop
-from rtctl.plant import polytope
 from rtctl.realtime import RealtimeState, enter_realtime, freeze_heap, ordinary
 from rtctl.safety import DESCRIPTIONS, Cause, Mode, Supervisor
 from rtctl.telemetry.process import TelemetryProcess

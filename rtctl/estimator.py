@@ -3,7 +3,7 @@
 Positions are taken as measured; velocities by the paper's backward finite difference, or
 by a first-order filtered derivative that trades a little phase for much less torque
 chatter from encoder quantization. Each estimator is also a linear system
-(e_{k+1} = Ae e_k + Be y_k, x̂_k = Ce e_k + De y_k) so that `rtctl.certify` checks the
+(e_{k+1} = Ae e_k + Be y_k, x̂_k = Ce e_k + De y_k) so that `rtctl.design.certify` checks the
 sampled loop with the estimator the daemon really runs.
 """
 

@@ -14,9 +14,9 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from rtctl import gains
+from rtctl.design import gains
+from rtctl.design.gains import GainFile
 from rtctl.errors import RtctlError
-from rtctl.gains import GainFile
 
 NAME = re.compile(r"^(\d+)-.*\.json$")
 

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from rtctl import gains
 from rtctl.config import load_config
-from rtctl.plant import polytope
+from rtctl.design import gains
+from rtctl.design.plant import polytope
 
 from .host_clock import HostClock
 
@@ -34,7 +34,7 @@ def paper_gain():
 
 @pytest.fixture(scope="session")
 def opts(cfg):
-    synth = pytest.importorskip("rtctl.synth")
+    synth = pytest.importorskip("rtctl.design.synth")
     return synth.SynthOptions(gamma0=cfg.design.gamma0, weight_tau_inv=cfg.design.weight_tau_inv,
                               weight_Y=cfg.design.weight_Y, margin=cfg.design.lmi_margin)
 
@@ -42,7 +42,7 @@ def opts(cfg):
 @pytest.fixture(scope="session")
 def ours(model, opts):
     """Our optimum of problem (33)."""
-    from rtctl import synth
+    from rtctl.design import synth
     return synth.synthesize(model, opts)
 
 

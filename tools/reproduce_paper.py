@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from rtctl import certify, gains, synth
 from rtctl.config import load_config
-from rtctl.plant import polytope
+from rtctl.design import certify, gains, synth
+from rtctl.design.plant import polytope
 
 PAPER_EQ30 = [
     np.array([[0, 1, 0, 0, 0, 0, 0], [0, 0, -0.606, 0, 48.33, 48.33, 1],

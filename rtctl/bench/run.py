@@ -205,8 +205,8 @@ def telemetry_section(seconds: float, loop_off: dict[str, Any]) -> dict[str, Any
 
 
 def synthesis_section() -> dict[str, Any]:
-    from rtctl import certify, synth
-    from rtctl.plant import polytope
+    from rtctl.design import certify, synth
+    from rtctl.design.plant import polytope
     cfg = load_config()
     model = polytope(cfg.plant, cfg.platform)
     out = {}

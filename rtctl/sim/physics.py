@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from rtctl.config import ConfigError, PlantParams, PlatformMotion
-from rtctl.plant import nonlinear_derivative
+from rtctl.design.plant import nonlinear_derivative
 
 FALLEN_RAD = math.pi / 2  # the stick lies on the cart
 State = tuple[float, float, float, float]

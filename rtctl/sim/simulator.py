@@ -9,7 +9,7 @@ Two ways to keep time:
 
 At SYNC k the devices sample x(t_k) into their TPDOs and the drive latches the RPDO sent
 after SYNC k−1, so the torque that acts over [t_k, t_k+1) was computed from y_k−1: the
-one-cycle delay that `rtctl.certify` models.
+one-cycle delay that `rtctl.design.certify` models.
 """
 
 from __future__ import annotations

@@ -19,7 +19,7 @@ from typing import Any
 
 import pytest
 
-from rtctl import gains
+from rtctl.design import gains
 
 from ..drive_sdo import drive_word
 from ..zenoh_peer import free_port, zenoh_json5

@@ -9,10 +9,11 @@ import time
 import numpy as np
 import pytest
 
-from rtctl import certify, control, gains
+from rtctl import control
 from rtctl.config import load_config
-from rtctl.design import judge
-from rtctl.plant import polytope
+from rtctl.design import certify, gains
+from rtctl.design.plant import polytope
+from rtctl.design.workflow import judge
 from rtctl.safety import Mode
 from rtctl.sim.service import SIM_CONFIG
 

@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from rtctl import gains
+from rtctl.design import gains
 
 from ..conftest import PAPER_GAINS, ROOT
 
@@ -125,6 +125,6 @@ def test_degenerate_certificate_with_1e10_rounding_is_refused_by_verify(tmp_path
 
 
 def test_synth_into_a_missing_directory_is_one_clear_line(tmp_path):
-    pytest.importorskip("rtctl.synth")
+    pytest.importorskip("rtctl.design.synth")
     r = rtctl("gains", "synth", "-o", str(tmp_path / "none" / "K.json"))
     assert r.returncode == 2 and "cannot write: No such file or directory" in r.stderr

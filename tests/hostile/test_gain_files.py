@@ -16,8 +16,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rtctl import certify, gains
-from rtctl.design import judge
+from rtctl.design import certify, gains
+from rtctl.design.workflow import judge
 from rtctl.errors import RtctlError
 
 from ..conftest import PAPER_GAINS, ROOT
@@ -133,7 +133,7 @@ def test_symlink_to_dev_zero_is_refused(tmp_path):
 def test_fifo_without_a_writer_is_refused_and_does_not_hang(tmp_path):
     fifo = tmp_path / "K.json"
     os.mkfifo(fifo)
-    code = f"from rtctl import gains; gains.load({str(fifo)!r})"
+    code = f"from rtctl.design import gains; gains.load({str(fifo)!r})"
     try:
         r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
                            text=True, timeout=60)

@@ -13,8 +13,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rtctl import control, gains
+from rtctl import control
 from rtctl.daemon import Daemon
+from rtctl.design import gains
 from rtctl.gain_store import GainStore
 
 from ..conftest import PAPER_GAINS

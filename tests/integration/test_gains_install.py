@@ -11,12 +11,13 @@ import time
 import numpy as np
 import pytest
 
-from rtctl import control, gains
+from rtctl import control
+from rtctl.design import gains
 from rtctl.safety import Mode
 
 from ..conftest import PAPER_GAINS, ROOT
 
-pytest.importorskip("rtctl.synth")
+pytest.importorskip("rtctl.design.synth")
 
 
 @pytest.fixture(scope="module")

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from rtctl import certify
-from rtctl.certify import Certificate
+from rtctl.design import certify
+from rtctl.design.certify import Certificate
 
 
 def _names_failing(checks) -> set[str]:

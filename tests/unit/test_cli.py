@@ -10,7 +10,7 @@ import pytest
 
 from ..conftest import PAPER_GAINS, ROOT
 
-pytest.importorskip("rtctl.synth")
+pytest.importorskip("rtctl.design.synth")
 
 
 def rtctl(*args: str, cwd=None) -> subprocess.CompletedProcess:

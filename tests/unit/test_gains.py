@@ -8,7 +8,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from rtctl import gains
+from rtctl.design import gains
 
 from ..conftest import PAPER_GAINS
 

@@ -10,7 +10,7 @@ import pytest
 from scipy.linalg import expm
 
 from rtctl.config import PlantParams, PlatformMotion
-from rtctl.plant import state_matrix
+from rtctl.design.plant import state_matrix
 from rtctl.sim.physics import ActuatorBand, CsvProfile, Physics, PlatformProfile, Sinusoid
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from rtctl.config import PlantParams, PlatformMotion
-from rtctl.plant import nonlinear_derivative, polytope, state_matrix
+from rtctl.design.plant import nonlinear_derivative, polytope, state_matrix
 
 # Eq. (30) as printed: (row, column of [A Bu Bw], printed value, decimals printed).
 EQ30 = {
@@ -61,7 +61,7 @@ def test_nonlinear_model_linearizes_to_eq25(zdd):
     J = np.column_stack([(f(h * e) - f(-h * e)) / (2 * h) for e in np.eye(4)])
     assert J == pytest.approx(A, abs=1e-6)
     # Torque and horizontal platform acceleration enter as B_u and e_2 (eq. 27).
-    from rtctl.plant import input_matrix
+    from rtctl.design.plant import input_matrix
     Bu = (f(np.zeros(4), tau=h) - f(np.zeros(4), tau=-h)) / (2 * h)
     assert Bu == pytest.approx(input_matrix(plant).ravel(), rel=1e-6)
     e2 = (f(np.zeros(4), xdd=h) - f(np.zeros(4), xdd=-h)) / (2 * h)

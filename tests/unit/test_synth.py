@@ -7,9 +7,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from rtctl import certify
+from rtctl.design import certify
 
-synth = pytest.importorskip("rtctl.synth")
+synth = pytest.importorskip("rtctl.design.synth")
 
 
 def test_problem_33_optimum(model, ours):

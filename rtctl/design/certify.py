@@ -24,9 +24,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import expm
 
+from rtctl.design.plant import INPUT_NAMES, INPUT_UNITS, Polytope
 from rtctl.errors import RtctlError
 from rtctl.estimator import linear_estimator
-from rtctl.plant import INPUT_NAMES, INPUT_UNITS, Polytope
 
 DEFAULT_TOL = 1e-7
 # The most a printed certificate's rounding may excuse, as a fraction of each check's own

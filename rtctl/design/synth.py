@@ -9,7 +9,7 @@
 - Beyond the paper: |Kx| ≤ τ_max on {xᵀPx ≤ 1}, as [[τ_max², Y], [Yᵀ, Q]] ⪰ 0.
 
 Strict inequalities are imposed with an explicit margin (≤ −margin), and every result is
-meant to be re-checked by `rtctl.certify`: solver statuses are not trusted here either.
+meant to be re-checked by `rtctl.design.certify`: solver statuses are not trusted here either.
 """
 
 from __future__ import annotations
@@ -22,9 +22,9 @@ from dataclasses import dataclass
 import cvxpy as cp
 import numpy as np
 
-from rtctl.certify import Certificate, disturbance_corners
+from rtctl.design.certify import Certificate, disturbance_corners
+from rtctl.design.plant import Polytope
 from rtctl.errors import RtctlError
-from rtctl.plant import Polytope
 
 SOLVERS = ("CLARABEL", "SCS")
 

@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from rtctl.certify import Certificate
-from rtctl.gain_text import MAX_FILE_BYTES, GainFileError, read_text
-from rtctl.plant import INPUT_NAMES, INPUT_UNITS, STATE_NAMES, STATE_UNITS
+from rtctl.design.certify import Certificate
+from rtctl.design.gain_text import MAX_FILE_BYTES, GainFileError, read_text
+from rtctl.design.plant import INPUT_NAMES, INPUT_UNITS, STATE_NAMES, STATE_UNITS
 
 SCHEMA = "rtctl.gains/1"
 TOP_LEVEL_KEYS = {

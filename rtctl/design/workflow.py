@@ -12,11 +12,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rtctl import certify
 from rtctl.config import RigConfig
+from rtctl.design import certify
+from rtctl.design.gains import GainFile
+from rtctl.design.plant import Polytope
 from rtctl.errors import RtctlError
-from rtctl.gains import GainFile
-from rtctl.plant import Polytope
 
 
 class SynthUnavailableError(RtctlError):
@@ -25,7 +25,7 @@ class SynthUnavailableError(RtctlError):
 
 def load_synth():
     try:
-        from rtctl import synth
+        from rtctl.design import synth
     except ImportError as exc:
         raise SynthUnavailableError(
             f"this needs the LMI solver ({exc.name} is not installed): "
