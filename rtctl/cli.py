@@ -12,9 +12,10 @@ import math
 import sys
 from pathlib import Path
 
-from rtctl import __version__, control
+from rtctl import __version__
 from rtctl.config import DEFAULT_CONFIG, load_config
 from rtctl.errors import RtctlError
+from rtctl.runtime import control
 
 
 def _weights(text: str) -> list[float]:
@@ -44,7 +45,7 @@ def _positive(unit: str):
 
 def _install_timeout(text: str) -> float:
     """--timeout-s: > 0 and no further ahead than the daemon takes a deadline."""
-    from rtctl.control import MAX_DEADLINE_S
+    from rtctl.runtime.control import MAX_DEADLINE_S
 
     value = _positive("s")(text)
     if value > MAX_DEADLINE_S:
@@ -225,7 +226,7 @@ def install_offline(args: argparse.Namespace) -> int:
     from rtctl.design.certify import EstimatorSpec
     from rtctl.design.plant import polytope
     from rtctl.design.workflow import format_judgement, judge
-    from rtctl.gain_store import GainStore
+    from rtctl.runtime.gain_store import GainStore
 
     cfg = load_config(args.config)
     model = polytope(cfg.plant, cfg.platform)
@@ -264,7 +265,7 @@ def cmd_gains_rollback(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from rtctl.service import run_daemon
+    from rtctl.runtime.service import run_daemon
 
     return run_daemon(args)
 

@@ -22,10 +22,10 @@ import can
 import numpy as np
 
 from rtctl.config import configs_dir, load_config
-from rtctl.daemon import Daemon
-from rtctl.loop import ControlLoop, stats_line
-from rtctl.safety import Mode
-from rtctl.service import GIL_SWITCH_INTERVAL_S
+from rtctl.runtime.daemon import Daemon
+from rtctl.runtime.loop import ControlLoop, stats_line
+from rtctl.runtime.service import GIL_SWITCH_INTERVAL_S
+from rtctl.runtime.supervisor import Mode
 from rtctl.sim.service import SIM_CONFIG
 from rtctl.sim.simulator import Simulator
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from drivers.bus import CYCLE_FRAMES, bits_per_cycle
 from rtctl.config import RigConfig, configs_dir, load_config
-from rtctl.daemon import Daemon
+from rtctl.runtime.daemon import Daemon
 from rtctl.sim.simulator import Simulator
 from rtctl.telemetry.ring import Ring, RingReader, RingWriter
 

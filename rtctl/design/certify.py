@@ -26,7 +26,7 @@ from scipy.linalg import expm
 
 from rtctl.design.plant import INPUT_NAMES, INPUT_UNITS, Polytope
 from rtctl.errors import RtctlError
-from rtctl.estimator import linear_estimator
+from rtctl.runtime.estimator import linear_estimator
 
 DEFAULT_TOL = 1e-7
 # The most a printed certificate's rounding may excuse, as a fraction of each check's own
@@ -250,7 +250,7 @@ MEASURED = np.array([[1, 0, 0, 0], [0, 0, 1, 0]], float)  # y = [x_c, θ], the e
 
 @dataclass(frozen=True)
 class EstimatorSpec:
-    """Which estimator the daemon runs (rtctl.estimator), for the sampled-loop check."""
+    """Which estimator the daemon runs (rtctl.runtime.estimator), for the sampled-loop check."""
 
     kind: str = "finite_difference"
     cutoff_hz: float = 50.0

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from rtctl.realtime import ordinary
+from rtctl.runtime.realtime import ordinary
 from rtctl.telemetry import schema
 from rtctl.telemetry.recorder import Recorder
 from rtctl.telemetry.ring import (

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from rtctl.safety import Cause, Mode
+from rtctl.runtime.supervisor import Cause, Mode
 from rtctl.telemetry.ring import (
     FLAG_DISCARDED,
     FLAG_DRIVE_CROSSED,

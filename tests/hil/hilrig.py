@@ -22,7 +22,7 @@ from typing import Any
 
 import pytest
 
-from rtctl import control
+from rtctl.runtime import control
 
 from ..host_clock import HostClock
 from ..steady_loop import wait_for_steady_loop

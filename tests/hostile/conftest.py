@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from rtctl.loop import ControlLoop
+from rtctl.runtime.loop import ControlLoop
 
 from ..conftest import PAPER_GAINS
 from ..integration.conftest import channel, rig_factory  # noqa: F401

@@ -9,12 +9,12 @@ import time
 import numpy as np
 import pytest
 
-from rtctl import control
 from rtctl.config import load_config
 from rtctl.design import certify, gains
 from rtctl.design.plant import polytope
 from rtctl.design.workflow import judge
-from rtctl.safety import Mode
+from rtctl.runtime import control
+from rtctl.runtime.supervisor import Mode
 from rtctl.sim.service import SIM_CONFIG
 
 from ..conftest import PAPER_GAINS

@@ -16,15 +16,15 @@ import sdnotify
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from rtctl import control
-from rtctl.control import (
+from rtctl.runtime import control
+from rtctl.runtime.control import (
     COMMANDS,
     MAX_CONNECTIONS,
     MAX_IN_FLIGHT,
     ControlError,
     ControlServer,
 )
-from rtctl.safety import Mode
+from rtctl.runtime.supervisor import Mode
 
 from ..conftest import PAPER_GAINS, ROOT
 from .conftest import make_rig
@@ -298,7 +298,7 @@ def test_rtctl_run_with_socket_at_a_regular_file_exits_2_and_deletes_nothing(tmp
 def test_watchdog_pings_stop_when_the_control_server_thread_is_gone(tmp_path, monkeypatch):
     """What systemd would hear (a datagram socket named by NOTIFY_SOCKET, as in
     tests/integration/test_service.py): pings while loop and server live, none after."""
-    from rtctl.service import COMMAND_PATH_MAX_AGE_S, watchdog_ping
+    from rtctl.runtime.service import COMMAND_PATH_MAX_AGE_S, watchdog_ping
 
     from ..notify_socket import NotifySocket
     notify = NotifySocket(tmp_path / "notify.sock")

@@ -13,10 +13,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rtctl import control
-from rtctl.daemon import Daemon
 from rtctl.design import gains
-from rtctl.gain_store import GainStore
+from rtctl.runtime import control
+from rtctl.runtime.daemon import Daemon
+from rtctl.runtime.gain_store import GainStore
 
 from ..conftest import PAPER_GAINS
 from .conftest import make_rig

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from rtctl.control import call
+from rtctl.runtime.control import call
 from rtctl.telemetry.process import RECORDING_RETRY_S, Telemetry
 from rtctl.telemetry.ring import Ring, RingWriter
 

@@ -11,8 +11,8 @@ import can
 import numpy as np
 
 from rtctl.config import RigConfig, load_config
-from rtctl.daemon import Daemon
-from rtctl.service import GIL_SWITCH_INTERVAL_S
+from rtctl.runtime.daemon import Daemon
+from rtctl.runtime.service import GIL_SWITCH_INTERVAL_S
 from rtctl.sim.faults import parse_step
 from rtctl.sim.service import SIM_CONFIG
 from rtctl.sim.simulator import Simulator
@@ -82,7 +82,7 @@ class Rig:
 
     def request(self, name: str) -> dict:
         """A command between cycles (the loop is not running in another thread)."""
-        from rtctl.loop import Command
+        from rtctl.runtime.loop import Command
         cmd = Command(name)
         self.loop.commands.put(cmd)
         self.loop._take_commands()

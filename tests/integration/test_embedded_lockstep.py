@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from rtctl.control import call
+from rtctl.runtime.control import call
 
 from ..conftest import PAPER_GAINS, ROOT
 

@@ -11,9 +11,9 @@ import time
 import numpy as np
 import pytest
 
-from rtctl import control
 from rtctl.design import gains
-from rtctl.safety import Mode
+from rtctl.runtime import control
+from rtctl.runtime.supervisor import Mode
 
 from ..conftest import PAPER_GAINS, ROOT
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from drivers import cia402
-from rtctl.safety import Cause, Mode
+from rtctl.runtime.supervisor import Cause, Mode
 from rtctl.telemetry.ring import FLAG_ENCODER_MISSING
 
 QUICK_STOP, DISABLE = cia402.CW_QUICK_STOP, cia402.CW_DISABLE_VOLTAGE

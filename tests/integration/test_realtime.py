@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from rtctl.safety import Cause, Mode
+from rtctl.runtime.supervisor import Cause, Mode
 
 
 def test_on_the_host_clock_a_1_kHz_run_slowed_3x_balances_for_20_s(rig_factory, record_property):

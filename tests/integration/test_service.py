@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from rtctl.safety import Mode
+from rtctl.runtime.supervisor import Mode
 
 from ..conftest import PAPER_GAINS, ROOT
 from ..notify_socket import NotifySocket

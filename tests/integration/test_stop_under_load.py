@@ -20,9 +20,9 @@ import time
 import numpy as np
 
 from drivers import cia402
-from rtctl import control
-from rtctl.safety import Mode
-from rtctl.service import GIL_SWITCH_INTERVAL_S
+from rtctl.runtime import control
+from rtctl.runtime.service import GIL_SWITCH_INTERVAL_S
+from rtctl.runtime.supervisor import Mode
 from rtctl.telemetry.ring import FLAG_LATE
 
 from ..conftest import PAPER_GAINS, ROOT
@@ -46,7 +46,7 @@ def bounded_wait(pred, timeout_s: float, what) -> None:
 # on "go", `rtctl stop` as the CLI sends it, timed on this host's wall clock.
 ATTACKERS = """
 import json, socket, sys, threading, time
-from rtctl import control
+from rtctl.runtime import control
 path, every_s = sys.argv[1], float(sys.argv[2])
 held = []
 for _ in range(200):

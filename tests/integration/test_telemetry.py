@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rtctl.safety import Mode
+from rtctl.runtime.supervisor import Mode
 from rtctl.telemetry.recorder import read_recording
 from rtctl.telemetry.report import info, plot
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rtctl.estimator import Estimator, linear_estimator
+from rtctl.runtime.estimator import Estimator, linear_estimator
 
 
 @pytest.mark.parametrize("kind", ["finite_difference", "filtered"])

@@ -6,7 +6,7 @@ import dataclasses
 
 import pytest
 
-from rtctl.gain_store import GainStore, StoreError
+from rtctl.runtime.gain_store import GainStore, StoreError
 
 
 def test_versions_activate_and_rollback(tmp_path, paper_gain):

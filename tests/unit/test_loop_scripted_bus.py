@@ -28,9 +28,9 @@ import pytest
 from drivers import cia402, cia406
 from drivers.units import Units
 from rtctl.config import SupervisorParams
-from rtctl.estimator import Estimator
-from rtctl.loop import SYNC_ID, ActiveGains, ControlLoop
-from rtctl.safety import Cause, Mode, Request, Supervisor
+from rtctl.runtime.estimator import Estimator
+from rtctl.runtime.loop import SYNC_ID, ActiveGains, ControlLoop
+from rtctl.runtime.supervisor import Cause, Mode, Request, Supervisor
 from rtctl.telemetry.ring import Ring, RingWriter
 
 RATE_HZ = 25.0

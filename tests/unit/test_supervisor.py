@@ -6,7 +6,7 @@ import pytest
 
 from drivers import cia402
 from rtctl.config import SupervisorParams
-from rtctl.safety import Cause, Mode, Request, Slots, Supervisor
+from rtctl.runtime.supervisor import Cause, Mode, Request, Slots, Supervisor
 
 ENABLED_SW, READY_SW, FAULT_SW = 0x1237, 0x0231, 0x0218
 

@@ -31,18 +31,18 @@ from drivers.cia406 import Cia406Encoder
 from drivers.device import SDO_TIMEOUT_S, DeviceWatch
 from drivers.units import Units
 from rtctl.config import RigConfig
-from rtctl.control import ControlServer
 from rtctl.design import gains as gainfile
 from rtctl.design.certify import Certificate, EstimatorSpec
 from rtctl.design.gains import GainFile
 from rtctl.design.plant import polytope
 from rtctl.design.workflow import check_shape, format_judgement, judge
 from rtctl.errors import RtctlError
-from rtctl.estimator import Estimator
-from rtctl.gain_store import GainStore, StoredGain
-from rtctl.loop import ActiveGains, ControlLoop
-from rtctl.realtime import RealtimeState, enter_realtime, freeze_heap, ordinary
-from rtctl.safety import DESCRIPTIONS, Cause, Mode, Supervisor
+from rtctl.runtime.control import ControlServer
+from rtctl.runtime.estimator import Estimator
+from rtctl.runtime.gain_store import GainStore, StoredGain
+from rtctl.runtime.loop import ActiveGains, ControlLoop
+from rtctl.runtime.realtime import RealtimeState, enter_realtime, freeze_heap, ordinary
+from rtctl.runtime.supervisor import DESCRIPTIONS, Cause, Mode, Supervisor
 from rtctl.telemetry.process import TelemetryProcess
 from rtctl.telemetry.ring import Ring, RingWriter
 
@@ -205,7 +205,7 @@ class Daemon:
     def run(self, stop: threading.Event, cycles: int | None = None,
             whole_process: bool = False) -> None:
         """The loop in this thread until `stop`; whole_process: the process is the daemon's
-        alone (`rtctl run`), and all its threads run SCHED_FIFO (rtctl/realtime.py)."""
+        alone (`rtctl run`), and all its threads run SCHED_FIFO (rtctl/runtime/realtime.py)."""
         assert self.loop is not None
         self.rt = enter_realtime(self.cfg.loop.realtime_priority, self.cfg.loop.cpu,
                                  self.realtime_wanted, whole_process)

@@ -4,7 +4,7 @@ t_k = t_0 + kT·S on CLOCK_MONOTONIC (S, the slowdown, is 1 on a rig; a slow VM 
 wall-clock period while the estimator and the supervisor keep plant time kT): sleep to
 `spin_us` before the deadline, spin the rest; SYNC goes out (or, with the kernel's
 broadcast manager, comes in); the TPDOs are read within a budget, each paired with the
-SYNC it answers (`rtctl.sync_pairing`) and sampled at that SYNC's time; a missing one is
+SYNC it answers (`rtctl.runtime.sync_pairing`) and sampled at that SYNC's time; a missing one is
 held by the estimator and counted (a cycle without both commands zero torque); the
 estimator, u = Kx and the supervisor run on plain floats; the RPDO goes out; the cycle's
 record goes into the telemetry ring. In lockstep (tests, the fast demo) the clock is kT
@@ -30,9 +30,9 @@ import numpy as np
 from drivers import cia402, cia406
 from drivers.device import DeviceWatch
 from drivers.units import Units
-from rtctl.estimator import Estimator
-from rtctl.safety import DESCRIPTIONS, Cause, Mode, Request, Slots, Supervisor
-from rtctl.sync_pairing import NONE, ReplyCount, SyncLog
+from rtctl.runtime.estimator import Estimator
+from rtctl.runtime.supervisor import DESCRIPTIONS, Cause, Mode, Request, Slots, Supervisor
+from rtctl.runtime.sync_pairing import NONE, ReplyCount, SyncLog
 from rtctl.telemetry.ring import (
     FLAG_DISCARDED,
     FLAG_DRIVE_CROSSED,

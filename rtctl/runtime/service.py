@@ -21,9 +21,9 @@ import can
 import sdnotify
 
 from rtctl.config import load_config, with_slowdown
-from rtctl.control import SELECT_TIMEOUT_S
-from rtctl.daemon import Daemon
-from rtctl.loop import ControlLoop, stats_line
+from rtctl.runtime.control import SELECT_TIMEOUT_S
+from rtctl.runtime.daemon import Daemon
+from rtctl.runtime.loop import ControlLoop, stats_line
 
 log = logging.getLogger("rtctl")
 # Any other thread (the control server's, a request's) hands the GIL back to the loop within
