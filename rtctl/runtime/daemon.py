@@ -334,8 +334,8 @@ class Daemon:
             raise GainsRefusedError("the request's deadline leaves no time to verify; nothing "
                                     "changed")
         nice = ["nice", "-n", "10"] if shutil.which("nice") else []
-        args = [*nice, sys.executable, "-m", "rtctl.cli", "gains", "verify", "-", "--json",
-                "--no-margin", "--rate", repr(self.rate),
+        args = [*nice, sys.executable, "-m", "rtctl.apps.cli", "gains", "verify", "-",
+                "--json", "--no-margin", "--rate", repr(self.rate),
                 "--torque-limit", repr(self.cfg.control.torque_limit_Nm)]
         if self.config_path is not None:
             args += ["--config", str(self.config_path)]

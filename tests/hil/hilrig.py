@@ -38,7 +38,7 @@ EMCY_DRIVE = 0x081
 
 
 def rtctl(*args: str) -> list[str]:
-    return [sys.executable, "-m", "rtctl.cli", *args]
+    return [sys.executable, "-m", "rtctl.apps.cli", *args]
 
 
 class Candump:

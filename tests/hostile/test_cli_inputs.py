@@ -16,7 +16,7 @@ from ..conftest import PAPER_GAINS, ROOT
 
 
 def rtctl(*args: str, stdin: bytes | None = None) -> subprocess.CompletedProcess:
-    r = subprocess.run([sys.executable, "-m", "rtctl.cli", *args], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "rtctl.apps.cli", *args], capture_output=True,
                        cwd=ROOT, timeout=120, input=stdin)
     r.stdout, r.stderr = r.stdout.decode(errors="replace"), r.stderr.decode(errors="replace")
     assert "Traceback" not in r.stderr, r.stderr

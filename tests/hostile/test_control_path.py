@@ -283,7 +283,7 @@ def test_socket_at_an_existing_regular_file_is_refused_and_the_file_kept(tmp_pat
 def test_rtctl_run_with_socket_at_a_regular_file_exits_2_and_deletes_nothing(tmp_path):
     path = tmp_path / "precious.txt"
     path.write_text("do not delete")
-    r = subprocess.run([sys.executable, "-m", "rtctl.cli", "run", "--embedded-sim", "--gains",
+    r = subprocess.run([sys.executable, "-m", "rtctl.apps.cli", "run", "--embedded-sim", "--gains",
                         str(PAPER_GAINS), "--state-dir", str(tmp_path / "state"), "--socket",
                         str(path), "--no-realtime"], capture_output=True, text=True, cwd=ROOT,
                        timeout=120)

@@ -81,7 +81,7 @@ def test_unwritable_recordings_directory_still_starts_ready_and_stops_on_sigterm
         log_path = tmp_path / "daemon.log"
         with open(log_path, "w") as log_file:
             proc = subprocess.Popen(
-                [sys.executable, "-m", "rtctl.cli", "run", "--config", str(config),
+                [sys.executable, "-m", "rtctl.apps.cli", "run", "--config", str(config),
                  "--embedded-sim", "--gains", str(PAPER_GAINS), "--state-dir",
                  str(tmp_path / "state"), "--socket", str(control), "--no-realtime"],
                 env={**os.environ, "NOTIFY_SOCKET": str(notify.path)}, cwd=ROOT,

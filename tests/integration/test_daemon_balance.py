@@ -13,7 +13,7 @@ from ..conftest import PAPER_GAINS
 @pytest.fixture(scope="module")
 def our_gains(tmp_path_factory):
     pytest.importorskip("rtctl.design.synth")
-    from rtctl.cli import main
+    from rtctl.apps.cli import main
     path = tmp_path_factory.mktemp("gains") / "K.json"
     assert main(["gains", "synth", "-o", str(path)]) == 0
     return path

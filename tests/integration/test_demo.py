@@ -9,8 +9,8 @@ from rtctl.telemetry.report import info
 
 
 def test_demo_balances_and_records(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "rtctl.cli", "demo", "--seconds", "4", "--quiet"],
-                       cwd=tmp_path, capture_output=True, text=True, timeout=180)
+    r = subprocess.run([sys.executable, "-m", "rtctl.apps.cli", "demo", "--seconds", "4",
+                        "--quiet"], cwd=tmp_path, capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, r.stdout + r.stderr
     out = r.stdout
     assert "BALANCED" in out and "faults: none" in out
@@ -23,7 +23,7 @@ def test_demo_balances_and_records(tmp_path):
 def test_demo_with_a_gain_that_cannot_balance_exits_non_zero(tmp_path):
     bad = tmp_path / "bare.json"
     bad.write_text('{"K": [[1.0, 1.0, 1.0, 1.0]]}')  # no certificate: refused at start
-    r = subprocess.run([sys.executable, "-m", "rtctl.cli", "demo", "--seconds", "2", "--quiet",
+    r = subprocess.run([sys.executable, "-m", "rtctl.apps.cli", "demo", "--seconds", "2", "--quiet",
                         "--gains", str(bad)], cwd=tmp_path, capture_output=True, text=True,
                        timeout=180)
     assert r.returncode != 0

@@ -26,7 +26,7 @@ def test_embedded_sim_in_lockstep_balances_20_s_without_heartbeat_lost(tmp_path)
     sock = tmp_path / "c.sock"
     log_path = tmp_path / "daemon.log"
     with open(log_path, "w") as log_file:
-        proc = subprocess.Popen([sys.executable, "-m", "rtctl.cli", "run", "--config",
+        proc = subprocess.Popen([sys.executable, "-m", "rtctl.apps.cli", "run", "--config",
                                  str(config), "--embedded-sim", "--lockstep", "--arm",
                                  "--gains", str(PAPER_GAINS), "--state-dir",
                                  str(tmp_path / "state"), "--socket", str(sock)],

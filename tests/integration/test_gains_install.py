@@ -22,7 +22,7 @@ pytest.importorskip("rtctl.design.synth")
 
 @pytest.fixture(scope="module")
 def our_gains(tmp_path_factory):
-    from rtctl.cli import main
+    from rtctl.apps.cli import main
     path = tmp_path_factory.mktemp("gains") / "K.json"
     assert main(["gains", "synth", "-o", str(path)]) == 0
     return path
@@ -116,7 +116,7 @@ def test_good_gain_swaps_while_running_without_a_missed_cycle(rig_factory, our_g
 
 
 def rtctl(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "rtctl.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "rtctl.apps.cli", *args], capture_output=True,
                           text=True, cwd=ROOT, timeout=120)
 
 

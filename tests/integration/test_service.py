@@ -83,7 +83,7 @@ def test_ready_watchdog_stopping_and_a_safe_drive(tmp_path):
                       .replace('zenoh_config = "zenoh-loopback.json5"', "enabled = false"))
     notify = NotifySocket(tmp_path / "notify.sock")
     env = {**os.environ, "NOTIFY_SOCKET": str(notify.path), "WATCHDOG_USEC": "400000"}
-    proc = subprocess.Popen([sys.executable, "-m", "rtctl.cli", "run", "--config", str(config),
+    proc = subprocess.Popen([sys.executable, "-m", "rtctl.apps.cli", "run", "--config", str(config),
                              "--embedded-sim", "--gains", str(PAPER_GAINS), "--state-dir",
                              str(tmp_path / "state"), "--socket", str(tmp_path / "c.sock"),
                              "--arm"], env=env, stdout=subprocess.PIPE,
@@ -123,7 +123,7 @@ def test_a_killed_daemon_leaves_a_complete_recording(tmp_path):
     config.write_text((ROOT / "configs/sim.toml").read_text()
                       .replace('zenoh_config = "zenoh-loopback.json5"', 'zenoh_config = ""'))
     state = tmp_path / "state"
-    proc = subprocess.Popen([sys.executable, "-m", "rtctl.cli", "run", "--config", str(config),
+    proc = subprocess.Popen([sys.executable, "-m", "rtctl.apps.cli", "run", "--config", str(config),
                              "--embedded-sim", "--gains", str(PAPER_GAINS), "--state-dir",
                              str(state), "--socket", str(tmp_path / "c.sock"), "--arm"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

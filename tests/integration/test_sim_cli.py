@@ -11,8 +11,8 @@ from ..conftest import ROOT
 
 
 def start(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "rtctl.cli", "sim", "--interface", "virtual",
-                             "--channel", "cli-test", *args], cwd=ROOT, text=True,
+    return subprocess.Popen([sys.executable, "-m", "rtctl.apps.cli", "sim", "--interface",
+                             "virtual", "--channel", "cli-test", *args], cwd=ROOT, text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 
 

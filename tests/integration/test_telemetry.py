@@ -148,7 +148,7 @@ def test_loop_unaffected_when_the_disk_is_full(rig_factory, tmp_path):
 def test_rtctl_watch_shows_a_live_run(rig_factory, tmp_path):
     port = free_port()
     rig = telemetry_rig(rig_factory, tmp_path, port)
-    watcher = subprocess.Popen([sys.executable, "-m", "rtctl.cli", "watch", "--connect",
+    watcher = subprocess.Popen([sys.executable, "-m", "rtctl.apps.cli", "watch", "--connect",
                                 f"tcp/127.0.0.1:{port}", "--seconds", "4"],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(1.5)

@@ -14,7 +14,7 @@ pytest.importorskip("rtctl.design.synth")
 
 
 def rtctl(*args: str, cwd=None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "rtctl.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "rtctl.apps.cli", *args], capture_output=True,
                           text=True, cwd=cwd or ROOT, timeout=120)
 
 

@@ -271,7 +271,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from rtctl.demo import run_demo
+    from rtctl.apps.demo import run_demo
 
     return run_demo(args.seconds, args.gains, args.realtime, quiet=args.quiet)
 
@@ -304,7 +304,7 @@ def cmd_record_info(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from rtctl.bench.run import run_bench
+    from rtctl.apps.bench.run import run_bench
 
     return run_bench(args.quick, args.output)
 

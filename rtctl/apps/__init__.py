@@ -1,0 +1,1 @@
+"""The applications: the `rtctl` command line, the lockstep demo and the bench."""
