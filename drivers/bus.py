@@ -1,17 +1,12 @@
-"""Opening the CAN bus of `[bus]`, for the daemon and the simulator alike, and what one
-control cycle costs on it."""
+"""Opening the CAN bus, for the daemon and the simulator alike, and what one control
+cycle costs on it."""
 
 from __future__ import annotations
-
-from typing import TYPE_CHECKING
 
 import can
 
 from drivers import cia402, cia406
-from rtctl.errors import RtctlError
-
-if TYPE_CHECKING:  # rtctl.config checks the rate with this module: no import cycle
-    from rtctl.config import RigConfig
+from drivers.errors import DriverError
 
 # Data bytes of the frames of one cycle: SYNC, the drive's RPDO, the two TPDOs.
 CYCLE_FRAMES = {"SYNC": 0, "RPDO1 drive": cia402.RPDO.size, "TPDO1 drive": cia402.TPDO.size,
@@ -19,7 +14,7 @@ CYCLE_FRAMES = {"SYNC": 0, "RPDO1 drive": cia402.RPDO.size, "TPDO1 drive": cia40
 HEARTBEAT_FRAMES = 3  # the master's and the two devices', 1 byte each, every heartbeat_ms
 
 
-class BusOpenError(RtctlError):
+class BusOpenError(DriverError):
     """The CAN interface could not be opened; the message names it."""
 
 
@@ -40,13 +35,12 @@ def bits_per_cycle(rate_hz: float, heartbeat_ms: float) -> float:
     return cycle + HEARTBEAT_FRAMES * frame_bits(1) / max(cycles_per_heartbeat, 1.0)
 
 
-def open_bus(cfg: RigConfig, filters: list[int] | None = None) -> can.BusABC:
-    """A python-can bus from [bus], kernel-filtered to `filters` (COB-IDs) where given."""
+def open_bus(interface: str, channel: str, filters: list[int] | None = None) -> can.BusABC:
+    """A python-can bus (`[bus] interface`, `channel`), kernel-filtered to `filters`
+    (COB-IDs) where given."""
     can_filters = None if filters is None else [
         {"can_id": cob, "can_mask": 0x7FF, "extended": False} for cob in filters]
     try:
-        return can.Bus(interface=cfg.bus.interface, channel=cfg.bus.channel,
-                       can_filters=can_filters)
+        return can.Bus(interface=interface, channel=channel, can_filters=can_filters)
     except (can.CanError, OSError, ValueError) as exc:
-        raise BusOpenError(f"cannot open CAN {cfg.bus.interface} {cfg.bus.channel}: {exc}"
-                           ) from None
+        raise BusOpenError(f"cannot open CAN {interface} {channel}: {exc}") from None

@@ -10,14 +10,18 @@ target the supervisor asks for, through `controlword_toward`.
 from __future__ import annotations
 
 import struct
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
 
 import canopen
 
-from drivers.device import SDO_TIMEOUT_S, Device, DeviceError, Setting, heartbeat_settings
-
-if TYPE_CHECKING:  # rtctl.config checks its values with this module: no import cycle
-    from rtctl.config import RigConfig
+from drivers.device import (
+    SDO_TIMEOUT_S,
+    Device,
+    DeviceError,
+    Heartbeats,
+    Setting,
+    heartbeat_settings,
+)
 
 EDS = "cia402_drive.eds"
 
@@ -68,18 +72,31 @@ def controlword_toward(sw: int, target: int) -> int:
     return CW_ENABLE
 
 
-def settings(cfg: RigConfig) -> list[Setting]:
+@dataclass(frozen=True)
+class DriveSetup:
+    """What the drive is configured with at start-up, in the units of the config keys
+    named in each `Setting` (the caller builds it from its config)."""
+
+    rate_hz: float  # SYNC rate, Hz
+    rpdo_timeout_ms: int  # 0x1400:05
+    torque_limit_Nm: float  # 0x6072, N*m
+    rated_torque_mNm: int  # 0x6076 as expected, mN*m
+    cart_counts_per_rev: int  # 0x608F:01 as expected
+    heartbeats: Heartbeats
+
+
+def settings(setup: DriveSetup) -> list[Setting]:
     """The drive's start-up SDO writes that come from the config, in the order written."""
-    c, rated_mNm = cfg.control, cfg.sensors.rated_torque_mNm
+    s, rated_mNm = setup, setup.rated_torque_mNm
     return [
-        Setting(0x1006, 0, 1e6 / c.rate_hz, f"[control] rate_hz = {c.rate_hz:g} Hz"),
-        Setting(0x1400, 5, cfg.bus.rpdo_timeout_ms,
-                f"[bus] rpdo_timeout_ms = {cfg.bus.rpdo_timeout_ms} ms"),
+        Setting(0x1006, 0, 1e6 / s.rate_hz, f"[control] rate_hz = {s.rate_hz:g} Hz"),
+        Setting(0x1400, 5, s.rpdo_timeout_ms,
+                f"[bus] rpdo_timeout_ms = {s.rpdo_timeout_ms} ms"),
         # 0x6072 is per mille of the rated torque 0x6076.
-        Setting(0x6072, 0, c.torque_limit_Nm / rated_mNm * 1e6,
-                f"[control] torque_limit_Nm = {c.torque_limit_Nm:g} N*m (per mille of "
+        Setting(0x6072, 0, s.torque_limit_Nm / rated_mNm * 1e6,
+                f"[control] torque_limit_Nm = {s.torque_limit_Nm:g} N*m (per mille of "
                 f"[sensors] rated_torque_mNm = {rated_mNm} mN*m)"),
-        *heartbeat_settings(cfg.bus, watches_master=True),
+        *heartbeat_settings(s.heartbeats, watches_master=True),
     ]
 
 
@@ -88,19 +105,19 @@ class Cia402Drive(Device):
                  sdo_timeout_s: float = SDO_TIMEOUT_S) -> None:
         super().__init__(network, node_id, EDS, "drive", sdo_timeout_s)
 
-    def configure(self, cfg: RigConfig) -> None:
+    def configure(self, setup: DriveSetup) -> None:
         """All start-up SDO configuration; raises DeviceError naming what is wrong."""
-        writes = settings(cfg)
+        writes = settings(setup)
         self.check(writes)
         self.expect(0x1000, 0, lambda v: v & 0xFFFF == 402, "a CiA 402 drive (low word 402)")
         self.expect(0x6502, 0, lambda v: bool(v & (1 << (MODE_CST - 1))),
                     "bit 9 set: cyclic synchronous torque supported")
-        rated_torque_Nm = cfg.sensors.rated_torque_mNm / 1000.0
+        rated_torque_Nm = setup.rated_torque_mNm / 1000.0
         rated = self.read(0x6076) / 1000.0
         if abs(rated - rated_torque_Nm) > 1e-9:
             raise DeviceError(f"{self.where(0x6076)}: motor rated torque is {rated:g} N*m but "
                               f"[sensors] rated_torque_mNm says {rated_torque_Nm:g} N*m")
-        cpr, counts_per_rev = self.read(0x608F, 1), cfg.sensors.cart_counts_per_rev
+        cpr, counts_per_rev = self.read(0x608F, 1), setup.cart_counts_per_rev
         if cpr != counts_per_rev:
             raise DeviceError(f"{self.where(0x608F, 1)}: encoder resolution {cpr} counts/rev, "
                               f"[sensors] cart_counts_per_rev says {counts_per_rev}")

@@ -3,14 +3,11 @@
 from __future__ import annotations
 
 import struct
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
 
 import canopen
 
-from drivers.device import SDO_TIMEOUT_S, Device, Setting, heartbeat_settings
-
-if TYPE_CHECKING:  # rtctl.config checks its values with this module: no import cycle
-    from rtctl.config import RigConfig
+from drivers.device import SDO_TIMEOUT_S, Device, Heartbeats, Setting, heartbeat_settings
 
 EDS = "cia406_encoder.eds"
 
@@ -18,11 +15,20 @@ TPDO_MAP = [0x60040020]  # position value u32
 TPDO = struct.Struct("<I")
 
 
-def settings(cfg: RigConfig) -> list[Setting]:
+@dataclass(frozen=True)
+class EncoderSetup:
+    """What the encoder is configured with at start-up (the caller builds it from its
+    config)."""
+
+    stick_counts_per_rev: int  # 0x6001
+    heartbeats: Heartbeats
+
+
+def settings(setup: EncoderSetup) -> list[Setting]:
     """The encoder's start-up SDO writes that come from the config, in the order written."""
-    cpr = cfg.sensors.stick_counts_per_rev
+    cpr = setup.stick_counts_per_rev
     return [Setting(0x6001, 0, cpr, f"[sensors] stick_counts_per_rev = {cpr} counts/rev"),
-            *heartbeat_settings(cfg.bus, watches_master=False)]
+            *heartbeat_settings(setup.heartbeats, watches_master=False)]
 
 
 class Cia406Encoder(Device):
@@ -30,8 +36,8 @@ class Cia406Encoder(Device):
                  sdo_timeout_s: float = SDO_TIMEOUT_S) -> None:
         super().__init__(network, node_id, EDS, "stick encoder", sdo_timeout_s)
 
-    def configure(self, cfg: RigConfig) -> None:
-        writes = settings(cfg)
+    def configure(self, setup: EncoderSetup) -> None:
+        writes = settings(setup)
         self.check(writes)
         self.expect(0x1000, 0, lambda v: v & 0xFFFF == 406, "a CiA 406 encoder (low word 406)")
         self.apply(writes)

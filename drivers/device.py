@@ -9,22 +9,18 @@ import threading
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import canopen
 from canopen.objectdictionary import ODVariable
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
-from rtctl.errors import RtctlError
-
-if TYPE_CHECKING:  # rtctl.config checks its values with this module: no import cycle
-    from rtctl.config import BusParams
+from drivers.errors import DriverError
 
 EDS_DIR = Path(__file__).resolve().parent / "eds"
 SDO_TIMEOUT_S = 0.5
 
 
-class DeviceError(RtctlError):
+class DeviceError(DriverError):
     """A device that is absent or answers wrongly; the message names node, object, value."""
 
 
@@ -196,11 +192,22 @@ class Device:
             self.ensure(s.index, s.sub, s.raw)
 
 
-def heartbeat_settings(bus: BusParams, watches_master: bool) -> list[Setting]:
+@dataclass(frozen=True)
+class Heartbeats:
+    """The network's heartbeat contract, as `[bus]` gives it: every device sends one each
+    `heartbeat_ms` ms; one watching the master's (node `master_node_id`) stops the torque
+    after `heartbeat_timeout_ms` ms without it."""
+
+    heartbeat_ms: int
+    heartbeat_timeout_ms: int
+    master_node_id: int
+
+
+def heartbeat_settings(hb: Heartbeats, watches_master: bool) -> list[Setting]:
     """0x1017 (this device's heartbeat) and, if it watches the master's, 0x1016:01."""
-    out = [Setting(0x1017, 0, bus.heartbeat_ms, f"[bus] heartbeat_ms = {bus.heartbeat_ms} ms")]
+    out = [Setting(0x1017, 0, hb.heartbeat_ms, f"[bus] heartbeat_ms = {hb.heartbeat_ms} ms")]
     if watches_master:
-        out.append(Setting(0x1016, 1, bus.heartbeat_timeout_ms,
-                           f"[bus] heartbeat_timeout_ms = {bus.heartbeat_timeout_ms} ms",
-                           bits=16, above=bus.master_node_id << 16))
+        out.append(Setting(0x1016, 1, hb.heartbeat_timeout_ms,
+                           f"[bus] heartbeat_timeout_ms = {hb.heartbeat_timeout_ms} ms",
+                           bits=16, above=hb.master_node_id << 16))
     return out

@@ -1,21 +1,22 @@
 """Counts ↔ SI units for the rig's two encoders and the drive's torque, in one place.
 
-Zero offsets and signs come from `[sensors]` in rig.toml. The cart position is the
-drive's 0x6064 (ballscrew counts); the stick angle is the CiA 406 encoder's 0x6004.
+The constants are the caller's (rtctl builds them from `[sensors]` and `[plant]` of
+rig.toml). The cart position is the drive's 0x6064 (ballscrew counts); the stick angle is
+the CiA 406 encoder's 0x6004.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
-
-from rtctl.config import PlantParams, SensorParams
 
 I16_MAX = 32767
 
 
 @dataclass(frozen=True)
 class Units:
+    """The conversions' constants, built by the caller from its config: m and rad per
+    count, ±1 signs, zero offsets in counts, the drive's rated torque 0x6076 in N*m."""
+
     cart_m_per_count: float
     cart_sign: int
     cart_zero_counts: int
@@ -23,18 +24,6 @@ class Units:
     stick_sign: int
     stick_zero_counts: int
     rated_torque_Nm: float
-
-    @classmethod
-    def from_config(cls, sensors: SensorParams, plant: PlantParams) -> Units:
-        return cls(
-            cart_m_per_count=plant.ballscrew_pitch_m_per_rev / sensors.cart_counts_per_rev,
-            cart_sign=sensors.cart_sign,
-            cart_zero_counts=sensors.cart_zero_counts,
-            stick_rad_per_count=2 * math.pi / sensors.stick_counts_per_rev,
-            stick_sign=sensors.stick_sign,
-            stick_zero_counts=sensors.stick_zero_counts,
-            rated_torque_Nm=sensors.rated_torque_mNm / 1000.0,
-        )
 
     def cart_m(self, counts: int) -> float:
         """0x6064 (i32) → x_c in m."""

@@ -18,7 +18,8 @@ from typing import Any, get_type_hints
 
 from drivers import cia402, cia406
 from drivers.bus import bits_per_cycle
-from drivers.device import out_of_range, value_range
+from drivers.device import Heartbeats, out_of_range, value_range
+from drivers.units import Units
 from rtctl.errors import RtctlError
 
 log = logging.getLogger("rtctl.config")
@@ -446,9 +447,43 @@ def check_config(cfg: RigConfig) -> list[str]:
                         f"{per_mille:.6g} per mille of [sensors] rated_torque_mNm = "
                         f"{cfg.sensors.rated_torque_mNm} mN*m: the drive's target torque "
                         f"0x6071 ({kind}) reaches {hi} per mille")
-    problems += out_of_range(cia402.EDS, "the drive's", cia402.settings(cfg))
-    problems += out_of_range(cia406.EDS, "the encoder's", cia406.settings(cfg))
+    problems += out_of_range(cia402.EDS, "the drive's", cia402.settings(drive_setup(cfg)))
+    problems += out_of_range(cia406.EDS, "the encoder's", cia406.settings(encoder_setup(cfg)))
     return problems
+
+
+# What the drivers are given: drivers/ knows nothing of this module, so the config is
+# turned into their own small dataclasses here.
+
+def heartbeats(bus: BusParams) -> Heartbeats:
+    return Heartbeats(heartbeat_ms=bus.heartbeat_ms, heartbeat_timeout_ms=bus.heartbeat_timeout_ms,
+                      master_node_id=bus.master_node_id)
+
+
+def drive_setup(cfg: RigConfig) -> cia402.DriveSetup:
+    return cia402.DriveSetup(rate_hz=cfg.control.rate_hz, rpdo_timeout_ms=cfg.bus.rpdo_timeout_ms,
+                             torque_limit_Nm=cfg.control.torque_limit_Nm,
+                             rated_torque_mNm=cfg.sensors.rated_torque_mNm,
+                             cart_counts_per_rev=cfg.sensors.cart_counts_per_rev,
+                             heartbeats=heartbeats(cfg.bus))
+
+
+def encoder_setup(cfg: RigConfig) -> cia406.EncoderSetup:
+    return cia406.EncoderSetup(stick_counts_per_rev=cfg.sensors.stick_counts_per_rev,
+                               heartbeats=heartbeats(cfg.bus))
+
+
+def driver_units(sensors: SensorParams, plant: PlantParams) -> Units:
+    """Counts ↔ SI constants of `[sensors]` and the ballscrew pitch of `[plant]`."""
+    return Units(
+        cart_m_per_count=plant.ballscrew_pitch_m_per_rev / sensors.cart_counts_per_rev,
+        cart_sign=sensors.cart_sign,
+        cart_zero_counts=sensors.cart_zero_counts,
+        stick_rad_per_count=2 * math.pi / sensors.stick_counts_per_rev,
+        stick_sign=sensors.stick_sign,
+        stick_zero_counts=sensors.stick_zero_counts,
+        rated_torque_Nm=sensors.rated_torque_mNm / 1000.0,
+    )
 
 
 def with_slowdown(cfg: RigConfig, slowdown: float | None) -> RigConfig:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from rtctl import __version__
 from rtctl.config import DEFAULT_CONFIG, load_config
-from rtctl.errors import RtctlError
+from rtctl.errors import USER_ERRORS
 from rtctl.runtime import control
 
 
@@ -508,7 +508,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except RtctlError as exc:
+    except USER_ERRORS as exc:
         print(f"rtctl: {exc}", file=sys.stderr)
         return 2
 

@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from rtctl.design.gain_text import MAX_FILE_BYTES
-from rtctl.errors import RtctlError
+from rtctl.errors import USER_ERRORS, RtctlError
 
 log = logging.getLogger("rtctl")
 
@@ -312,7 +312,7 @@ class ControlServer:
         """A request's own thread: the handler's answer goes back to the server thread."""
         try:
             reply = self.handler(request)
-        except RtctlError as exc:
+        except USER_ERRORS as exc:
             reply = {"ok": False, "error": str(exc)}
         except Exception as exc:  # the daemon keeps running; the caller hears what broke
             log.error("event=control_error cmd=%s error=%s: %s", request["cmd"],

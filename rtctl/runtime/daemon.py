@@ -29,8 +29,7 @@ from drivers.bus import open_bus
 from drivers.cia402 import Cia402Drive
 from drivers.cia406 import Cia406Encoder
 from drivers.device import SDO_TIMEOUT_S, DeviceWatch
-from drivers.units import Units
-from rtctl.config import RigConfig
+from rtctl.config import RigConfig, drive_setup, driver_units, encoder_setup
 from rtctl.design import gains as gainfile
 from rtctl.design.certify import Certificate, EstimatorSpec
 from rtctl.design.gains import GainFile
@@ -95,7 +94,7 @@ class Daemon:
         self.server = ControlServer(self.socket_path, self.handle).bind()
         stored = self._initial_gains()
         b = self.cfg.bus
-        self._network = canopen.Network(open_bus(self.cfg, [
+        self._network = canopen.Network(open_bus(b.interface, b.channel, [
             0x580 + b.drive_node_id, 0x580 + b.encoder_node_id, 0x700 + b.drive_node_id,
             0x700 + b.encoder_node_id, 0x80 + b.drive_node_id, 0x80 + b.encoder_node_id]))
         self._network.NOTIFIER_CYCLE = 0.1
@@ -105,19 +104,19 @@ class Daemon:
         drive = Cia402Drive(self._network, b.drive_node_id, sdo_s)
         encoder = Cia406Encoder(self._network, b.encoder_node_id, sdo_s)
         self._network.send_message(0, bytes([NMT_PRE_OPERATIONAL, 0]))
-        sn, c = self.cfg.sensors, self.cfg.control
-        drive.configure(self.cfg)
-        encoder.configure(self.cfg)
+        c = self.cfg.control
+        drive.configure(drive_setup(self.cfg))
+        encoder.configure(encoder_setup(self.cfg))
         tpdos = [0x180 + b.drive_node_id, 0x180 + b.encoder_node_id]
         if self.cfg.loop.sync_source == "bcm":
             if b.interface != "socketcan":
                 raise RtctlError("[loop] sync_source = 'bcm' needs the socketcan interface")
             tpdos.append(0x080)
-        self._loop_bus = open_bus(self.cfg, tpdos)
+        self._loop_bus = open_bus(b.interface, b.channel, tpdos)
         period = 1.0 / self.rate
         self.loop = ControlLoop(
             bus=self._loop_bus, rate_hz=self.rate,
-            units=Units.from_config(sn, self.cfg.plant), gains=self._active(stored),
+            units=driver_units(self.cfg.sensors, self.cfg.plant), gains=self._active(stored),
             estimator=Estimator(self.cfg.estimator.kind, period, self.cfg.estimator.cutoff_hz),
             supervisor=Supervisor(self.cfg.supervisor, period, c.torque_limit_Nm),
             ring=RingWriter(self.ring), drive_id=b.drive_node_id,
@@ -130,7 +129,7 @@ class Daemon:
         self.loop.on_mode_change = self._on_mode_change
         self._network.send_message(0, bytes([NMT_START, 0]))
         if self.cfg.loop.sync_source == "bcm":
-            self._bcm = open_bus(self.cfg, [])
+            self._bcm = open_bus(b.interface, b.channel, [])
             self._bcm.send_periodic(can.Message(arbitration_id=0x80, data=b"",
                                                 is_extended_id=False),
                                     period * self.cfg.loop.slowdown)

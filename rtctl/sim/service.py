@@ -29,7 +29,7 @@ def run_simulator(args: argparse.Namespace) -> int:
     channel = args.channel or cfg.bus.channel
     cfg = dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, interface=interface,
                                                            channel=channel))
-    bus = open_bus(cfg)
+    bus = open_bus(cfg.bus.interface, cfg.bus.channel)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -128,3 +128,11 @@ def test_synth_into_a_missing_directory_is_one_clear_line(tmp_path):
     pytest.importorskip("rtctl.design.synth")
     r = rtctl("gains", "synth", "-o", str(tmp_path / "none" / "K.json"))
     assert r.returncode == 2 and "cannot write: No such file or directory" in r.stderr
+
+
+def test_a_driver_error_is_one_line_too():
+    """drivers' errors are not RtctlErrors (drivers depends on nothing in rtctl); the CLI
+    still reports a bus that cannot be opened as one line, exit 2."""
+    r = rtctl("sim", "--interface", "socketcan", "--channel", "rtctl-nosuch0", "--seconds", "1")
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.splitlines()[-1].startswith("rtctl: cannot open CAN socketcan rtctl-nosuch0")

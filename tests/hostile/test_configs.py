@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 
 from drivers.cia402 import Cia402Drive
 from drivers.device import DeviceError
-from rtctl.config import ConfigError, RigConfig, load_config
+from rtctl.config import ConfigError, RigConfig, drive_setup, load_config
 from rtctl.sim.service import SIM_CONFIG
 from rtctl.sim.simulator import Simulator
 
@@ -139,7 +139,7 @@ def test_the_drive_refuses_an_unfit_config_before_writing_any_sdo():
         before = {(i, s): sim.drive.get(i, s)
                   for i, s in ((0x6060, 0), (0x1006, 0), (0x1400, 5), (0x6072, 0))}
         with pytest.raises(DeviceError) as exc:
-            Cia402Drive(net, cfg.bus.drive_node_id).configure(cfg)
+            Cia402Drive(net, cfg.bus.drive_node_id).configure(drive_setup(cfg))
         assert "nothing written" in str(exc.value)
         assert "[bus] rpdo_timeout_ms = 100000 ms" in str(exc.value)
         assert {k: sim.drive.get(*k) for k in before} == before

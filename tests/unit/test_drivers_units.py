@@ -7,13 +7,12 @@ import math
 import pytest
 
 from drivers import cia402
-from drivers.units import Units
-from rtctl.config import PlantParams, SensorParams
+from rtctl.config import PlantParams, SensorParams, driver_units
 
 
 def test_units_round_trip_with_sign_and_zero():
-    u = Units.from_config(SensorParams(cart_sign=-1, cart_zero_counts=100, stick_sign=-1,
-                                       stick_zero_counts=5), PlantParams())
+    u = driver_units(SensorParams(cart_sign=-1, cart_zero_counts=100, stick_sign=-1,
+                                  stick_zero_counts=5), PlantParams())
     assert u.cart_m(100 - 5000) == pytest.approx(0.01)  # 5000 counts = half a turn = 1 cm
     assert u.stick_rad(5 + 2500) == pytest.approx(-math.pi / 2)
     assert u.stick_rad((5 - 10) & 0xFFFFFFFF) == pytest.approx(10 * 2 * math.pi / 10000)
