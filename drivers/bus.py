@@ -6,6 +6,7 @@ from __future__ import annotations
 import can
 
 from drivers import cia402, cia406
+from drivers.canopen_ids import COB_ID_MASK
 from drivers.errors import DriverError
 
 # Data bytes of the frames of one cycle: SYNC, the drive's RPDO, the two TPDOs.
@@ -39,7 +40,7 @@ def open_bus(interface: str, channel: str, filters: list[int] | None = None) -> 
     """A python-can bus (`[bus] interface`, `channel`), kernel-filtered to `filters`
     (COB-IDs) where given."""
     can_filters = None if filters is None else [
-        {"can_id": cob, "can_mask": 0x7FF, "extended": False} for cob in filters]
+        {"can_id": cob, "can_mask": COB_ID_MASK, "extended": False} for cob in filters]
     try:
         return can.Bus(interface=interface, channel=channel, can_filters=can_filters)
     except (can.CanError, OSError, ValueError) as exc:

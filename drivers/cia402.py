@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import canopen
 
+from drivers.canopen_ids import rpdo1_id, tpdo1_id
 from drivers.device import (
     SDO_TIMEOUT_S,
     Device,
@@ -125,5 +126,5 @@ class Cia402Drive(Device):
         self.ensure(0x6007, 0, 3)  # abort connection: quick stop
         self.ensure(0x605A, 0, 2)  # quick stop, then SWITCH ON DISABLED
         self.apply(writes)
-        self.ensure_pdo(0x1400, 0x1600, 0x200 + self.id, RPDO_MAP)
-        self.ensure_pdo(0x1800, 0x1A00, 0x180 + self.id, TPDO_MAP)
+        self.ensure_pdo(0x1400, 0x1600, rpdo1_id(self.id), RPDO_MAP)
+        self.ensure_pdo(0x1800, 0x1A00, tpdo1_id(self.id), TPDO_MAP)

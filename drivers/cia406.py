@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import canopen
 
+from drivers.canopen_ids import tpdo1_id
 from drivers.device import SDO_TIMEOUT_S, Device, Heartbeats, Setting, heartbeat_settings
 
 EDS = "cia406_encoder.eds"
@@ -41,4 +42,4 @@ class Cia406Encoder(Device):
         self.check(writes)
         self.expect(0x1000, 0, lambda v: v & 0xFFFF == 406, "a CiA 406 encoder (low word 406)")
         self.apply(writes)
-        self.ensure_pdo(0x1800, 0x1A00, 0x180 + self.id, TPDO_MAP)
+        self.ensure_pdo(0x1800, 0x1A00, tpdo1_id(self.id), TPDO_MAP)

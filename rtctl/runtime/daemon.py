@@ -26,6 +26,17 @@ import can
 import canopen
 
 from drivers.bus import open_bus
+from drivers.canopen_ids import (
+    NMT_ID,
+    NMT_PRE_OPERATIONAL,
+    NMT_START,
+    SYNC_ID,
+    emcy_id,
+    heartbeat_id,
+    nmt_command,
+    sdo_tx_id,
+    tpdo1_id,
+)
 from drivers.cia402 import Cia402Drive
 from drivers.cia406 import Cia406Encoder
 from drivers.device import SDO_TIMEOUT_S, DeviceWatch
@@ -46,7 +57,6 @@ from rtctl.telemetry.process import TelemetryProcess
 from rtctl.telemetry.ring import Ring, RingWriter
 
 log = logging.getLogger("rtctl")
-NMT_START, NMT_PRE_OPERATIONAL = 0x01, 0x80
 LOOP_COMMANDS = ("status", "arm", "stop", "reset")
 VERIFY_TIMEOUT_S = 120.0
 BLAS_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
@@ -94,24 +104,24 @@ class Daemon:
         self.server = ControlServer(self.socket_path, self.handle).bind()
         stored = self._initial_gains()
         b = self.cfg.bus
+        nodes = (b.drive_node_id, b.encoder_node_id)
         self._network = canopen.Network(open_bus(b.interface, b.channel, [
-            0x580 + b.drive_node_id, 0x580 + b.encoder_node_id, 0x700 + b.drive_node_id,
-            0x700 + b.encoder_node_id, 0x80 + b.drive_node_id, 0x80 + b.encoder_node_id]))
+            *map(sdo_tx_id, nodes), *map(heartbeat_id, nodes), *map(emcy_id, nodes)]))
         self._network.NOTIFIER_CYCLE = 0.1
         self._network.connect()
         # A slowed VM's simulated devices answer slowdown times later.
         sdo_s = SDO_TIMEOUT_S * self.cfg.loop.slowdown
         drive = Cia402Drive(self._network, b.drive_node_id, sdo_s)
         encoder = Cia406Encoder(self._network, b.encoder_node_id, sdo_s)
-        self._network.send_message(0, bytes([NMT_PRE_OPERATIONAL, 0]))
+        self._network.send_message(NMT_ID, nmt_command(NMT_PRE_OPERATIONAL))
         c = self.cfg.control
         drive.configure(drive_setup(self.cfg))
         encoder.configure(encoder_setup(self.cfg))
-        tpdos = [0x180 + b.drive_node_id, 0x180 + b.encoder_node_id]
+        tpdos = [tpdo1_id(b.drive_node_id), tpdo1_id(b.encoder_node_id)]
         if self.cfg.loop.sync_source == "bcm":
             if b.interface != "socketcan":
                 raise RtctlError("[loop] sync_source = 'bcm' needs the socketcan interface")
-            tpdos.append(0x080)
+            tpdos.append(SYNC_ID)
         self._loop_bus = open_bus(b.interface, b.channel, tpdos)
         period = 1.0 / self.rate
         self.loop = ControlLoop(
@@ -127,10 +137,10 @@ class Daemon:
         self.loop.watches = [DeviceWatch(drive.node, self.loop.now),
                              DeviceWatch(encoder.node, self.loop.now)]
         self.loop.on_mode_change = self._on_mode_change
-        self._network.send_message(0, bytes([NMT_START, 0]))
+        self._network.send_message(NMT_ID, nmt_command(NMT_START))
         if self.cfg.loop.sync_source == "bcm":
             self._bcm = open_bus(b.interface, b.channel, [])
-            self._bcm.send_periodic(can.Message(arbitration_id=0x80, data=b"",
+            self._bcm.send_periodic(can.Message(arbitration_id=SYNC_ID, data=b"",
                                                 is_extended_id=False),
                                     period * self.cfg.loop.slowdown)
         self.telemetry = self._start_telemetry()

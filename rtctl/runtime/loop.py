@@ -28,6 +28,14 @@ import can
 import numpy as np
 
 from drivers import cia402, cia406
+from drivers.canopen_ids import (
+    STATE_OPERATIONAL,
+    SYNC_ID,
+    heartbeat_data,
+    heartbeat_id,
+    rpdo1_id,
+    tpdo1_id,
+)
 from drivers.device import DeviceWatch
 from drivers.units import Units
 from rtctl.runtime.estimator import Estimator
@@ -44,7 +52,6 @@ from rtctl.telemetry.ring import (
     RingWriter,
 )
 
-SYNC_ID = 0x080
 LOCKSTEP_READ_TIMEOUT_S = 0.5
 STATS_WINDOW = 1 << 16
 
@@ -160,7 +167,7 @@ class ControlLoop:
         self.sync_source = sync_source
         self.budget = read_budget_fraction * self.wall_period
         self.spin = spin_us * 1e-6
-        self.drive_cob, self.encoder_cob = 0x180 + drive_id, 0x180 + encoder_id
+        self.drive_cob, self.encoder_cob = tpdo1_id(drive_id), tpdo1_id(encoder_id)
         self.heartbeat_every = max(1, round(heartbeat_ms / 1000 / self.period))
         self.commands: queue.SimpleQueue[Command] = queue.SimpleQueue()
         self.stats = CycleStats()
@@ -177,9 +184,10 @@ class ControlLoop:
         self.watchdog_every = 0
         # Frames built once and reused: only their bytes change.
         self._sync = can.Message(arbitration_id=SYNC_ID, data=b"", is_extended_id=False)
-        self._rpdo = can.Message(arbitration_id=0x200 + drive_id, data=bytearray(4),
+        self._rpdo = can.Message(arbitration_id=rpdo1_id(drive_id), data=bytearray(4),
                                  is_extended_id=False)
-        self._heartbeat = can.Message(arbitration_id=0x700 + master_id, data=bytes([0x05]),
+        self._heartbeat = can.Message(arbitration_id=heartbeat_id(master_id),
+                                      data=heartbeat_data(STATE_OPERATIONAL),
                                       is_extended_id=False)
         # A reply is late, not lost, for as long as the supervisor does not call its device
         # stale.

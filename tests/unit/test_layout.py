@@ -1,8 +1,10 @@
-"""The architecture the tree promises (issue 14): drivers/ depends on nothing in rtctl."""
+"""The architecture the tree promises (issue 14): drivers/ depends on nothing in rtctl,
+and the loop does no CANopen arithmetic of its own."""
 
 from __future__ import annotations
 
 import ast
+import re
 import subprocess
 import sys
 
@@ -46,3 +48,26 @@ def test_no_drivers_module_names_rtctl_in_an_import():
                       if n == "rtctl" or n.startswith("rtctl.")]
     assert not found
 
+
+# A hex literal of a CAN id's size, 0x0..0x7FF, as a whole token (not 0x6064 or 0x80000000).
+CAN_ID = re.compile(r"\b0[xX]0*[0-7]?[0-9a-fA-F]{1,2}\b")
+
+
+def test_the_loop_holds_no_can_id_literal():
+    """COB-IDs and NMT codes are the drivers' (drivers/canopen_ids.py): the loop uses names."""
+    loops = sorted((ROOT / "rtctl").rglob("loop*.py"))
+    assert loops, "no rtctl/**/loop*.py"
+    found = []
+    for path in loops:
+        for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+            code = line.split("#", 1)[0]
+            found += [f"{path.relative_to(ROOT)}:{lineno}: {m.group(0)}"
+                      for m in CAN_ID.finditer(code)]
+    assert not found, "CAN-id literals in the loop: " + ", ".join(found)
+
+
+def test_the_can_id_pattern_catches_what_it_should():
+    for text in ("0x180 + drive_id", "0x200", "0x700+m", "0x080", "bytes([0x05])", "0x7FF", "0x0"):
+        assert CAN_ID.search(text), text
+    for text in ("0x6064", "0x80000000", "0x1400", "x0x12", "10x80"):
+        assert not CAN_ID.search(text), text

@@ -26,10 +26,11 @@ import numpy as np
 import pytest
 
 from drivers import cia402, cia406
+from drivers.canopen_ids import SYNC_ID
 from drivers.units import Units
 from rtctl.config import SupervisorParams
 from rtctl.runtime.estimator import Estimator
-from rtctl.runtime.loop import SYNC_ID, ActiveGains, ControlLoop
+from rtctl.runtime.loop import ActiveGains, ControlLoop
 from rtctl.runtime.supervisor import Cause, Mode, Request, Supervisor
 from rtctl.telemetry.ring import Ring, RingWriter
 

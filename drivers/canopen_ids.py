@@ -1,0 +1,47 @@
+"""CiA 301's predefined connection set and NMT codes: the COB-ID of each service of a node
+and the bytes of NMT frames, in one place for the master's loop, daemon and drivers.
+
+Only the functions' results appear on the bus: the loop computes its COB-IDs once, at
+construction, and compares plain ints on its hot path.
+"""
+
+from __future__ import annotations
+
+NMT_ID = 0x000  # NMT commands: [command specifier, node id (0: all nodes)]
+SYNC_ID = 0x080  # SYNC: no data
+COB_ID_MASK = 0x7FF  # an 11-bit (standard) identifier
+
+
+def emcy_id(node_id: int) -> int:
+    return 0x080 + node_id
+
+
+def tpdo1_id(node_id: int) -> int:
+    return 0x180 + node_id
+
+
+def rpdo1_id(node_id: int) -> int:
+    return 0x200 + node_id
+
+
+def sdo_tx_id(node_id: int) -> int:
+    """SDO server → client: the device's SDO replies."""
+    return 0x580 + node_id
+
+
+def heartbeat_id(node_id: int) -> int:
+    return 0x700 + node_id
+
+
+NMT_START, NMT_PRE_OPERATIONAL = 0x01, 0x80  # the NMT command specifiers the master sends
+STATE_OPERATIONAL = 0x05  # the NMT state the master's heartbeat reports
+
+
+def nmt_command(command: int, node_id: int = 0) -> bytes:
+    """The data of an NMT frame (COB-ID `NMT_ID`); node 0 addresses every node."""
+    return bytes([command, node_id])
+
+
+def heartbeat_data(state: int) -> bytes:
+    """The one data byte of a heartbeat: the sender's NMT state."""
+    return bytes([state])
