@@ -12,7 +12,7 @@ import pytest
 
 CHILD = """
 import json, os, threading
-from rtctl.realtime import HELPER_PRIORITY, enter_realtime
+from rtctl.runtime.realtime import HELPER_PRIORITY, enter_realtime
 started, done = threading.Event(), threading.Event()
 def helper():
     started.set()
