@@ -112,6 +112,13 @@ class DesignParams:
     def __post_init__(self) -> None:
         _require_positive(self, "design")
 
+    @property
+    def check_tol(self) -> float:
+        """The tolerance of every judgement (synth, verify, install, the daemon): a strict
+        LMI passes as v <= -check_tol. A tenth of the margin synthesis imposes, so that a
+        certificate still passes once its numbers are rounded into the gain file."""
+        return self.lmi_margin / 10
+
 
 @dataclass(frozen=True)
 class BusParams:

@@ -103,7 +103,7 @@ def cmd_gains_synth(args: argparse.Namespace) -> int:
                 "wall_s": d.wall_s, "solve_s": d.solve_s},
     )
     rate = cfg.control.rate_hz
-    j = judge(model, gain, rate, cfg.control.torque_limit_Nm, cfg.design.lmi_margin / 10)
+    j = judge(model, gain, rate, cfg.control.torque_limit_Nm, cfg.design.check_tol)
     if not j.report.passed:
         print(format_judgement(j))
         failed = "; ".join(c.name for c in j.report.failed())
@@ -136,7 +136,7 @@ def cmd_gains_verify(args: argparse.Namespace) -> int:
     est = EstimatorSpec(cfg.estimator.kind, cfg.estimator.cutoff_hz)
     if not args.json:
         print(f"{source}: {gain.id}  K = " + str(np.round(gain.K, 4).tolist()))
-    j = judge(model, gain, rate, torque, cfg.design.lmi_margin / 10,
+    j = judge(model, gain, rate, torque, cfg.design.check_tol,
               with_margin=not args.no_margin, est=est)
     if args.json:
         print(json.dumps({"passed": j.report.passed,
@@ -233,7 +233,7 @@ def install_offline(args: argparse.Namespace) -> int:
     gain = gains.load(args.file)
     est = EstimatorSpec(cfg.estimator.kind, cfg.estimator.cutoff_hz)
     j = judge(model, gain, cfg.control.rate_hz, cfg.control.torque_limit_Nm,
-              cfg.design.lmi_margin / 10, with_margin=False, est=est)
+              cfg.design.check_tol, with_margin=False, est=est)
     if not j.report.passed:
         print(format_judgement(j), file=sys.stderr)
         print(f"rtctl: {args.file} refused at {cfg.control.rate_hz:g} Hz; the store is "

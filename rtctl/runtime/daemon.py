@@ -192,7 +192,7 @@ class Daemon:
         """Start-up only (no loop yet): the same checks the install subprocess runs."""
         check_shape(self.model, gain.K, gain.name or "gain")
         j = judge(self.model, gain, self.rate, self.cfg.control.torque_limit_Nm,
-                  self.cfg.design.lmi_margin / 10, with_margin=False, est=self.est)
+                  self.cfg.design.check_tol, with_margin=False, est=self.est)
         if not j.report.passed:
             raise GainsRefusedError(f"gains {gain.id} refused at {self.rate:g} Hz: "
                                + "; ".join(c.name for c in j.report.failed())
