@@ -5,7 +5,6 @@ PDO map checks, and a watch on the device's heartbeat and EMCY.
 from __future__ import annotations
 
 import functools
-import threading
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -74,13 +73,6 @@ def out_of_range(eds: str, label: str, settings: Iterable[Setting]) -> list[str]
     return problems
 
 
-@dataclass(frozen=True)
-class Emcy:
-    code: int
-    register: int
-    at: float
-
-
 class DeviceWatch:
     """Heartbeat and EMCY of one device, written by canopen's thread, read by the loop.
 
@@ -90,23 +82,17 @@ class DeviceWatch:
 
     def __init__(self, node: canopen.RemoteNode, clock: Callable[[], float]) -> None:
         self.clock = clock
-        self.last_heartbeat: float | None = None
-        self.nmt_state: int | None = None
-        self.emcy_count = 0
-        self.last_emcy: Emcy | None = None
-        self._lock = threading.Lock()
+        self.last_heartbeat: float | None = None  # s on `clock`
+        self.emcy_count = 0  # written by canopen's thread alone
         node.nmt.add_heartbeat_callback(self._on_heartbeat)
         node.emcy.add_callback(self._on_emcy)
 
     def _on_heartbeat(self, state: int) -> None:
         self.last_heartbeat = self.clock()
-        self.nmt_state = state
 
     def _on_emcy(self, err: canopen.emcy.EmcyError) -> None:
-        with self._lock:
-            self.last_emcy = Emcy(err.code, err.register, self.clock())
-            if err.code != 0:  # 0x0000 is "error reset", not an error
-                self.emcy_count += 1
+        if err.code != 0:  # 0x0000 is "error reset", not an error
+            self.emcy_count += 1
 
 
 class Device:

@@ -206,7 +206,6 @@ class ControlLoop:
         self._torque_actual = 0.0
         self._late_streak = 0
         self._skipped_now = False
-        self._last_cw = 0
 
     # -- clock -----------------------------------------------------------------------------
     def now(self) -> float:
@@ -434,7 +433,6 @@ class ControlLoop:
     # -- write -----------------------------------------------------------------------------
     def _write(self, cw: int, torque_Nm: float, k: int) -> None:
         cia402.RPDO.pack_into(self._rpdo.data, 0, cw, self.units.torque_per_mille(torque_Nm))
-        self._last_cw = cw
         self.bus.send(self._rpdo)
         if k % self.heartbeat_every == 0:
             self.bus.send(self._heartbeat)
