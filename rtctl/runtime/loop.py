@@ -125,6 +125,9 @@ class CycleStats:
         self.crossed = 0  # replies used in a later cycle than their SYNC's
         self.discarded = 0  # replies never used: superseded by a newer one, or duplicates
         self.skipped = 0  # deadlines lost to a stall longer than a period
+        # Since the last stats_line: O(1) on the loop thread, where the watchdog's line is
+        # made (a percentile over the window costs ~1.5 ms there).
+        self.worst_wake_us = 0.0
 
     def percentiles(self) -> dict[str, dict[str, float]]:
         n = min(self.cycles, STATS_WINDOW)
@@ -450,6 +453,7 @@ class ControlLoop:
         wake_us, tpdo_us = wake_error * 1e6, (t_last - t_sync) * 1e6
         compute_us, send_us = (t_update - t_read) * 1e6, (t_sent - t_update) * 1e6
         st.arrays["wake_error_us"][i] = wake_us
+        st.worst_wake_us = max(st.worst_wake_us, wake_us)
         st.arrays["sync_to_tpdo_us"][i] = tpdo_us
         st.arrays["compute_us"][i] = compute_us
         st.arrays["send_us"][i] = send_us
@@ -538,14 +542,13 @@ class ControlLoop:
 
 
 def stats_line(loop: ControlLoop) -> str:
-    """One line for a live view: mode, state, torque, loop figures."""
+    """One line for a live view or the watchdog's STATUS=: mode, state, torque, and the
+    loop's figures, with the worst wake-up error since the previous line."""
     s = loop.slots
     st = loop.stats
-    n = min(st.cycles, STATS_WINDOW)
-    wake = loop.stats.arrays["wake_error_us"][:n]
-    p99 = float(np.percentile(wake, 99)) if n else math.nan
+    worst, st.worst_wake_us = st.worst_wake_us, 0.0
     return (f"t={loop.k * loop.period:7.2f} s  {loop.sup.mode.name:8s} x_c={s.xc:+.4f} m "
             f"theta={s.theta:+.4f} rad  tau={loop.sup.torque_Nm:+6.2f} N*m  "
-            f"x'Px={s.xPx:5.2f}  wake p99={p99:6.0f} us  late={st.late} "
+            f"x'Px={s.xPx:5.2f}  wake max={worst:6.0f} us  late={st.late} "
             f"missing={st.drive_missing}/{st.encoder_missing} crossed={st.crossed} "
             f"discarded={st.discarded}")

@@ -194,7 +194,7 @@ def test_it_runs_armed_with_the_watchdog_fed_from_the_loop(service):
     assert cia402.power_state(service["drive_running"]["statusword"]) == "OPERATION ENABLED"
     print(f"STATUS= with the loop's ping: {service['watchdog_status']!r}")
     # The loop's STATUS= comes with every WATCHDOG=1: it is the loop's line, not start-up's.
-    assert "RUNNING" in service["watchdog_status"] and "wake p99=" in service["watchdog_status"]
+    assert "RUNNING" in service["watchdog_status"] and "wake max=" in service["watchdog_status"]
 
 
 def test_systemctl_stop_is_a_controlled_stop_and_the_drive_ends_disabled(service):

@@ -30,7 +30,7 @@ from drivers.canopen_ids import SYNC_ID
 from drivers.units import Units
 from rtctl.config import SupervisorParams
 from rtctl.runtime.estimator import Estimator
-from rtctl.runtime.loop import ActiveGains, ControlLoop
+from rtctl.runtime.loop import ActiveGains, ControlLoop, stats_line
 from rtctl.runtime.supervisor import Cause, Mode, Request, Supervisor
 from rtctl.telemetry.ring import Ring, RingWriter
 
@@ -189,3 +189,20 @@ def test_on_the_host_clock_each_reply_is_read_at_its_own_syncs_time(script, coun
     assert not faults and loop.sup.mode == Mode.RUNNING, f"tripped: {faults[:3]}; {host}"
     if counter is not None:
         assert getattr(st, counter) > 0, f"the script moved no {counter} counter; {host}"
+
+
+def test_the_status_line_gives_the_worst_wake_up_since_the_previous_line():
+    # The watchdog makes this line on the loop thread: a running maximum, not a percentile.
+    ring = Ring.create(capacity=1 << 10)
+    loop = make_loop(f"scripted-{uuid.uuid4().hex[:8]}", ring)
+    try:
+        loop.t0 = time.monotonic()
+        for _ in range(10):
+            loop.cycle()
+    finally:
+        loop.bus.shutdown()
+        ring.close()
+    worst = loop.stats.arrays["wake_error_us"][:loop.stats.cycles].max()
+    first, second = stats_line(loop), stats_line(loop)
+    assert f"wake max={worst:6.0f} us" in first, first
+    assert f"wake max={0.0:6.0f} us" in second, second
