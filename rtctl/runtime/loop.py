@@ -396,14 +396,8 @@ class ControlLoop:
         K, P = g.K, g.P
         u = K[0] * x[0] + K[1] * x[1] + K[2] * x[2] + K[3] * x[3]
         if not (got_drive and got_encoder):
-            # No whole fresh state, no torque this cycle. A moving cart with a frozen stick
-            # is the cart's loop alone, which K makes unstable (x1.35 a cycle: ten misses ran
-            # the cart into the soft limit); holding the last torque instead saturated at the
-            # limit when the readings came back (random bursts of one device's misses in
-            # lockstep: 4 of 4 runs balanced with zero, 3 with the hold, 1 with the half
-            # state). With both missing, K x̂ again is an old torque with its quantization
-            # chatter: a -2.4 N*m peak held over 9 cycles of an in-process stall moved the
-            # cart 5 mm and tripped SOFT_TRACK. Past stale_cycles the supervisor stops the drive.
+            # No whole fresh state, no torque: a half state or a held torque does worse
+            # (DESIGN.md §3 has the runs); past stale_cycles the supervisor stops the drive.
             u = 0.0
         xPx = 0.0
         for i in range(4):
