@@ -151,6 +151,14 @@ class CycleStats:
 
 
 class ControlLoop:
+    """The 1 kHz cycle (DESIGN.md §3): SYNC, read the two TPDOs, update, write the RPDO.
+
+    Times are plant time (s) except where named wall: a loop slowed `slowdown` times waits
+    `wall_period` = slowdown / rate_hz s of wall time per cycle. Torque is N*m, positions
+    m and rad; `units` turns counts and per-mille into them. Other threads talk to it only
+    through `request` (answered at a cycle boundary) and read `stats` and `slots`.
+    """
+
     def __init__(self, *, bus: can.BusABC, rate_hz: float, units: Units, gains: ActiveGains,
                  estimator: Estimator, supervisor: Supervisor, ring: RingWriter,
                  drive_id: int, encoder_id: int, master_id: int, heartbeat_ms: int,

@@ -99,7 +99,15 @@ class Slots:
 
 
 class Supervisor:
-    ARM_TIMEOUT_CYCLES = 500
+    """The mode machine and the interlocks (DESIGN.md §5), updated once a cycle by the loop.
+
+    `update` reads the cycle's Slots (positions m and rad, speeds m/s and rad/s, x'Px, the
+    statusword, the control law's torque `u` in N*m) and sets `mode`, `cause`, the CiA 402
+    `target` and `torque_Nm`: the torque to send, clamped to ±torque_limit_Nm, zero unless
+    RUNNING. Streaks count cycles of `period_s` (s of plant time).
+    """
+
+    ARM_TIMEOUT_CYCLES = 500  # ARMED this long with the drive not enabled: DRIVE_NOT_ENABLED
 
     def __init__(self, params: SupervisorParams, period_s: float, torque_limit_Nm: float
                  ) -> None:

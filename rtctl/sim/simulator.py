@@ -76,6 +76,14 @@ class _Channel:
 
 
 class Simulator:
+    """The rig without hardware: the paper's nonlinear cart and stick (`Physics`) behind a
+    simulated CiA 402 drive and CiA 406 encoder on a python-can bus.
+
+    In lockstep each SYNC advances the plant one period (1 / rate_hz s); in real time the
+    plant follows the wall clock, slowed `slowdown` times, sampled at each SYNC's timestamp.
+    Faults (`Step`s of a scenario, or `inject`) act on the devices and the readings.
+    """
+
     def __init__(self, cfg: RigConfig, bus: can.BusABC, *, lockstep: bool = False,
                  rate_hz: float | None = None, scenario: Iterable[Step] = (),
                  slowdown: float = 1.0, x0: Iterable[float] | None = None,
