@@ -2,8 +2,10 @@
 
 The writer never blocks, locks or allocates: it packs a record into its slot with a
 precompiled struct and publishes it by sequence number. A slot carries its own sequence
-number, written after the data, so a reader that copies a slot and finds another number
-there knows the writer lapped it: that record is lost, counted, never half-read.
+number, a seqlock: 0 while the slot is written, its number once the data is in. A reader
+checks the slots' numbers before and after its copy; a slot the writer lapped or was
+writing shows another number in one of the two, and that record is lost, counted, never
+half-read.
 Layout: a 64-byte header (u64 head sequence, u32 capacity, u32 record size), then slots.
 """
 
@@ -107,7 +109,8 @@ class RingWriter:
         seq = self.seq + 1
         off = HEADER_SIZE + (seq % self.capacity) * RECORD.size
         self._seq_pack(self.buf, off, 0)  # the slot is being written
-        self._pack(self.buf, off, seq, *fields)  # data, then the slot's sequence number
+        self._pack(self.buf, off, 0, *fields)
+        self._seq_pack(self.buf, off, seq)  # after the data: the slot is whole
         self._seq_pack(self.buf, 0, seq)  # published
         self.seq = seq
 
@@ -133,10 +136,12 @@ class RingReader:
         last = head if max_records is None else min(head, first + max_records - 1)
         if last < first:
             return self.view[:0].copy()
-        idx = np.arange(first, last + 1) % cap
+        want = np.arange(first, last + 1)
+        idx = want % cap
         out = self.view[idx].copy()
-        # The writer may have lapped slots while they were copied: those are lost.
-        ok = out["seq"] == np.arange(first, last + 1)
+        # The writer may have lapped slots while they were copied, or be writing one: its
+        # number differs before (in the copy) or after (read again now). Those are lost.
+        ok = (out["seq"] == want) & (self.view["seq"][idx] == want)
         if not ok.all():
             self.lost += int((~ok).sum())
             out = out[ok]
