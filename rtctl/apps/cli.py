@@ -16,6 +16,7 @@ from rtctl import __version__
 from rtctl.config import DEFAULT_CONFIG, load_config
 from rtctl.errors import USER_ERRORS
 from rtctl.runtime import control
+from rtctl.runtime.commands import CommandName
 
 
 def _weights(text: str) -> list[float]:
@@ -168,9 +169,10 @@ def _print_reply(reply: dict) -> int:
 
 def cmd_control(args: argparse.Namespace) -> int:
     """status / arm / stop / reset over the control socket."""
-    request = {"cmd": args.command, **({"percentiles": True} if args.command == "status" else {})}
+    request = {"cmd": args.command,
+               **({"percentiles": True} if args.command == CommandName.STATUS else {})}
     reply = control.call(_socket(args), request)
-    if args.command == "status" and reply.get("ok"):
+    if args.command == CommandName.STATUS and reply.get("ok"):
         if args.json:
             print(json.dumps(reply, indent=2))
             return 0
@@ -212,7 +214,7 @@ def cmd_gains_install(args: argparse.Namespace) -> int:
     if args.offline:
         return install_offline(args)
     text = read_stream(sys.stdin.buffer) if str(args.file) == "-" else read_text(args.file)
-    reply = control.call(_socket(args), {"cmd": "gains_install", "file": text,
+    reply = control.call(_socket(args), {"cmd": CommandName.GAINS_INSTALL, "file": text,
                                          "name": str(args.file)}, timeout=args.timeout_s)
     if reply.get("ok"):
         print(f"installed as version {reply['version']}: {reply['message']}")
@@ -247,7 +249,7 @@ def install_offline(args: argparse.Namespace) -> int:
 
 
 def cmd_gains_list(args: argparse.Namespace) -> int:
-    reply = control.call(_socket(args), {"cmd": "gains_list"})
+    reply = control.call(_socket(args), {"cmd": CommandName.GAINS_LIST})
     if not reply.get("ok"):
         return _print_reply(reply)
     for v in reply["versions"]:
@@ -257,7 +259,7 @@ def cmd_gains_list(args: argparse.Namespace) -> int:
 
 
 def cmd_gains_rollback(args: argparse.Namespace) -> int:
-    reply = control.call(_socket(args), {"cmd": "gains_rollback"}, timeout=180)
+    reply = control.call(_socket(args), {"cmd": CommandName.GAINS_ROLLBACK}, timeout=180)
     if reply.get("ok"):
         print(f"rolled back to version {reply['version']}: {reply['message']}")
         return 0
@@ -386,14 +388,15 @@ def build_parser() -> argparse.ArgumentParser:
     _add_socket(rb)
     rb.set_defaults(func=cmd_gains_rollback)
 
-    for name, text in (("status", "mode, fault, gains, state and loop figures of the daemon"),
-                       ("arm", "enable the drive at zero torque; balance once x'Px <= 1"),
-                       ("stop", "controlled stop: zero torque, drive disabled, IDLE"),
-                       ("reset", "clear a latched fault (refused while its cause persists)")):
+    for name, text in (
+            (CommandName.STATUS, "mode, fault, gains, state and loop figures of the daemon"),
+            (CommandName.ARM, "enable the drive at zero torque; balance once x'Px <= 1"),
+            (CommandName.STOP, "controlled stop: zero torque, drive disabled, IDLE"),
+            (CommandName.RESET, "clear a latched fault (refused while its cause persists)")):
         c = sub.add_parser(name, help=text, description=text)
         _add_config(c)
         _add_socket(c)
-        if name == "status":
+        if name == CommandName.STATUS:
             c.add_argument("--json", action="store_true", help="the raw status object")
         c.set_defaults(func=cmd_control)
 

@@ -22,6 +22,7 @@ import can
 import numpy as np
 
 from rtctl.config import configs_dir, load_config
+from rtctl.runtime.commands import CommandName
 from rtctl.runtime.daemon import Daemon
 from rtctl.runtime.loop import ControlLoop, stats_line
 from rtctl.runtime.service import GIL_SWITCH_INTERVAL_S
@@ -137,7 +138,7 @@ def run_demo(seconds: float, gains: Path | None, realtime: bool, quiet: bool = F
               f"{daemon.socket_path}")
         runner = threading.Thread(target=daemon.run, args=(stop, cycles + 400), daemon=True)
         runner.start()
-        print("arm: " + loop.request("arm", timeout=10).get("message", "refused"))
+        print("arm: " + loop.request(CommandName.ARM, timeout=10).get("message", "refused"))
         tty = sys.stdout.isatty()
         next_print = time.monotonic()
         while runner.is_alive() and loop.k < cycles:

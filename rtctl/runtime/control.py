@@ -36,10 +36,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from rtctl.design.gain_text import MAX_FILE_BYTES
 from rtctl.errors import USER_ERRORS, RtctlError
+from rtctl.runtime.commands import SOCKET_COMMANDS, CommandName
 
 log = logging.getLogger("rtctl")
 
@@ -54,7 +53,6 @@ DEFAULT_DEADLINE_S = 5.0  # for a request that names no deadline of its own
 MAX_DEADLINE_S = 600.0  # further ahead is not this host's CLOCK_MONOTONIC
 SELECT_TIMEOUT_S = 0.25
 REPLY_GRACE_S = 0.5  # the client waits this long past its deadline for the answer to travel
-COMMANDS = ("status", "arm", "stop", "reset", "gains_install", "gains_list", "gains_rollback")
 
 # Bracket depth steps as int8 (+1 opens, -1 closes); every other byte is deleted.
 _STEPS = bytes.maketrans(b"[{]}", b"\x01\x01\xff\xff")
@@ -70,6 +68,7 @@ Handler = Callable[[dict[str, Any]], dict[str, Any]]
 
 def nesting_depth(data: bytes) -> int:
     """The deepest bracket nesting of a JSON text, brackets inside strings not counted."""
+    import numpy as np  # the server's (the daemon has it loaded); `rtctl status` never waits for it
     # Escapes gone (backslash pairs first, as a parser reads them), every quote is a real one.
     plain = data.replace(b"\\\\", b"").replace(b'\\"', b"")
     outside = b"".join(plain.split(b'"')[::2])  # the even pieces lie outside strings
@@ -88,8 +87,8 @@ def parse_request(data: bytes, now_s: float) -> dict[str, Any]:
         request = json.loads(data.decode("utf-8"))
     except (ValueError, RecursionError) as exc:  # JSONDecodeError, UnicodeDecodeError, digits
         raise ControlError(f"request is not one JSON object per line: {exc}") from None
-    if not isinstance(request, dict) or request.get("cmd") not in COMMANDS:
-        raise ControlError(f"request needs \"cmd\" in {list(COMMANDS)}")
+    if not isinstance(request, dict) or request.get("cmd") not in SOCKET_COMMANDS:
+        raise ControlError(f"request needs \"cmd\" in {[str(c) for c in SOCKET_COMMANDS]}")
     if not isinstance(request.get("percentiles", False), bool):
         raise ControlError("\"percentiles\" must be true or false (status: the loop's timing "
                            "percentiles too)")
@@ -297,13 +296,13 @@ class ControlServer:
         except ControlError as exc:
             self._reply(sel, conn, {"ok": False, "error": str(exc)})
             return
-        if request["cmd"] != "stop" and self._in_flight >= MAX_IN_FLIGHT:
+        if request["cmd"] != CommandName.STOP and self._in_flight >= MAX_IN_FLIGHT:
             self._reply(sel, conn, {"ok": False, "error": f"busy: {MAX_IN_FLIGHT} requests "
                                     "are being answered; not carried out"})
             return
         conn.state = "answering"
         sel.unregister(conn.sock)
-        counted = request["cmd"] != "stop"
+        counted = request["cmd"] != CommandName.STOP
         self._in_flight += counted
         threading.Thread(target=self._answer, args=(conn, request, counted), daemon=True,
                          name=f"rtctl-control-{request['cmd']}").start()

@@ -47,6 +47,7 @@ from rtctl.design.gains import GainFile
 from rtctl.design.plant import polytope
 from rtctl.design.workflow import check_shape, format_judgement, judge
 from rtctl.errors import RtctlError
+from rtctl.runtime.commands import LOOP_COMMANDS, CommandName
 from rtctl.runtime.control import ControlServer
 from rtctl.runtime.estimator import Estimator
 from rtctl.runtime.gain_store import GainStore, StoredGain
@@ -57,7 +58,6 @@ from rtctl.telemetry.process import TelemetryProcess
 from rtctl.telemetry.ring import Ring, RingWriter
 
 log = logging.getLogger("rtctl")
-LOOP_COMMANDS = ("status", "arm", "stop", "reset")
 VERIFY_TIMEOUT_S = 120.0
 BLAS_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 SWAP_RESERVE_S = 0.5  # of an install's deadline, kept for the swap after the verification
@@ -270,7 +270,7 @@ class Daemon:
                 return {"ok": False, "error": f"{cmd}: its deadline passed {-left:.3f} s ago, "
                                               "before the loop could take it; not carried out"}
             reply = self.loop.request(cmd, timeout=left)
-            if cmd == "status" and reply.get("ok"):
+            if cmd == CommandName.STATUS and reply.get("ok"):
                 # In this thread, not the loop's: percentiles of arrays the loop keeps
                 # writing (a few entries may be one cycle newer; statistics do not mind).
                 # Only when asked: ~6 ms of numpy here, ~100 ms in a slowed TCG guest, for
@@ -287,7 +287,7 @@ class Daemon:
             return {"ok": False, "error": f"{cmd}: an install is in progress; nothing changed, "
                                           "try again once it has finished"}
         try:
-            if cmd == "gains_install":
+            if cmd == CommandName.GAINS_INSTALL:
                 text = request.get("file")
                 if not isinstance(text, str):
                     return {"ok": False, "error": "gains_install needs \"file\": the K.json text"}
@@ -318,7 +318,7 @@ class Daemon:
         left = deadline - time.monotonic()
         reply = ({"ok": False, "error": f"the request's deadline passed {-left:.3f} s ago "
                                         "during the verification; not swapped"} if left <= 0
-                 else self.loop.request("swap_gains", timeout=left,
+                 else self.loop.request(CommandName.SWAP_GAINS, timeout=left,
                                         gains=self._active(self.store.load(version))))
         if not reply.get("ok"):
             if added:

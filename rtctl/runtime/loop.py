@@ -38,6 +38,7 @@ from drivers.canopen_ids import (
 )
 from drivers.device import DeviceWatch
 from drivers.units import Units
+from rtctl.runtime.commands import MODE_COMMANDS, CommandName
 from rtctl.runtime.estimator import Estimator
 from rtctl.runtime.supervisor import DESCRIPTIONS, Cause, Mode, Request, Slots, Supervisor
 from rtctl.runtime.sync_pairing import NONE, ReplyCount, SyncLog
@@ -503,16 +504,16 @@ class ControlLoop:
             cmd.done.set()
 
     def _execute(self, cmd: Command) -> dict[str, Any]:
-        if cmd.name in ("arm", "stop", "reset"):
+        if cmd.name in MODE_COMMANDS:
             ok, message = self.sup.request(Request[cmd.name.upper()], self.slots)
             return {"ok": ok, "message" if ok else "error": message, "mode": self.sup.mode.name}
-        if cmd.name == "swap_gains":
+        if cmd.name == CommandName.SWAP_GAINS:
             before = self.gains
             self.gains = cmd.args["gains"]
             # Taken after this cycle's RPDO: the next cycle is the first with the new gains.
             return {"ok": True, "message": f"gains {before.id} -> {self.gains.id} from cycle "
                                            f"{self.k + 1}", "cycle": self.k + 1}
-        if cmd.name == "status":
+        if cmd.name == CommandName.STATUS:
             return {"ok": True, **self.status()}
         return {"ok": False, "error": f"unknown command {cmd.name!r}"}
 

@@ -21,6 +21,7 @@ import can
 import sdnotify
 
 from rtctl.config import load_config, with_slowdown
+from rtctl.runtime.commands import CommandName
 from rtctl.runtime.control import SELECT_TIMEOUT_S
 from rtctl.runtime.daemon import Daemon
 from rtctl.runtime.loop import ControlLoop, stats_line
@@ -99,7 +100,7 @@ def run_daemon(args: argparse.Namespace) -> int:
         if args.arm:
             def arm() -> None:  # once the loop runs: real-time set-up can take seconds
                 loop.started.wait()
-                log.info("event=arm reply=%s", loop.request("arm", timeout=10))
+                log.info("event=arm reply=%s", loop.request(CommandName.ARM, timeout=10))
             threading.Thread(target=arm, daemon=True).start()
         daemon.run(stop, whole_process=True)
     finally:

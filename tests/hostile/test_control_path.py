@@ -17,8 +17,8 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from rtctl.runtime import control
+from rtctl.runtime.commands import SOCKET_COMMANDS
 from rtctl.runtime.control import (
-    COMMANDS,
     MAX_CONNECTIONS,
     MAX_IN_FLIGHT,
     ControlError,
@@ -349,14 +349,14 @@ def test_random_bytes_get_one_json_refusal_and_status_still_answers(live_rig, da
 @attack
 @given(doc=json_values)
 def test_random_json_documents_get_one_json_refusal_and_status_still_answers(live_rig, doc):
-    assume(not (isinstance(doc, dict) and doc.get("cmd") in COMMANDS))
+    assume(not (isinstance(doc, dict) and doc.get("cmd") in SOCKET_COMMANDS))
     path = live_rig.daemon.socket_path
     refusal(exchange(path, json.dumps(doc).encode() + b"\n"))
     status_ok(path)
 
 
 @attack
-@given(cmd=st.sampled_from(COMMANDS), deadline=bad_deadlines, extra=json_values)
+@given(cmd=st.sampled_from(SOCKET_COMMANDS), deadline=bad_deadlines, extra=json_values)
 def test_known_commands_with_bad_deadlines_are_refused_and_change_nothing(live_rig, cmd,
                                                                           deadline, extra):
     path = live_rig.daemon.socket_path

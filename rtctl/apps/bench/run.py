@@ -21,6 +21,7 @@ import numpy as np
 
 from drivers.bus import CYCLE_FRAMES, bits_per_cycle
 from rtctl.config import RigConfig, configs_dir, load_config
+from rtctl.runtime.commands import CommandName
 from rtctl.runtime.daemon import Daemon
 from rtctl.sim.simulator import Simulator
 from rtctl.telemetry.ring import Ring, RingReader, RingWriter
@@ -73,7 +74,7 @@ def run_loop(seconds: float, rate_hz: float = 1000.0, telemetry: bool = False,
         wall0 = time.monotonic()
         th.start()
         if arm:
-            loop.request("arm", timeout=10)
+            loop.request(CommandName.ARM, timeout=10)
         th.join()
         cpu = (time.process_time() - cpu0) / (time.monotonic() - wall0)
         recs = RingReader(daemon.ring).read()
