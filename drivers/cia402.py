@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
+from enum import StrEnum
 
 import canopen
 
@@ -40,18 +41,61 @@ SW_FAULT = 0x0008
 DISABLED, ENABLED, QUICK_STOP, DISABLE_NOW, FAULT_RESET = range(5)
 
 
-def power_state(sw: int) -> str:
+class PowerState(StrEnum):
+    """The CiA 402 power states, as the standard names them."""
+
+    NOT_READY = "NOT READY TO SWITCH ON"
+    SWITCH_ON_DISABLED = "SWITCH ON DISABLED"
+    READY = "READY TO SWITCH ON"
+    SWITCHED_ON = "SWITCHED ON"
+    ENABLED = "OPERATION ENABLED"
+    QUICK_STOP = "QUICK STOP ACTIVE"
+    FAULT_REACTION = "FAULT REACTION ACTIVE"
+    FAULT = "FAULT"
+    UNKNOWN = "UNKNOWN"  # a statusword of no state: the master's reading only
+
+
+# The CiA 402 table, one for the master and the simulated drive: each state's statusword
+# bits 0-6 (bit 4, voltage enabled, where the power stage is on). A drive sends these;
+# `power_state` reads them back through the standard's masks (a unit test holds the two
+# together).
+STATUS_BITS = {
+    PowerState.NOT_READY: 0x0000, PowerState.SWITCH_ON_DISABLED: 0x0040,
+    PowerState.READY: 0x0031, PowerState.SWITCHED_ON: 0x0033, PowerState.ENABLED: 0x0037,
+    PowerState.QUICK_STOP: 0x0017, PowerState.FAULT_REACTION: 0x001F, PowerState.FAULT: 0x0018,
+}
+
+
+def power_state(sw: int) -> PowerState:
     """The CiA 402 state a statusword reports (masks of the standard)."""
     if sw & 0x4F == 0x08:
-        return "FAULT"
+        return PowerState.FAULT
     if sw & 0x4F == 0x0F:
-        return "FAULT REACTION ACTIVE"
+        return PowerState.FAULT_REACTION
     if sw & 0x4F == 0x40:
-        return "SWITCH ON DISABLED"
+        return PowerState.SWITCH_ON_DISABLED
     if sw & 0x4F == 0x00:
-        return "NOT READY TO SWITCH ON"
-    return {0x21: "READY TO SWITCH ON", 0x23: "SWITCHED ON", 0x27: "OPERATION ENABLED",
-            0x07: "QUICK STOP ACTIVE"}.get(sw & 0x6F, "UNKNOWN")
+        return PowerState.NOT_READY
+    return {0x21: PowerState.READY, 0x23: PowerState.SWITCHED_ON, 0x27: PowerState.ENABLED,
+            0x07: PowerState.QUICK_STOP}.get(sw & 0x6F, PowerState.UNKNOWN)
+
+
+def command_of(cw: int) -> str:
+    """The device-control command a controlword carries (the drive's reading of it;
+    `controlword_toward` is the master's side)."""
+    if cw & CW_FAULT_RESET:
+        return "fault reset"
+    if cw & 0x0002 == 0:
+        return "disable voltage"
+    if cw & 0x0006 == 0x0002:
+        return "quick stop"
+    if cw & 0x000F == 0x0006:
+        return "shutdown"
+    if cw & 0x000F == 0x0007:
+        return "switch on"  # also "disable operation" from OPERATION ENABLED
+    if cw & 0x000F == 0x000F:
+        return "enable operation"
+    return "none"
 
 
 def controlword_toward(sw: int, target: int) -> int:
@@ -62,13 +106,14 @@ def controlword_toward(sw: int, target: int) -> int:
         return CW_QUICK_STOP
     state = power_state(sw)
     if target == FAULT_RESET:
-        return CW_FAULT_RESET if state == "FAULT" else CW_SHUTDOWN
+        return CW_FAULT_RESET if state == PowerState.FAULT else CW_SHUTDOWN
     if target == DISABLED:
         return CW_SHUTDOWN
     # ENABLED: shutdown → switch on → enable operation (transitions 2, 3, 4).
-    if state in ("SWITCH ON DISABLED", "NOT READY TO SWITCH ON", "FAULT", "QUICK STOP ACTIVE"):
+    if state in (PowerState.SWITCH_ON_DISABLED, PowerState.NOT_READY, PowerState.FAULT,
+                 PowerState.QUICK_STOP):
         return CW_SHUTDOWN
-    if state == "READY TO SWITCH ON":
+    if state == PowerState.READY:
         return CW_SWITCH_ON
     return CW_ENABLE
 

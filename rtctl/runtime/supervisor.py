@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from enum import IntEnum
 
 from drivers import cia402
+from drivers.cia402 import PowerState
 from rtctl.config import SupervisorParams
 
 
@@ -177,13 +178,13 @@ class Supervisor:
         elif self.mode == Mode.ARMED:
             self.target = cia402.ENABLED
             self._armed_cycles += 1
-            if state == "OPERATION ENABLED" and s.xPx <= 1.0:
+            if state == PowerState.ENABLED and s.xPx <= 1.0:
                 self.mode = Mode.RUNNING
-            elif self._armed_cycles > self.ARM_TIMEOUT_CYCLES and state != "OPERATION ENABLED":
+            elif self._armed_cycles > self.ARM_TIMEOUT_CYCLES and state != PowerState.ENABLED:
                 self._fault(Cause.DRIVE_NOT_ENABLED)
         elif self.mode == Mode.RUNNING:
             self.target = cia402.ENABLED
-            if state != "OPERATION ENABLED":
+            if state != PowerState.ENABLED:
                 self._fault(Cause.DRIVE_FAULT)
                 return
             self.torque_Nm = self._clamp(s.u)
@@ -197,7 +198,7 @@ class Supervisor:
                 self._left_streak = 0
         elif self.mode == Mode.STOPPING:
             self.target = cia402.DISABLED
-            if state != "OPERATION ENABLED":
+            if state != PowerState.ENABLED:
                 self.mode = Mode.IDLE
 
     def _clamp(self, u: float) -> float:
@@ -249,7 +250,7 @@ class Supervisor:
         # Reset: clear a drive fault first (rising edge of bit 7), then back to IDLE.
         self._reset_cycles += 1
         state = cia402.power_state(s.statusword)
-        if state in ("FAULT", "FAULT REACTION ACTIVE"):
+        if state in (PowerState.FAULT, PowerState.FAULT_REACTION):
             self.target = cia402.FAULT_RESET if self._reset_cycles % 2 else cia402.DISABLED
             return
         self._reset_cycles = 0

@@ -15,6 +15,7 @@ from collections.abc import Callable
 import canopen
 from canopen.sdo import SdoAbortedError
 
+from drivers.cia402 import MODE_CST, STATUS_BITS, PowerState, command_of
 from rtctl.sim.node import (
     EMCY_RPDO_TIMEOUT,
     EMCY_SYNC_LOST,
@@ -24,40 +25,11 @@ from rtctl.sim.node import (
 
 log = logging.getLogger("rtctl.sim")
 
-NOT_READY, SWITCH_ON_DISABLED, READY, SWITCHED_ON = "NOT READY TO SWITCH ON", \
-    "SWITCH ON DISABLED", "READY TO SWITCH ON", "SWITCHED ON"
-ENABLED, QUICK_STOP, FAULT_REACTION, FAULT = "OPERATION ENABLED", "QUICK STOP ACTIVE", \
-    "FAULT REACTION ACTIVE", "FAULT"
-
-# Statusword bits 0–6 of each state (CiA 402 table), with bit 4 voltage enabled where the
-# power stage is on; bit 9 remote is always set, bits 11 and 12 are added when they hold.
-STATUS_BITS = {
-    NOT_READY: 0x0000, SWITCH_ON_DISABLED: 0x0040, READY: 0x0031, SWITCHED_ON: 0x0033,
-    ENABLED: 0x0037, QUICK_STOP: 0x0017, FAULT_REACTION: 0x001F, FAULT: 0x0018,
-}
-SW_REMOTE, SW_INTERNAL_LIMIT, SW_TARGET_FOLLOWED = 0x0200, 0x0800, 0x1000
-MODE_CST = 10
+SW_REMOTE, SW_INTERNAL_LIMIT, SW_TARGET_FOLLOWED = 0x0200, 0x0800, 0x1000  # bits 9, 11, 12
 
 # Abort connection option code 0x6007.
 ABORT_NONE, ABORT_FAULT, ABORT_DISABLE_VOLTAGE, ABORT_QUICK_STOP = 0, 1, 2, 3
 ERR_REG_GENERIC, ERR_REG_CURRENT, ERR_REG_COMMUNICATION = 0x01, 0x02, 0x10
-
-
-def command_of(cw: int) -> str:
-    """Decode a controlword into its CiA 402 device-control command."""
-    if cw & 0x0080:
-        return "fault reset"
-    if cw & 0x0002 == 0:
-        return "disable voltage"
-    if cw & 0x0006 == 0x0002:
-        return "quick stop"
-    if cw & 0x000F == 0x0006:
-        return "shutdown"
-    if cw & 0x000F == 0x0007:
-        return "switch on"  # also "disable operation" from OPERATION ENABLED
-    if cw & 0x000F == 0x000F:
-        return "enable operation"
-    return "none"
 
 
 class SimDrive(SimNode):
@@ -70,7 +42,7 @@ class SimDrive(SimNode):
 
     def on_reset(self, application: bool) -> None:
         if application:
-            self.power = SWITCH_ON_DISABLED  # NOT READY passes at once (transition 1)
+            self.power = PowerState.SWITCH_ON_DISABLED  # NOT READY passes at once (transition 1)
             self._last_cw = 0
             self._target_pm = 0
             self.fault_cause_active = False
@@ -86,7 +58,7 @@ class SimDrive(SimNode):
 
     def torque_Nm(self) -> float:
         """The torque the drive applies now: target clamped to 0x6072, zero unless enabled."""
-        if self.power != ENABLED or self.get(0x6060) != MODE_CST:
+        if self.power != PowerState.ENABLED or self.get(0x6060) != MODE_CST:
             self.clamped = False
             return 0.0
         limit = self.get(0x6072)
@@ -96,7 +68,7 @@ class SimDrive(SimNode):
 
     def statusword(self) -> int:
         sw = STATUS_BITS[self.power] | SW_REMOTE
-        if self.power == ENABLED:
+        if self.power == PowerState.ENABLED:
             sw |= SW_TARGET_FOLLOWED
             if self.clamped:
                 sw |= SW_INTERNAL_LIMIT
@@ -119,7 +91,7 @@ class SimDrive(SimNode):
         if state != self.power:
             log.info("drive node %d CiA 402 %s -> %s (%s)", self.id, self.power, state, why)
             self.power = state
-            if state == ENABLED:  # a fresh enable re-arms the connection watch
+            if state == PowerState.ENABLED:  # a fresh enable re-arms the connection watch
                 self._lost_reported = False
 
     def controlword(self, cw: int) -> None:
@@ -128,27 +100,30 @@ class SimDrive(SimNode):
         rising_reset = bool(cw & 0x80) and not self._last_cw & 0x80
         self._last_cw = cw
         p = self.power
-        if p == FAULT:
+        if p == PowerState.FAULT:
             if rising_reset and not self.fault_cause_active:
                 self.set(0x603F, 0, 0)
                 self.send_emcy(0x0000, 0)
-                self._set_power(SWITCH_ON_DISABLED, "fault reset")
+                self._set_power(PowerState.SWITCH_ON_DISABLED, "fault reset")
             return
-        if p == FAULT_REACTION:
+        if p == PowerState.FAULT_REACTION:
             return
-        if cmd == "disable voltage" and p in (READY, SWITCHED_ON, ENABLED, QUICK_STOP):
-            self._set_power(SWITCH_ON_DISABLED, "disable voltage")
+        if cmd == "disable voltage" and p in (PowerState.READY, PowerState.SWITCHED_ON,
+                                              PowerState.ENABLED, PowerState.QUICK_STOP):
+            self._set_power(PowerState.SWITCH_ON_DISABLED, "disable voltage")
         elif cmd == "quick stop":
-            if p == ENABLED:
-                self._set_power(QUICK_STOP, "quick stop")
-            elif p in (READY, SWITCHED_ON):
-                self._set_power(SWITCH_ON_DISABLED, "quick stop")
-        elif cmd == "shutdown" and p in (SWITCH_ON_DISABLED, SWITCHED_ON, ENABLED):
-            self._set_power(READY, "shutdown")
-        elif cmd == "switch on" and p in (READY, ENABLED):
-            self._set_power(SWITCHED_ON, "switch on" if p == READY else "disable operation")
-        elif cmd == "enable operation" and p == SWITCHED_ON:
-            self._set_power(ENABLED, "enable operation")
+            if p == PowerState.ENABLED:
+                self._set_power(PowerState.QUICK_STOP, "quick stop")
+            elif p in (PowerState.READY, PowerState.SWITCHED_ON):
+                self._set_power(PowerState.SWITCH_ON_DISABLED, "quick stop")
+        elif cmd == "shutdown" and p in (PowerState.SWITCH_ON_DISABLED, PowerState.SWITCHED_ON,
+                                         PowerState.ENABLED):
+            self._set_power(PowerState.READY, "shutdown")
+        elif cmd == "switch on" and p in (PowerState.READY, PowerState.ENABLED):
+            self._set_power(PowerState.SWITCHED_ON,
+                            "switch on" if p == PowerState.READY else "disable operation")
+        elif cmd == "enable operation" and p == PowerState.SWITCHED_ON:
+            self._set_power(PowerState.ENABLED, "enable operation")
 
     def on_sdo_write(self, index: int, sub: int, value: int) -> None:
         if index == 0x6060 and value not in (0, MODE_CST):
@@ -181,13 +156,13 @@ class SimDrive(SimNode):
     def tick(self) -> None:
         super().tick()
         now = self.clock()
-        if self.power == QUICK_STOP and self.get(0x605A) in (0, 1, 2, 3, 4):
-            self._set_power(SWITCH_ON_DISABLED, "quick stop complete, torque zero")
-        if self.power == FAULT_REACTION:
-            self._set_power(FAULT, "fault reaction complete, torque zero")
+        if self.power == PowerState.QUICK_STOP and self.get(0x605A) in (0, 1, 2, 3, 4):
+            self._set_power(PowerState.SWITCH_ON_DISABLED, "quick stop complete, torque zero")
+        if self.power == PowerState.FAULT_REACTION:
+            self._set_power(PowerState.FAULT, "fault reaction complete, torque zero")
         deadline_ms = self.get(0x1400, 5)
         if (deadline_ms and self.state == OPERATIONAL and not self._lost_reported
-                and self.power in (SWITCHED_ON, ENABLED)):
+                and self.power in (PowerState.SWITCHED_ON, PowerState.ENABLED)):
             limit = deadline_ms / 1000.0
             if self._last_sync is not None and now - self._last_sync > limit:
                 self.on_connection_lost("SYNC", EMCY_SYNC_LOST)
@@ -201,17 +176,18 @@ class SimDrive(SimNode):
         self.send_emcy(emcy_code, ERR_REG_GENERIC | ERR_REG_COMMUNICATION)
         if option == ABORT_FAULT:
             self.fault(emcy_code, send=False)
-        elif option == ABORT_DISABLE_VOLTAGE and self.power != SWITCH_ON_DISABLED:
-            self._set_power(SWITCH_ON_DISABLED, f"{what} lost: disable voltage")
-        elif option == ABORT_QUICK_STOP and self.power == ENABLED:
-            self._set_power(QUICK_STOP, f"{what} lost: quick stop")
-        elif option == ABORT_QUICK_STOP and self.power in (READY, SWITCHED_ON):
-            self._set_power(SWITCH_ON_DISABLED, f"{what} lost")
+        elif option == ABORT_DISABLE_VOLTAGE and self.power != PowerState.SWITCH_ON_DISABLED:
+            self._set_power(PowerState.SWITCH_ON_DISABLED, f"{what} lost: disable voltage")
+        elif option == ABORT_QUICK_STOP and self.power == PowerState.ENABLED:
+            self._set_power(PowerState.QUICK_STOP, f"{what} lost: quick stop")
+        elif option == ABORT_QUICK_STOP and self.power in (PowerState.READY,
+                                                            PowerState.SWITCHED_ON):
+            self._set_power(PowerState.SWITCH_ON_DISABLED, f"{what} lost")
 
     def fault(self, code: int, register: int = ERR_REG_GENERIC, send: bool = True) -> None:
         """A drive fault: FAULT REACTION ACTIVE → FAULT, 0x603F = code, EMCY."""
         self.set(0x603F, 0, code)
         if send:
             self.send_emcy(code, register)
-        if self.power not in (FAULT, FAULT_REACTION):
-            self._set_power(FAULT_REACTION, f"fault 0x{code:04X}")
+        if self.power not in (PowerState.FAULT, PowerState.FAULT_REACTION):
+            self._set_power(PowerState.FAULT_REACTION, f"fault 0x{code:04X}")

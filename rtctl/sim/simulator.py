@@ -25,6 +25,7 @@ import can
 import canopen
 import numpy as np
 
+from drivers.cia402 import PowerState
 from rtctl.config import RigConfig
 from rtctl.sim.drive import SimDrive
 from rtctl.sim.encoder import SimEncoder
@@ -236,7 +237,7 @@ class Simulator:
 
     def _motor_torque(self) -> float:
         """The drive's torque when enabled; its dynamic brake when the power stage is off."""
-        if self.drive.power == "OPERATION ENABLED":
+        if self.drive.power == PowerState.ENABLED:
             return self.drive.torque_Nm()
         p = self.physics.plant
         motor_radps = self.physics.x[1] * 2 * math.pi / p.ballscrew_pitch_m_per_rev
@@ -244,7 +245,7 @@ class Simulator:
 
     def _holding(self, t: float) -> bool:
         """While held, nothing moves; the first OPERATION ENABLED lets go of the stick."""
-        if self.held and self.drive.power == "OPERATION ENABLED":
+        if self.held and self.drive.power == PowerState.ENABLED:
             self.held = False
             self._t_release = t - self.physics.t_s  # plant time goes on from where it stood
             self._event("stick released: the drive is enabled")

@@ -29,6 +29,27 @@ def test_power_state_from_statusword(sw, state):
     assert cia402.power_state(sw) == state
 
 
+@pytest.mark.parametrize("state", list(cia402.STATUS_BITS))
+def test_the_master_reads_each_state_the_simulated_drive_sends(state):
+    # One table: what the drive sends (its bits 0-6, plus remote, internal limit and target
+    # followed as the simulator adds them) reads back as that state.
+    for extra in (0x0000, 0x0200, 0x1A00):
+        assert cia402.power_state(cia402.STATUS_BITS[state] | extra) == state
+
+
+def test_the_drive_reads_each_controlword_the_master_sends():
+    toward = {cia402.DISABLED: "shutdown", cia402.QUICK_STOP: "quick stop",
+              cia402.DISABLE_NOW: "disable voltage"}
+    for target, command in toward.items():
+        assert cia402.command_of(cia402.controlword_toward(0x1237, target)) == command
+    enable = [cia402.command_of(cia402.controlword_toward(cia402.STATUS_BITS[s], cia402.ENABLED))
+              for s in (cia402.PowerState.SWITCH_ON_DISABLED, cia402.PowerState.READY,
+                        cia402.PowerState.SWITCHED_ON)]
+    assert enable == ["shutdown", "switch on", "enable operation"]
+    assert cia402.command_of(cia402.controlword_toward(0x0218, cia402.FAULT_RESET)) == \
+        "fault reset"
+
+
 def test_enable_sequence_and_reactions():
     seq = [cia402.controlword_toward(sw, cia402.ENABLED) for sw in (0x0250, 0x0231, 0x0233,
                                                                       0x1237)]
