@@ -1,5 +1,6 @@
 """CiA 301's predefined connection set and NMT codes: the COB-ID of each service of a node
-and the bytes of NMT frames, in one place for the master's loop, daemon and drivers.
+and the bytes of NMT frames, in one place for the master's loop, daemon and drivers, and
+for the simulated devices.
 
 Only the functions' results appear on the bus: the loop computes its COB-IDs once, at
 construction, and compares plain ints on its hot path.
@@ -33,8 +34,11 @@ def heartbeat_id(node_id: int) -> int:
     return 0x700 + node_id
 
 
-NMT_START, NMT_PRE_OPERATIONAL = 0x01, 0x80  # the NMT command specifiers the master sends
-STATE_OPERATIONAL = 0x05  # the NMT state the master's heartbeat reports
+# NMT command specifiers: an NMT frame's first byte.
+NMT_START, NMT_STOP, NMT_PRE_OPERATIONAL = 0x01, 0x02, 0x80
+NMT_RESET_NODE, NMT_RESET_COMMUNICATION = 0x81, 0x82
+# NMT states: a heartbeat's byte (0x00 is the boot-up message).
+STATE_INITIALISING, STATE_STOPPED, STATE_OPERATIONAL, STATE_PRE_OPERATIONAL = 0x00, 0x04, 0x05, 0x7F
 
 
 def nmt_command(command: int, node_id: int = 0) -> bytes:

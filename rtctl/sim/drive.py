@@ -15,13 +15,9 @@ from collections.abc import Callable
 import canopen
 from canopen.sdo import SdoAbortedError
 
+from drivers.canopen_ids import STATE_OPERATIONAL, rpdo1_id
 from drivers.cia402 import MODE_CST, STATUS_BITS, PowerState, command_of
-from rtctl.sim.node import (
-    EMCY_RPDO_TIMEOUT,
-    EMCY_SYNC_LOST,
-    OPERATIONAL,
-    SimNode,
-)
+from rtctl.sim.node import EMCY_RPDO_TIMEOUT, EMCY_SYNC_LOST, SimNode
 
 log = logging.getLogger("rtctl.sim")
 
@@ -37,7 +33,7 @@ class SimDrive(SimNode):
                  clock: Callable[[], float], position_counts: Callable[[], int]) -> None:
         super().__init__(network, node_id, "cia402_drive.eds", master_id, clock, "drive")
         self.position_counts = position_counts
-        self.network.subscribe(0x200 + node_id, self._on_rpdo)
+        self.network.subscribe(rpdo1_id(node_id), self._on_rpdo)
         self.on_reset(True)
 
     def on_reset(self, application: bool) -> None:
@@ -135,7 +131,7 @@ class SimDrive(SimNode):
 
     # -- bus events ------------------------------------------------------------------------
     def _on_rpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
-        if self.deaf or self.state != OPERATIONAL:
+        if self.deaf or self.state != STATE_OPERATIONAL:
             return
         self._pending = self.unpack_pdo(0x1600, bytes(data))
         self._last_rpdo = self.clock()
@@ -143,7 +139,7 @@ class SimDrive(SimNode):
     def on_sync(self) -> bytes | None:
         """SYNC: latch the last RPDO, then the TPDO payload (None when none is due)."""
         self._last_sync = self.clock()
-        if self.state != OPERATIONAL:
+        if self.state != STATE_OPERATIONAL:
             return None
         if self._pending is not None:
             values, self._pending = self._pending, None
@@ -161,7 +157,7 @@ class SimDrive(SimNode):
         if self.power == PowerState.FAULT_REACTION:
             self._set_power(PowerState.FAULT, "fault reaction complete, torque zero")
         deadline_ms = self.get(0x1400, 5)
-        if (deadline_ms and self.state == OPERATIONAL and not self._lost_reported
+        if (deadline_ms and self.state == STATE_OPERATIONAL and not self._lost_reported
                 and self.power in (PowerState.SWITCHED_ON, PowerState.ENABLED)):
             limit = deadline_ms / 1000.0
             if self._last_sync is not None and now - self._last_sync > limit:

@@ -15,16 +15,26 @@ from collections.abc import Callable
 import canopen
 from canopen.sdo import SdoAbortedError
 
+from drivers.canopen_ids import (
+    NMT_PRE_OPERATIONAL,
+    NMT_RESET_COMMUNICATION,
+    NMT_RESET_NODE,
+    NMT_START,
+    NMT_STOP,
+    STATE_INITIALISING,
+    STATE_OPERATIONAL,
+    STATE_PRE_OPERATIONAL,
+    STATE_STOPPED,
+    emcy_id,
+    heartbeat_id,
+)
 from drivers.device import EDS_DIR  # the same EDS files both sides of the bus use
 
 log = logging.getLogger("rtctl.sim")
 
 
-# NMT states as the heartbeat carries them, and the commands (CiA 301).
-INITIALISING, STOPPED, OPERATIONAL, PRE_OPERATIONAL = 0x00, 0x04, 0x05, 0x7F
-STATE_NAMES = {INITIALISING: "INITIALISING", STOPPED: "STOPPED", OPERATIONAL: "OPERATIONAL",
-               PRE_OPERATIONAL: "PRE-OPERATIONAL"}
-CMD_START, CMD_STOP, CMD_PRE_OP, CMD_RESET_NODE, CMD_RESET_COMM = 0x01, 0x02, 0x80, 0x81, 0x82
+STATE_NAMES = {STATE_INITIALISING: "INITIALISING", STATE_STOPPED: "STOPPED",
+               STATE_OPERATIONAL: "OPERATIONAL", STATE_PRE_OPERATIONAL: "PRE-OPERATIONAL"}
 
 EMCY_HEARTBEAT = 0x8130  # life guard / heartbeat error
 EMCY_RPDO_TIMEOUT = 0x8250
@@ -48,10 +58,10 @@ class SimNode:
         network.unsubscribe(0, self.od_node.nmt.on_command)
         self.od_node._write_callbacks.remove(self.od_node.nmt.on_write)
         network.subscribe(0, self._on_nmt)
-        network.subscribe(0x700 + master_id, self._on_master_heartbeat)
+        network.subscribe(heartbeat_id(master_id), self._on_master_heartbeat)
         self.od_node.add_read_callback(self._on_sdo_read)
         self.od_node.add_write_callback(self._on_sdo_write)
-        self.state = INITIALISING
+        self.state = STATE_INITIALISING
         self.silent = False  # transmits nothing (fault injection)
         self.heartbeat_silent = False  # transmits everything but its heartbeat
         self.deaf = False  # receives nothing (fault injection: bus silence)
@@ -108,12 +118,12 @@ class SimNode:
         return None
 
     def _on_sdo_read(self, index: int, subindex: int, od) -> int | None:
-        if self.state == STOPPED:
+        if self.state == STATE_STOPPED:
             raise SdoAbortedError(0x08000022)  # SDO is not served in STOPPED
         return self.live_value(index, subindex)
 
     def _on_sdo_write(self, index: int, subindex: int, od, data: bytes) -> None:
-        if self.state == STOPPED:
+        if self.state == STATE_STOPPED:
             raise SdoAbortedError(0x08000022)  # not in this device state
         value = od.decode_raw(data)
         self.on_sdo_write(index, subindex, value)
@@ -133,11 +143,11 @@ class SimNode:
         else:  # reset communication: only the communication profile area 0x1000–0x1FFF
             for index in [i for i in store if 0x1000 <= i <= 0x1FFF]:
                 del store[index]
-        self.state = INITIALISING
+        self.state = STATE_INITIALISING
         self._sync_count = 0
         self.on_reset(reset_application)
-        self.send(0x700 + self.id, b"\x00")  # boot-up
-        self._set_state(PRE_OPERATIONAL)
+        self.send(heartbeat_id(self.id), bytes([STATE_INITIALISING]))  # boot-up
+        self._set_state(STATE_PRE_OPERATIONAL)
         self._next_heartbeat = self.clock()
         self._master_seen = None
         self._heartbeat_lost = False
@@ -155,14 +165,14 @@ class SimNode:
         if self.deaf or len(data) < 2 or data[1] not in (0, self.id):
             return
         cmd = data[0]
-        if cmd == CMD_START:
-            self._set_state(OPERATIONAL)
-        elif cmd == CMD_STOP:
-            self._set_state(STOPPED)
-        elif cmd == CMD_PRE_OP:
-            self._set_state(PRE_OPERATIONAL)
-        elif cmd in (CMD_RESET_NODE, CMD_RESET_COMM):
-            self.boot(reset_application=cmd == CMD_RESET_NODE)
+        if cmd == NMT_START:
+            self._set_state(STATE_OPERATIONAL)
+        elif cmd == NMT_STOP:
+            self._set_state(STATE_STOPPED)
+        elif cmd == NMT_PRE_OPERATIONAL:
+            self._set_state(STATE_PRE_OPERATIONAL)
+        elif cmd in (NMT_RESET_NODE, NMT_RESET_COMMUNICATION):
+            self.boot(reset_application=cmd == NMT_RESET_NODE)
 
     # -- heartbeat -------------------------------------------------------------------------
     def _on_master_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
@@ -184,9 +194,9 @@ class SimNode:
         """Time-driven duties: produce the heartbeat, watch the master's."""
         now = self.clock()
         period_ms = self.get(0x1017)
-        if (period_ms and now >= self._next_heartbeat and self.state != INITIALISING
+        if (period_ms and now >= self._next_heartbeat and self.state != STATE_INITIALISING
                 and not self.heartbeat_silent):
-            self.send(0x700 + self.id, bytes([self.state]))
+            self.send(heartbeat_id(self.id), bytes([self.state]))
             self._next_heartbeat = max(self._next_heartbeat + period_ms / 1000.0, now)
         timeout = self.heartbeat_timeout_s()
         if (timeout is not None and self._master_seen is not None and not self._heartbeat_lost
@@ -202,7 +212,7 @@ class SimNode:
     # -- PDOs and EMCY ---------------------------------------------------------------------
     def on_sync(self) -> bytes | None:
         """SYNC: the TPDO1 payload when one is due (transmission type n: every n-th SYNC)."""
-        if self.state != OPERATIONAL:
+        if self.state != STATE_OPERATIONAL:
             return None
         self._sync_count += 1
         kind = self.get(0x1800, 2)
@@ -240,7 +250,7 @@ class SimNode:
 
     def send_emcy(self, code: int, register: int) -> None:
         self.set(0x1001, 0, register)
-        self.send(0x80 + self.id, code.to_bytes(2, "little") + bytes([register]) + bytes(5))
+        self.send(emcy_id(self.id), code.to_bytes(2, "little") + bytes([register]) + bytes(5))
 
     def send(self, cob_id: int, data: bytes) -> None:
         if not self.silent:

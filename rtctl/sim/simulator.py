@@ -25,6 +25,7 @@ import can
 import canopen
 import numpy as np
 
+from drivers.canopen_ids import SYNC_ID
 from drivers.cia402 import PowerState
 from rtctl.config import RigConfig
 from rtctl.sim.drive import SimDrive
@@ -34,7 +35,6 @@ from rtctl.sim.physics import ActuatorBand, Physics, platform_profile
 
 log = logging.getLogger("rtctl.sim")
 
-SYNC_COB_ID = 0x080
 MASTER_QUIET_S = 0.1
 
 
@@ -54,7 +54,7 @@ class _LockedNetwork(canopen.Network):
         self.deaf = False
 
     def notify(self, can_id: int, data: bytearray, timestamp: float) -> None:
-        if self.deaf and can_id != SYNC_COB_ID:
+        if self.deaf and can_id != SYNC_ID:
             return
         with self._lock:
             super().notify(can_id, data, timestamp)
@@ -134,7 +134,7 @@ class Simulator:
         self.encoder = SimEncoder(self.network, b.encoder_node_id, b.master_node_id, self.now,
                                   self._stick_counts)
         self._configure_devices()
-        self.network.subscribe(SYNC_COB_ID, self._on_sync)
+        self.network.subscribe(SYNC_ID, self._on_sync)
 
     def _configure_devices(self) -> None:
         """The simulated rig's own settings, as the devices' factory defaults would be."""
