@@ -13,6 +13,7 @@ import math
 import sys
 import tomllib
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 from typing import Any, get_type_hints
 
@@ -226,15 +227,20 @@ class LoopParams:
             raise ConfigError(f"[loop] cpu must be a CPU number or -1 (any), not {self.cpu}")
 
 
+class EstimatorKind(StrEnum):
+    FINITE_DIFFERENCE = "finite_difference"  # the paper's backward difference
+    FILTERED = "filtered"  # a first-order filtered derivative
+
+
 @dataclass(frozen=True)
 class EstimatorParams:
-    # "finite_difference" (the paper's) or "filtered" (a first-order filtered derivative).
-    kind: str = "finite_difference"
-    cutoff_hz: float = 50.0
+    kind: str = EstimatorKind.FINITE_DIFFERENCE.value
+    cutoff_hz: float = 50.0  # the filtered derivative's, Hz
 
     def __post_init__(self) -> None:
-        if self.kind not in ("finite_difference", "filtered"):
-            raise ConfigError("[estimator] kind must be 'finite_difference' or 'filtered'")
+        if self.kind not in tuple(EstimatorKind):
+            raise ConfigError("[estimator] kind must be "
+                              + " or ".join(repr(k.value) for k in EstimatorKind))
         _require_positive(self, "estimator")
 
 

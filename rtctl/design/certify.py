@@ -24,9 +24,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import expm
 
+from rtctl.config import EstimatorKind
+from rtctl.design.estimator_model import linear_estimator
 from rtctl.design.plant import INPUT_NAMES, INPUT_UNITS, Polytope
 from rtctl.errors import RtctlError
-from rtctl.runtime.estimator import linear_estimator
 
 DEFAULT_TOL = 1e-7
 # The most a printed certificate's rounding may excuse, as a fraction of each check's own
@@ -252,7 +253,7 @@ MEASURED = np.array([[1, 0, 0, 0], [0, 0, 1, 0]], float)  # y = [x_c, θ], the e
 class EstimatorSpec:
     """Which estimator the daemon runs (rtctl.runtime.estimator), for the sampled-loop check."""
 
-    kind: str = "finite_difference"
+    kind: str = EstimatorKind.FINITE_DIFFERENCE.value
     cutoff_hz: float = 50.0
 
 

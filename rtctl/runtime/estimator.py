@@ -2,51 +2,17 @@
 
 Positions are taken as measured; velocities by the paper's backward finite difference, or
 by a first-order filtered derivative that trades a little phase for much less torque
-chatter from encoder quantization. Each estimator is also a linear system
-(e_{k+1} = Ae e_k + Be y_k, x̂_k = Ce e_k + De y_k) so that `rtctl.design.certify` checks the
-sampled loop with the estimator the daemon really runs.
+chatter from encoder quantization. Each is also a linear system
+(`rtctl.design.estimator_model`), so that certify checks the sampled loop with the
+estimator the daemon really runs.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
-import numpy as np
-
-KINDS = ("finite_difference", "filtered")
-
-
-@dataclass(frozen=True)
-class LinearEstimator:
-    Ae: np.ndarray
-    Be: np.ndarray
-    Ce: np.ndarray
-    De: np.ndarray
-
-
-def _smoothing(period_s: float, cutoff_hz: float) -> float:
-    return math.exp(-2 * math.pi * cutoff_hz * period_s)
-
-
-def linear_estimator(kind: str, period_s: float, cutoff_hz: float = 50.0) -> LinearEstimator:
-    """The estimator as matrices on y = [x_c, θ]; internal state e (see module doc)."""
-    inv_T = 1.0 / period_s
-    pos = np.array([[1, 0], [0, 0], [0, 1], [0, 0]], float)  # positions into x̂
-    vel = np.array([[0, 0], [1, 0], [0, 0], [0, 1]], float)  # velocities into x̂
-    if kind == "finite_difference":
-        # e = y_{k-1}
-        return LinearEstimator(np.zeros((2, 2)), np.eye(2), -inv_T * vel, pos + inv_T * vel)
-    if kind == "filtered":
-        # e = [y_{k-1}, v_{k-1}]; v_k = a v_{k-1} + (1 - a)(y_k - y_{k-1})/T
-        a = _smoothing(period_s, cutoff_hz)
-        g = (1 - a) * inv_T
-        Ae = np.block([[np.zeros((2, 2)), np.zeros((2, 2))], [-g * np.eye(2), a * np.eye(2)]])
-        Be = np.vstack([np.eye(2), g * np.eye(2)])
-        Ce = np.hstack([-g * vel, a * vel])
-        De = pos + g * vel
-        return LinearEstimator(Ae, Be, Ce, De)
-    raise ValueError(f"estimator kind must be one of {KINDS}, got {kind!r}")
+from rtctl.config import EstimatorKind
+from rtctl.design.estimator_model import linear_estimator
 
 
 class Channel:
@@ -96,7 +62,7 @@ class Estimator:
 
     def __init__(self, kind: str, period_s: float, cutoff_hz: float = 50.0) -> None:
         linear_estimator(kind, period_s, cutoff_hz)  # validates kind
-        filtered = kind == "filtered"
+        filtered = kind == EstimatorKind.FILTERED
         self.cart = Channel(filtered, cutoff_hz, 0.5 * period_s)
         self.stick = Channel(filtered, cutoff_hz, 0.5 * period_s)
         self.x = [0.0, 0.0, 0.0, 0.0]

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rtctl.runtime.estimator import Estimator, linear_estimator
+from rtctl.design.estimator_model import linear_estimator
+from rtctl.runtime.estimator import Estimator
 
 
 @pytest.mark.parametrize("kind", ["finite_difference", "filtered"])

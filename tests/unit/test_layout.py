@@ -7,6 +7,9 @@ import ast
 import re
 import subprocess
 import sys
+from pathlib import Path
+
+import pytest
 
 from ..conftest import ROOT
 
@@ -33,10 +36,11 @@ def test_every_drivers_module_imports_without_rtctl():
     assert imported == {f"drivers.{p.stem}" for p in DRIVERS if p.stem != "__init__"}
 
 
-def test_no_drivers_module_names_rtctl_in_an_import():
-    """Not even under TYPE_CHECKING or inside a function."""
+def imports_of(paths: list[Path], forbidden: tuple[str, ...]) -> list[str]:
+    """Each import of a forbidden package (or a module in it) in `paths`: not even under
+    TYPE_CHECKING or inside a function."""
     found = []
-    for path in DRIVERS:
+    for path in paths:
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
             if isinstance(node, ast.Import):
                 names = [a.name for a in node.names]
@@ -44,9 +48,30 @@ def test_no_drivers_module_names_rtctl_in_an_import():
                 names = [node.module or ""]
             else:
                 continue
-            found += [f"{path.name}:{node.lineno} {n}" for n in names
-                      if n == "rtctl" or n.startswith("rtctl.")]
-    assert not found
+            found += [f"{path.relative_to(ROOT)}:{node.lineno} {n}" for n in names
+                      if any(n == f or n.startswith(f + ".") for f in forbidden)]
+    return found
+
+
+def test_no_drivers_module_names_rtctl_in_an_import():
+    assert not imports_of(DRIVERS, ("rtctl",))
+
+
+# Who may not import whom: the offline design and the simulated rig know nothing of the
+# runtime, and nothing but the applications knows the applications.
+LAYERS = {
+    "design": ("rtctl.runtime", "rtctl.apps", "rtctl.sim", "rtctl.telemetry"),
+    "sim": ("rtctl.runtime", "rtctl.apps", "rtctl.design.synth", "rtctl.design.certify"),
+    "runtime": ("rtctl.apps",),
+    "telemetry": ("rtctl.apps",),
+}
+
+
+@pytest.mark.parametrize("package", LAYERS)
+def test_each_package_imports_only_the_layers_below_it(package):
+    paths = sorted((ROOT / "rtctl" / package).rglob("*.py"))
+    assert paths, f"no rtctl/{package}"
+    assert not imports_of(paths, LAYERS[package])
 
 
 # A hex literal of a CAN id's size, 0x0..0x7FF, as a whole token (not 0x6064 or 0x80000000).
