@@ -40,6 +40,7 @@ from drivers.canopen_ids import (
 from drivers.cia402 import Cia402Drive
 from drivers.cia406 import Cia406Encoder
 from drivers.device import SDO_TIMEOUT_S, DeviceWatch
+from drivers.rig import CanRig, RigIds
 from rtctl.config import RigConfig, drive_setup, driver_units, encoder_setup
 from rtctl.design import gains as gainfile
 from rtctl.design.certify import Certificate, EstimatorSpec
@@ -51,9 +52,10 @@ from rtctl.runtime.commands import LOOP_COMMANDS, CommandName
 from rtctl.runtime.control import ControlServer
 from rtctl.runtime.estimator import Estimator
 from rtctl.runtime.gain_store import GainStore, StoredGain
-from rtctl.runtime.loop import ActiveGains, ControlLoop
+from rtctl.runtime.loop import ControlLoop
 from rtctl.runtime.realtime import RealtimeState, enter_realtime, freeze_heap, ordinary
 from rtctl.runtime.supervisor import DESCRIPTIONS, Cause, Mode, Supervisor
+from rtctl.runtime.update import ActiveGains, Update
 from rtctl.telemetry.process import TelemetryProcess
 from rtctl.telemetry.ring import Ring, RingWriter
 
@@ -123,17 +125,20 @@ class Daemon:
                 raise RtctlError("[loop] sync_source = 'bcm' needs the socketcan interface")
             tpdos.append(SYNC_ID)
         self._loop_bus = open_bus(b.interface, b.channel, tpdos)
-        period = 1.0 / self.rate
-        self.loop = ControlLoop(
-            bus=self._loop_bus, rate_hz=self.rate,
-            units=driver_units(self.cfg.sensors, self.cfg.plant), gains=self._active(stored),
+        period, slowdown = 1.0 / self.rate, self.cfg.loop.slowdown
+        rig = CanRig(self._loop_bus, RigIds(b.drive_node_id, b.encoder_node_id, b.master_node_id),
+                     driver_units(self.cfg.sensors, self.cfg.plant),
+                     max_lag=self.cfg.supervisor.stale_cycles,
+                     plant_now=lambda: time.monotonic() / slowdown,
+                     bcm=self.cfg.loop.sync_source == "bcm")
+        update = Update(
+            units=rig.units, period_s=period, gains=self._active(stored),
             estimator=Estimator(self.cfg.estimator.kind, period, self.cfg.estimator.cutoff_hz),
-            supervisor=Supervisor(self.cfg.supervisor, period, c.torque_limit_Nm),
-            ring=RingWriter(self.ring), drive_id=b.drive_node_id,
-            encoder_id=b.encoder_node_id, master_id=b.master_node_id,
+            supervisor=Supervisor(self.cfg.supervisor, period, c.torque_limit_Nm))
+        self.loop = ControlLoop(
+            rig=rig, update=update, ring=RingWriter(self.ring), rate_hz=self.rate,
             heartbeat_ms=b.heartbeat_ms, read_budget_fraction=self.cfg.loop.read_budget_fraction,
-            spin_us=self.cfg.loop.spin_us, lockstep=self.lockstep,
-            sync_source=self.cfg.loop.sync_source, slowdown=self.cfg.loop.slowdown)
+            spin_us=self.cfg.loop.spin_us, lockstep=self.lockstep, slowdown=slowdown)
         self.loop.watches = [DeviceWatch(drive.node, self.loop.now),
                              DeviceWatch(encoder.node, self.loop.now)]
         self.loop.on_mode_change = self._on_mode_change

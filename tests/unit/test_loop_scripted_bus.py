@@ -27,11 +27,13 @@ import pytest
 
 from drivers import cia402, cia406
 from drivers.canopen_ids import SYNC_ID
+from drivers.rig import CanRig, RigIds
 from drivers.units import Units
 from rtctl.config import SupervisorParams
 from rtctl.runtime.estimator import Estimator
-from rtctl.runtime.loop import ActiveGains, ControlLoop, stats_line
+from rtctl.runtime.loop import ControlLoop, stats_line
 from rtctl.runtime.supervisor import Cause, Mode, Request, Supervisor
+from rtctl.runtime.update import ActiveGains, Update
 from rtctl.telemetry.ring import Ring, RingWriter
 
 RATE_HZ = 25.0
@@ -132,12 +134,15 @@ def make_loop(channel: str, ring: Ring) -> ControlLoop:
         {"can_id": 0x180 + n, "can_mask": 0x7FF, "extended": False}
         for n in (DRIVE_ID, ENCODER_ID)])
     zeros = np.zeros(4)
-    return ControlLoop(
-        bus=bus, rate_hz=RATE_HZ, units=UNITS,
-        gains=ActiveGains.of(zeros, np.zeros((4, 4)), 0.1, 1, "zero"),
-        estimator=Estimator("finite_difference", T),
-        supervisor=Supervisor(SupervisorParams(), T, 1.0), ring=RingWriter(ring),
-        drive_id=DRIVE_ID, encoder_id=ENCODER_ID, master_id=MASTER_ID, heartbeat_ms=1000)
+    params = SupervisorParams()
+    rig = CanRig(bus, RigIds(DRIVE_ID, ENCODER_ID, MASTER_ID), UNITS,
+                 max_lag=params.stale_cycles, plant_now=time.monotonic)
+    update = Update(units=UNITS, period_s=T,
+                    gains=ActiveGains.of(zeros, np.zeros((4, 4)), 0.1, 1, "zero"),
+                    estimator=Estimator("finite_difference", T),
+                    supervisor=Supervisor(params, T, 1.0))
+    return ControlLoop(rig=rig, update=update, ring=RingWriter(ring), rate_hz=RATE_HZ,
+                       heartbeat_ms=1000)
 
 
 # Each script, and the loop counter it must move (so the script did what it says).
@@ -159,7 +164,7 @@ def test_on_the_host_clock_each_reply_is_read_at_its_own_syncs_time(script, coun
     t0 = time.monotonic()
     errors = []
     try:
-        with Responder(channel, script, loop.syncs.plant_time, t0) as responder:
+        with Responder(channel, script, loop.rig.syncs.plant_time, t0) as responder:
             loop.t0 = time.monotonic()
             for k in range(CYCLES):
                 if k == 5:
@@ -172,7 +177,7 @@ def test_on_the_host_clock_each_reply_is_read_at_its_own_syncs_time(script, coun
                 errors.append((k, cart.y - xc, cart.v - CART_SPEED_MPS, stick.y - th,
                                stick.v - STICK_RATE_RADPS, loop.sup.mode, loop.sup.cause))
     finally:
-        loop.bus.shutdown()
+        loop.rig.bus.shutdown()
         ring.close()
     st = loop.stats
     host = (f"host: {st.late} late cycles, {st.skipped} skipped deadlines of {st.cycles}; "
@@ -200,7 +205,7 @@ def test_the_status_line_gives_the_worst_wake_up_since_the_previous_line():
         for _ in range(10):
             loop.cycle()
     finally:
-        loop.bus.shutdown()
+        loop.rig.bus.shutdown()
         ring.close()
     worst = loop.stats.arrays["wake_error_us"][:loop.stats.cycles].max()
     first, second = stats_line(loop), stats_line(loop)

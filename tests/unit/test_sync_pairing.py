@@ -1,10 +1,10 @@
-"""Pairing replies with SYNCs by count, bounded by the bus's stamps (rtctl.runtime.sync_pairing)."""
+"""Pairing replies with SYNCs by count, bounded by the bus's stamps (drivers.sync_pairing)."""
 
 from __future__ import annotations
 
 import pytest
 
-from rtctl.runtime.sync_pairing import NONE, RESYNC_WINDOW_REPLIES, ReplyCount, SyncLog
+from drivers.sync_pairing import NONE, RESYNC_WINDOW_REPLIES, ReplyCount, SyncLog
 
 LOG_SIZE, STALE = 32, 3
 

@@ -1,0 +1,182 @@
+"""The rig as the loop sees it, in the way ros2_control's hardware interface is one: `sync`
+starts a cycle, `read` gives each device's newest reply decoded, in SI units, with the plant
+time of the SYNC it answers (`drivers.sync_pairing`), and `write` sends the drive's RPDO
+and, when due, the master's heartbeat. One CAN socket (the loop's, kernel-filtered to the
+two TPDOs), frames built once: only their bytes change, nothing is allocated per cycle.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import can
+
+from drivers import cia402, cia406
+from drivers.canopen_ids import (
+    STATE_OPERATIONAL,
+    SYNC_ID,
+    heartbeat_data,
+    heartbeat_id,
+    rpdo1_id,
+    tpdo1_id,
+)
+from drivers.sync_pairing import NONE, ReplyCount, SyncLog
+from drivers.units import Units
+
+
+@dataclass(frozen=True)
+class RigIds:
+    """The node ids on the bus: the drive (CiA 402), the encoder (CiA 406), the master."""
+
+    drive: int
+    encoder: int
+    master: int
+
+
+class Reading:
+    """The newest reply of each device, filled in place by `CanRig.read`; `got_drive` and
+    `got_encoder` say whether this cycle brought one (otherwise the fields hold the last)."""
+
+    __slots__ = (
+        "cart_counts",
+        "cart_m",
+        "cart_t",
+        "discarded",
+        "drive_crossed",
+        "encoder_crossed",
+        "got_drive",
+        "got_encoder",
+        "statusword",
+        "stick_counts",
+        "stick_rad",
+        "stick_t",
+        "t_last",
+        "torque_actual_Nm",
+    )
+
+    def __init__(self) -> None:
+        self.got_drive = self.got_encoder = False
+        self.statusword = 0
+        self.cart_counts: int | None = None  # None: the drive has not answered yet
+        self.stick_counts: int | None = None
+        self.cart_m = self.stick_rad = self.torque_actual_Nm = 0.0
+        self.cart_t = self.stick_t = 0.0  # plant time (s) of the SYNC each reply answers
+        # This cycle's: a reply used after its SYNC's cycle; replies never used.
+        self.drive_crossed = self.encoder_crossed = False
+        self.discarded = 0
+        self.t_last = 0.0  # CLOCK_MONOTONIC when the last reply came in
+
+
+class CanRig:
+    """The drive and the encoder behind one CAN socket, for the loop's thread alone.
+
+    `max_lag`: how many SYNCs a reply may be late before it is called lost (the supervisor's
+    stale limit). `bcm`: the kernel's broadcast manager sends SYNC (the socket then carries
+    it too), and `plant_now` gives the plant time (s) at which one came.
+    """
+
+    def __init__(self, bus: can.BusABC, ids: RigIds, units: Units, max_lag: int,
+                 plant_now: Callable[[], float], bcm: bool = False) -> None:
+        self.bus = bus
+        self.bcm = bcm
+        self.units = units
+        self.plant_now = plant_now
+        self.syncs = SyncLog(max(32, 2 * max_lag))
+        self._drive_count = ReplyCount(self.syncs, max_lag)
+        self._encoder_count = ReplyCount(self.syncs, max_lag)
+        self._drive_cob, self._encoder_cob = tpdo1_id(ids.drive), tpdo1_id(ids.encoder)
+        self._sync = can.Message(arbitration_id=SYNC_ID, data=b"", is_extended_id=False)
+        self._rpdo = can.Message(arbitration_id=rpdo1_id(ids.drive), data=bytearray(4),
+                                 is_extended_id=False)
+        self._heartbeat = can.Message(arbitration_id=heartbeat_id(ids.master),
+                                      data=heartbeat_data(STATE_OPERATIONAL),
+                                      is_extended_id=False)
+        self.reading = Reading()
+        self.sync_pending = False  # broadcast manager: the next SYNC came during a read
+
+    # -- SYNC ------------------------------------------------------------------------------
+    def sync(self, plant_s: float) -> None:
+        """Send the cycle's SYNC, logged at `plant_s`. Frames carry wall-clock stamps
+        (python-can: time.time(); SocketCAN: the kernel's receive time), and replies are
+        paired with SYNCs by them."""
+        self.syncs.sent(time.time(), plant_s)
+        self.bus.send(self._sync)
+
+    def wait_for_sync(self, limit_s: float) -> None:
+        """Broadcast manager: receive until its SYNC comes or CLOCK_MONOTONIC `limit_s`."""
+        if self.sync_pending:
+            self.sync_pending = False
+            return
+        while (left := limit_s - time.monotonic()) > 0:
+            msg = self.bus.recv(timeout=left)
+            if msg is not None and msg.arbitration_id == SYNC_ID:
+                self.syncs.sent(msg.timestamp, self.plant_now())
+                return
+
+    # -- read ------------------------------------------------------------------------------
+    def read(self, t_sync: float, budget_s: float, lockstep: bool) -> Reading:
+        """Receive the TPDOs until both devices answered the newest SYNC, or for `budget_s`
+        after `t_sync` (CLOCK_MONOTONIC); each device's newest reply is decoded. In lockstep
+        the simulator has answered already: what is not in is lost."""
+        n = self.syncs.newest
+        drive = encoder = NONE  # the SYNC each device's newest reply in hand answers
+        drive_data = encoder_data = b""
+        discarded = 0
+        r = self.reading
+        r.t_last = t_sync
+        limit_s = t_sync + budget_s
+        bus = self.bus
+        while drive < n or encoder < n:
+            left = limit_s - time.monotonic()
+            if left <= 0:
+                break
+            msg = bus.recv(timeout=left)
+            if msg is None:
+                break
+            cob = msg.arbitration_id
+            if cob == self._drive_cob and len(msg.data) == cia402.TPDO.size:
+                j = self._drive_count.answers(msg.timestamp)
+                discarded += j == NONE or drive != NONE
+                if j != NONE:
+                    drive, drive_data = j, msg.data
+            elif cob == self._encoder_cob and len(msg.data) == cia406.TPDO.size:
+                j = self._encoder_count.answers(msg.timestamp)
+                discarded += j == NONE or encoder != NONE
+                if j != NONE:
+                    encoder, encoder_data = j, msg.data
+            elif cob == SYNC_ID and self.bcm:
+                self.syncs.sent(msg.timestamp, self.plant_now())  # the next cycle's: due now
+                self.sync_pending = True
+                continue
+            else:
+                continue
+            r.t_last = time.monotonic()
+        if lockstep:
+            if drive < n:
+                self._drive_count.lost(n)
+            if encoder < n:
+                self._encoder_count.lost(n)
+        r.discarded = discarded
+        r.got_drive, r.got_encoder = drive != NONE, encoder != NONE
+        r.drive_crossed = r.got_drive and drive < n
+        r.encoder_crossed = r.got_encoder and encoder < n
+        if r.got_drive:
+            sw, pos, torque = cia402.TPDO.unpack_from(drive_data)
+            r.statusword, r.cart_counts, r.cart_t = sw, pos, self.syncs.plant_time(drive)
+            r.cart_m, r.torque_actual_Nm = self.units.cart_m(pos), self.units.torque_Nm(torque)
+        if r.got_encoder:
+            counts = cia406.TPDO.unpack_from(encoder_data)[0]
+            r.stick_counts, r.stick_t = counts, self.syncs.plant_time(encoder)
+            r.stick_rad = self.units.stick_rad(counts)
+        return r
+
+    # -- write -----------------------------------------------------------------------------
+    def write(self, controlword: int, torque_Nm: float, heartbeat: bool) -> None:
+        """The drive's RPDO (applied at the next SYNC); the master's heartbeat if due."""
+        cia402.RPDO.pack_into(self._rpdo.data, 0, controlword,
+                              self.units.torque_per_mille(torque_Nm))
+        self.bus.send(self._rpdo)
+        if heartbeat:
+            self.bus.send(self._heartbeat)

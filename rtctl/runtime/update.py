@@ -1,0 +1,119 @@
+"""The cycle's decision from its readings, with no I/O (DESIGN.md §3, step 4).
+
+estimate → control law → supervisor: the interlocks' motion inputs, x̂, u = K x̂ (zero
+without both fresh replies), x'Px, the supervisor's update, and the controlword toward its
+target. Plain floats throughout; the unit tests drive it with Readings, no bus.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers import cia402
+from drivers.rig import Reading
+from drivers.units import Units
+from rtctl.runtime.estimator import Estimator
+from rtctl.runtime.supervisor import Slots, Supervisor
+
+
+@dataclass(frozen=True)
+class ActiveGains:
+    """What u = Kx and the capture window need, as flat float tuples for the hot path."""
+
+    K: tuple[float, ...]
+    P: tuple[float, ...]
+    tau_inv: float
+    version: int
+    id: str
+
+    @classmethod
+    def of(cls, K: np.ndarray, P: np.ndarray, tau_inv: float, version: int, gid: str
+           ) -> ActiveGains:
+        return cls(tuple(float(v) for v in np.ravel(K)), tuple(float(v) for v in np.ravel(P)),
+                   float(tau_inv), version, gid)
+
+
+# Two SYNCs can come close together after a late cycle: one count over 20 µs would look
+# like 30 rad/s. The implausibility check sees the motion beyond this many counts, over at
+# least one period.
+QUANTIZATION_ALLOWANCE_COUNTS = 2
+
+
+class Update:
+    """Readings in, (torque N*m, controlword) out; `slots` holds what the supervisor saw.
+
+    `period_s` is the plant period (s); `gains` may be swapped between cycles.
+    """
+
+    def __init__(self, *, units: Units, period_s: float, gains: ActiveGains,
+                 estimator: Estimator, supervisor: Supervisor) -> None:
+        self.units = units
+        self.period = period_s
+        self.gains = gains
+        self.estimator = estimator
+        self.sup = supervisor
+        self.slots = Slots()
+        self._primed = False  # both devices have answered at least once
+        self._last_cart: tuple[int, float] | None = None  # counts, plant time (s)
+        self._last_stick: tuple[int, float] | None = None
+
+    def __call__(self, r: Reading, heartbeat_age_s: float, emcy_count: int,
+                 late_streak: int) -> tuple[float, int]:
+        s = self.slots
+        self._motion(r)
+        s.drive_missing = 0 if r.got_drive else s.drive_missing + 1
+        s.encoder_missing = 0 if r.got_encoder else s.encoder_missing + 1
+        # A missing reading is held by the estimator. Until both devices have answered
+        # once there is nothing to hold: it starts afresh then.
+        if not self._primed:
+            self.estimator.reset()
+            self._primed = self._last_cart is not None and self._last_stick is not None
+        x = self.estimator.update(r.cart_m if r.got_drive else None,
+                                  r.stick_rad if r.got_encoder else None, r.cart_t, r.stick_t)
+        K, P = self.gains.K, self.gains.P
+        u = K[0] * x[0] + K[1] * x[1] + K[2] * x[2] + K[3] * x[3]
+        if not (r.got_drive and r.got_encoder):
+            # No whole fresh state, no torque: a half state or a held torque does worse
+            # (DESIGN.md §3 has the runs); past stale_cycles the supervisor stops the drive.
+            u = 0.0
+        xPx = 0.0
+        for i in range(4):
+            row = 4 * i
+            xPx += x[i] * (P[row] * x[0] + P[row + 1] * x[1] + P[row + 2] * x[2]
+                           + P[row + 3] * x[3])
+        s.xc, s.xc_dot, s.theta, s.xPx, s.u = x[0], x[1], x[2], xPx, u
+        s.statusword = r.statusword
+        s.heartbeat_age_s = heartbeat_age_s
+        s.emcy_count = emcy_count
+        s.late_streak = late_streak
+        self.sup.update(s)
+        return self.sup.torque_Nm, cia402.controlword_toward(r.statusword, self.sup.target)
+
+    def _motion(self, r: Reading) -> None:
+        """The implausibility check's speeds: motion beyond the quantization allowance
+        between a device's last two replies, over at least one period; zero without one."""
+        s, units = self.slots, self.units
+        if not r.got_drive:
+            s.cart_speed_mps = 0.0
+        else:
+            assert r.cart_counts is not None
+            if self._last_cart is not None and r.cart_t > self._last_cart[1]:
+                counts, t = self._last_cart
+                beyond = abs(r.cart_counts - counts) - QUANTIZATION_ALLOWANCE_COUNTS
+                s.cart_speed_mps = max(0, beyond) * units.cart_m_per_count / max(
+                    r.cart_t - t, self.period)
+            self._last_cart = (r.cart_counts, r.cart_t)
+        if not r.got_encoder:
+            s.stick_rate_radps = 0.0
+        else:
+            assert r.stick_counts is not None
+            if self._last_stick is not None and r.stick_t > self._last_stick[1]:
+                counts, t = self._last_stick
+                moved = round(abs(r.stick_rad - units.stick_rad(counts))
+                              / units.stick_rad_per_count)
+                beyond = moved - QUANTIZATION_ALLOWANCE_COUNTS
+                s.stick_rate_radps = max(0, beyond) * units.stick_rad_per_count / max(
+                    r.stick_t - t, self.period)
+            self._last_stick = (r.stick_counts, r.stick_t)
