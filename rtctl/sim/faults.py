@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -29,19 +30,35 @@ NODES = ("encoder", "drive")
 PARAMETERS = ("cart_mass_kg", "stick_mass_kg", "stick_half_length_m", "deadzone_Nm",
               "encoder_noise_counts")
 
+class Fault(StrEnum):
+    """The faults a step can inject (each one's parameters in FAULTS)."""
+
+    DROP = "drop"
+    FREEZE = "freeze"
+    JUMP = "jump"
+    DELAY = "delay"
+    DRIVE_FAULT = "drive_fault"
+    DRIVE_SILENT = "drive_silent"
+    EMCY = "emcy"
+    BUS_SILENCE = "bus_silence"
+    PLATFORM_SCALE = "platform_scale"
+    PARAMETER = "parameter"
+    CATCH = "catch"
+
+
 # fault → {parameter: (type, default)}; a default of None means required.
-FAULTS: dict[str, dict[str, tuple[type, Any]]] = {
-    "drop": {"node": (str, "encoder"), "count": (int, 1)},
-    "freeze": {"node": (str, "encoder"), "duration_s": (float, -1.0)},
-    "jump": {"node": (str, "encoder"), "counts": (int, None), "over_s": (float, 0.0)},
-    "delay": {"node": (str, "encoder"), "delay_ms": (float, None), "duration_s": (float, -1.0)},
-    "drive_fault": {"code": (int, 0x2310), "duration_s": (float, 0.0)},
-    "drive_silent": {"duration_s": (float, -1.0), "frames": (str, "all")},
-    "emcy": {"code": (int, 0x4210), "register": (int, 0x08)},
-    "bus_silence": {"duration_s": (float, -1.0)},
-    "platform_scale": {"scale": (float, None)},
-    "parameter": {"name": (str, None), "value": (float, None)},
-    "catch": {"theta_rad": (float, math.nan)},  # NaN: x0's angle
+FAULTS: dict[Fault, dict[str, tuple[type, Any]]] = {
+    Fault.DROP: {"node": (str, "encoder"), "count": (int, 1)},
+    Fault.FREEZE: {"node": (str, "encoder"), "duration_s": (float, -1.0)},
+    Fault.JUMP: {"node": (str, "encoder"), "counts": (int, None), "over_s": (float, 0.0)},
+    Fault.DELAY: {"node": (str, "encoder"), "delay_ms": (float, None), "duration_s": (float, -1.0)},
+    Fault.DRIVE_FAULT: {"code": (int, 0x2310), "duration_s": (float, 0.0)},
+    Fault.DRIVE_SILENT: {"duration_s": (float, -1.0), "frames": (str, "all")},
+    Fault.EMCY: {"code": (int, 0x4210), "register": (int, 0x08)},
+    Fault.BUS_SILENCE: {"duration_s": (float, -1.0)},
+    Fault.PLATFORM_SCALE: {"scale": (float, None)},
+    Fault.PARAMETER: {"name": (str, None), "value": (float, None)},
+    Fault.CATCH: {"theta_rad": (float, math.nan)},  # NaN: x0's angle
 }
 
 
@@ -58,7 +75,8 @@ class Step:
 
 def make_step(at_s: Any, fault: Any, params: dict[str, Any], where: str) -> Step:
     if fault not in FAULTS:
-        raise ConfigError(f"{where}: unknown fault {fault!r}; known: {sorted(FAULTS)}")
+        raise ConfigError(f"{where}: unknown fault {fault!r}; known: "
+                          + ", ".join(sorted(FAULTS)))
     if isinstance(at_s, bool) or not isinstance(at_s, int | float) or at_s < 0:
         raise ConfigError(f"{where}: at_s must be a time >= 0 s, got {at_s!r}")
     spec = FAULTS[fault]
@@ -77,9 +95,9 @@ def make_step(at_s: Any, fault: Any, params: dict[str, Any], where: str) -> Step
         out[name] = value
     if "node" in out and out["node"] not in NODES:
         raise ConfigError(f"{where}: node must be one of {NODES}, got {out['node']!r}")
-    if fault == "drive_silent" and out["frames"] not in ("all", "heartbeat"):
+    if fault == Fault.DRIVE_SILENT and out["frames"] not in ("all", "heartbeat"):
         raise ConfigError(f"{where}: drive_silent frames must be 'all' or 'heartbeat'")
-    if fault == "parameter" and out["name"] not in PARAMETERS:
+    if fault == Fault.PARAMETER and out["name"] not in PARAMETERS:
         raise ConfigError(f"{where}: parameter name must be one of {PARAMETERS}")
     return Step(float(at_s), fault, out)
 

@@ -30,7 +30,7 @@ from drivers.cia402 import PowerState
 from rtctl.config import RigConfig
 from rtctl.sim.drive import SimDrive
 from rtctl.sim.encoder import SimEncoder
-from rtctl.sim.faults import Step
+from rtctl.sim.faults import Fault, Step
 from rtctl.sim.physics import ActuatorBand, Physics, platform_profile
 
 log = logging.getLogger("rtctl.sim")
@@ -323,43 +323,43 @@ class Simulator:
             duration = p.get("duration_s", -1.0)
             ends_at = now + duration if duration >= 0 else math.inf
             ch = self.channels.get(p.get("node", ""))
-            if step.fault == "drop":
+            if step.fault == Fault.DROP:
                 ch.drop_left = p["count"]
-            elif step.fault == "freeze":
+            elif step.fault == Fault.FREEZE:
                 ch.frozen_counts = (self._cart_counts() if p["node"] == "drive"
                                     else self._stick_counts(self.encoder.get(0x6001)))
                 ch.frozen_until = ends_at
-            elif step.fault == "jump":
+            elif step.fault == Fault.JUMP:
                 if p["over_s"] > 0:
                     ch.jump_counts += self._ramp(ch)  # a ramp still under way ends here
                     ch.ramp_counts, ch.ramp_start, ch.ramp_end = p["counts"], now, now + p[
                         "over_s"]
                 else:
                     ch.jump_counts += p["counts"]
-            elif step.fault == "delay":
+            elif step.fault == Fault.DELAY:
                 ch.delay_s, ch.delay_until = p["delay_ms"] / 1000.0, ends_at
-            elif step.fault == "drive_fault":
+            elif step.fault == Fault.DRIVE_FAULT:
                 self.drive.fault_cause_active = True
                 self.drive.fault(p["code"])
-                self._timed_ends.append((now + p["duration_s"], "drive_fault"))
-            elif step.fault == "drive_silent":
+                self._timed_ends.append((now + p["duration_s"], Fault.DRIVE_FAULT))
+            elif step.fault == Fault.DRIVE_SILENT:
                 if p["frames"] == "heartbeat":
                     self.drive.heartbeat_silent = True
                 else:
                     self.drive.set_silent(True)
-                self._timed_ends.append((ends_at, "drive_silent"))
-            elif step.fault == "emcy":
+                self._timed_ends.append((ends_at, Fault.DRIVE_SILENT))
+            elif step.fault == Fault.EMCY:
                 self.drive.send_emcy(p["code"], p["register"])
-            elif step.fault == "bus_silence":
+            elif step.fault == Fault.BUS_SILENCE:
                 for node in (self.drive, self.encoder):
                     node.set_silent(True)
                 self.network.deaf = True
-                self._timed_ends.append((ends_at, "bus_silence"))
-            elif step.fault == "platform_scale":
+                self._timed_ends.append((ends_at, Fault.BUS_SILENCE))
+            elif step.fault == Fault.PLATFORM_SCALE:
                 self.physics.profile.scale = p["scale"]
-            elif step.fault == "parameter":
+            elif step.fault == Fault.PARAMETER:
                 self._set_parameter(p["name"], p["value"])
-            elif step.fault == "catch":
+            elif step.fault == Fault.CATCH:
                 self._catch(p["theta_rad"])
 
     def schedule(self, step: Step) -> None:
@@ -379,12 +379,12 @@ class Simulator:
 
     def _end(self, what: str) -> None:
         self._event(f"end {what}")
-        if what == "drive_fault":
+        if what == Fault.DRIVE_FAULT:
             self.drive.fault_cause_active = False
-        elif what == "drive_silent":
+        elif what == Fault.DRIVE_SILENT:
             self.drive.set_silent(False)
             self.drive.heartbeat_silent = False
-        elif what == "bus_silence":
+        elif what == Fault.BUS_SILENCE:
             for node in (self.drive, self.encoder):
                 node.set_silent(False)
             self.network.deaf = False
