@@ -1,4 +1,6 @@
-"""One test per interlock of DESIGN.md §5, each driven through the simulator (lockstep).
+"""One test per interlock of DESIGN.md §5 that the simulator can cause, each driven
+through it (lockstep). The other two: OVERRUN on the host clock (test_realtime.py), and
+DRIVE_NOT_ENABLED, a drive that ignores the enable, in tests/unit/test_update.py.
 
 Each asserts the reaction in the RPDO of the cycle that detected it (the controlword and
 torque the ring recorded for that cycle are the ones that went out), the latched FAULT

@@ -99,3 +99,16 @@ def test_armed_the_controlword_walks_the_drive_toward_operation_enabled():
     disabled = cia402.STATUS_BITS[cia402.PowerState.SWITCH_ON_DISABLED]
     _, cw = step(u, reading(0, 0, 0, sw=disabled))
     assert cw == cia402.CW_SHUTDOWN and u.sup.mode == Mode.ARMED
+
+
+def test_a_drive_that_never_enables_once_armed_trips_drive_not_enabled():
+    u = make_update()
+    assert u.sup.request(Request.ARM, u.slots)[0]
+    ready = cia402.STATUS_BITS[cia402.PowerState.READY]  # it hears the enable, ignores it
+    for k in range(u.sup.ARM_TIMEOUT_CYCLES):
+        torque, _ = step(u, reading(k, 0, 0, sw=ready))
+        assert torque == 0.0
+        assert u.sup.mode == Mode.ARMED, f"cycle {k}: {u.sup.mode.name} {u.sup.cause.name}"
+    torque, cw = step(u, reading(u.sup.ARM_TIMEOUT_CYCLES, 0, 0, sw=ready))
+    assert u.sup.cause == Cause.DRIVE_NOT_ENABLED and torque == 0.0
+    assert cw == cia402.CW_QUICK_STOP
