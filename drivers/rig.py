@@ -40,7 +40,6 @@ class Reading:
     `got_encoder` say whether this cycle brought one (otherwise the fields hold the last)."""
 
     __slots__ = (
-        "cart_counts",
         "cart_m",
         "cart_t",
         "discarded",
@@ -49,7 +48,6 @@ class Reading:
         "got_drive",
         "got_encoder",
         "statusword",
-        "stick_counts",
         "stick_rad",
         "stick_t",
         "t_last",
@@ -59,8 +57,6 @@ class Reading:
     def __init__(self) -> None:
         self.got_drive = self.got_encoder = False
         self.statusword = 0
-        self.cart_counts: int | None = None  # None: the drive has not answered yet
-        self.stick_counts: int | None = None
         self.cart_m = self.stick_rad = self.torque_actual_Nm = 0.0
         self.cart_t = self.stick_t = 0.0  # plant time (s) of the SYNC each reply answers
         # This cycle's: a reply used after its SYNC's cycle; replies never used.
@@ -164,12 +160,11 @@ class CanRig:
         r.encoder_crossed = r.got_encoder and encoder < n
         if r.got_drive:
             sw, pos, torque = cia402.TPDO.unpack_from(drive_data)
-            r.statusword, r.cart_counts, r.cart_t = sw, pos, self.syncs.plant_time(drive)
+            r.statusword, r.cart_t = sw, self.syncs.plant_time(drive)
             r.cart_m, r.torque_actual_Nm = self.units.cart_m(pos), self.units.torque_Nm(torque)
         if r.got_encoder:
-            counts = cia406.TPDO.unpack_from(encoder_data)[0]
-            r.stick_counts, r.stick_t = counts, self.syncs.plant_time(encoder)
-            r.stick_rad = self.units.stick_rad(counts)
+            r.stick_t = self.syncs.plant_time(encoder)
+            r.stick_rad = self.units.stick_rad(cia406.TPDO.unpack_from(encoder_data)[0])
         return r
 
     # -- write -----------------------------------------------------------------------------

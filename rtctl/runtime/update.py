@@ -56,8 +56,9 @@ class Update:
         self.sup = supervisor
         self.slots = Slots()
         self._primed = False  # both devices have answered at least once
-        self._last_cart: tuple[int, float] | None = None  # counts, plant time (s)
-        self._last_stick: tuple[int, float] | None = None
+        # Each device's last reply: position (m or rad), plant time (s).
+        self._last_cart: tuple[float, float] | None = None
+        self._last_stick: tuple[float, float] | None = None
 
     def __call__(self, r: Reading, heartbeat_age_s: float, emcy_count: int,
                  late_streak: int) -> tuple[float, int]:
@@ -92,28 +93,28 @@ class Update:
         return self.sup.torque_Nm, cia402.controlword_toward(r.statusword, self.sup.target)
 
     def _motion(self, r: Reading) -> None:
-        """The implausibility check's speeds: motion beyond the quantization allowance
-        between a device's last two replies, over at least one period; zero without one."""
-        s, units = self.slots, self.units
-        if not r.got_drive:
+        """The implausibility check's speeds (zero for a device that did not answer)."""
+        s, units, T = self.slots, self.units, self.period
+        if r.got_drive:
+            s.cart_speed_mps = apparent_speed(r.cart_m, r.cart_t, self._last_cart,
+                                              units.cart_m_per_count, T, s.cart_speed_mps)
+            self._last_cart = (r.cart_m, r.cart_t)
+        else:
             s.cart_speed_mps = 0.0
+        if r.got_encoder:
+            s.stick_rate_radps = apparent_speed(r.stick_rad, r.stick_t, self._last_stick,
+                                                units.stick_rad_per_count, T,
+                                                s.stick_rate_radps)
+            self._last_stick = (r.stick_rad, r.stick_t)
         else:
-            assert r.cart_counts is not None
-            if self._last_cart is not None and r.cart_t > self._last_cart[1]:
-                counts, t = self._last_cart
-                beyond = abs(r.cart_counts - counts) - QUANTIZATION_ALLOWANCE_COUNTS
-                s.cart_speed_mps = max(0, beyond) * units.cart_m_per_count / max(
-                    r.cart_t - t, self.period)
-            self._last_cart = (r.cart_counts, r.cart_t)
-        if not r.got_encoder:
             s.stick_rate_radps = 0.0
-        else:
-            assert r.stick_counts is not None
-            if self._last_stick is not None and r.stick_t > self._last_stick[1]:
-                counts, t = self._last_stick
-                moved = round(abs(r.stick_rad - units.stick_rad(counts))
-                              / units.stick_rad_per_count)
-                beyond = moved - QUANTIZATION_ALLOWANCE_COUNTS
-                s.stick_rate_radps = max(0, beyond) * units.stick_rad_per_count / max(
-                    r.stick_t - t, self.period)
-            self._last_stick = (r.stick_counts, r.stick_t)
+
+
+def apparent_speed(y: float, t: float, last: tuple[float, float] | None, per_count: float,
+                   period_s: float, unchanged: float) -> float:
+    """|Δy| beyond the quantization allowance, over Δt (at least one period), since the
+    device's last reply `last` = (y, t); `unchanged` where there is none earlier than t."""
+    if last is None or t <= last[1]:
+        return unchanged
+    beyond = round(abs(y - last[0]) / per_count) - QUANTIZATION_ALLOWANCE_COUNTS
+    return max(0, beyond) * per_count / max(t - last[1], period_s)

@@ -36,10 +36,9 @@ def reading(k: int, cart_counts: int | None, stick_counts: int | None,
     r.statusword = sw
     r.got_drive, r.got_encoder = cart_counts is not None, stick_counts is not None
     if cart_counts is not None:
-        r.cart_counts, r.cart_m, r.cart_t = cart_counts, UNITS.cart_m(cart_counts), k * T
+        r.cart_m, r.cart_t = UNITS.cart_m(cart_counts), k * T
     if stick_counts is not None:
-        r.stick_counts, r.stick_rad, r.stick_t = (stick_counts, UNITS.stick_rad(stick_counts),
-                                                  k * T)
+        r.stick_rad, r.stick_t = UNITS.stick_rad(stick_counts), k * T
     return r
 
 
