@@ -128,10 +128,11 @@ class CycleStats:
 class ControlLoop:
     """The 1 kHz cycle (DESIGN.md §3): SYNC, read the two TPDOs, update, write the RPDO.
 
+    The frames are the `rig`'s (counts and per-mille decoded to m, rad and N*m there), the
+    decision the `update`'s; the loop keeps the schedule, the statistics and the record.
     Times are plant time (s) except where named wall: a loop slowed `slowdown` times waits
-    `wall_period` = slowdown / rate_hz s of wall time per cycle. Torque is N*m, positions
-    m and rad; `units` turns counts and per-mille into them. Other threads talk to it only
-    through `request` (answered at a cycle boundary) and read `stats` and `slots`.
+    `wall_period` = slowdown / rate_hz s of wall time per cycle. Other threads talk to it
+    only through `request` (answered at a cycle boundary) and read `stats` and `slots`.
     """
 
     def __init__(self, *, rig: CanRig, update: Update, ring: RingWriter, rate_hz: float,
