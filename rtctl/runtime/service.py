@@ -106,7 +106,7 @@ def run_daemon(args: argparse.Namespace) -> int:
     finally:
         daemon.close()
         if sim is not None:
-            log.info("event=sim_exit drive=%r torque_Nm=%.3f", sim.drive.power,
+            log.info("event=sim_exit drive=%r torque_Nm=%.3f", str(sim.drive.power),
                      sim.drive.torque_Nm())
             sim.stop()
     return 0

@@ -83,7 +83,7 @@ class SimDrive(SimNode):
             return self._target_pm
         return None
 
-    def _set_power(self, state: str, why: str) -> None:
+    def _set_power(self, state: PowerState, why: str) -> None:
         if state != self.power:
             log.info("drive node %d CiA 402 %s -> %s (%s)", self.id, self.power, state, why)
             self.power = state
