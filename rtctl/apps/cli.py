@@ -17,6 +17,7 @@ from rtctl.config import DEFAULT_CONFIG, load_config
 from rtctl.errors import USER_ERRORS
 from rtctl.runtime import control
 from rtctl.runtime.commands import CommandName
+from rtctl.sim.faults import Fault
 
 
 def _weights(text: str) -> list[float]:
@@ -479,9 +480,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="The paper's pendulum physics behind simulated CANopen devices, until "
                     "SIGINT/SIGTERM. Faults come from --scenario (TOML [[step]] tables) or "
                     "--fault FAULT@AT_S[:name=value,...], e.g. drop@2.0:node=encoder,count=3. "
-                    "Faults: drop, freeze, jump, delay, drive_fault, drive_silent, emcy, "
-                    "bus_silence, platform_scale, parameter, catch (the stick put back at x0 "
-                    "and held).",
+                    f"Faults: {', '.join(Fault)} (catch: the stick put back at x0 and "
+                    "held).",
     )
     m.add_argument("--config", type=Path, default=None, metavar="F",
                    help="simulated rig config TOML (default: configs/sim.toml)")
