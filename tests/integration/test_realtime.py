@@ -63,10 +63,11 @@ def test_on_the_host_clock_a_slowed_loop_keeps_plant_time(rig_factory):
 
 def test_on_the_host_clock_a_stalled_loop_trips_the_overrun_interlock(rig_factory):
     # This machine's tolerances, as above: 3 cycles without replies on this shared
-    # interpreter tripped ENCODER_STALE while ARMED once, before the stall, and the first
-    # cycles on the clock are late in runs of 5 (14 of the first 50 late, seen in CI):
-    # an overrun streak of 20, well under the stall's 50.
-    rig = rig_factory(lockstep=False, supervisor={"stale_cycles": 10, "overrun_streak": 20},
+    # interpreter tripped ENCODER_STALE while ARMED once, before the stall. Slowed 3x, as
+    # above: at 1 kHz the host once ran 20 cycles late in a row while IDLE (CI, stop 20),
+    # and tripped OVERRUN before the arm. An overrun streak of 20, well under the stall's 50.
+    rig = rig_factory(lockstep=False, loop={"slowdown": 3.0},
+                      supervisor={"stale_cycles": 10, "overrun_streak": 20},
                       bus={"rpdo_timeout_ms": 100})
     stalled_at: list[int] = []
 
@@ -85,7 +86,9 @@ def test_on_the_host_clock_a_stalled_loop_trips_the_overrun_interlock(rig_factor
     while rig.loop.k < 500:  # past the start-up's late cycles
         assert time.monotonic() < end, f"500 cycles not run in 10 s; {rig.host_figures()}"
         time.sleep(0.05)
-    assert rig.loop.request("arm", timeout=10)["ok"]
+    assert rig.loop.request("arm", timeout=10)["ok"], \
+        f"the host stalled the loop into {rig.loop.sup.cause.name} before the arm; " \
+        f"{rig.host_figures()}"
     end = time.monotonic() + 10
     while rig.loop.sup.mode != Mode.FAULT and time.monotonic() < end:
         time.sleep(0.05)
