@@ -230,18 +230,43 @@ class LoopParams:
 class EstimatorKind(StrEnum):
     FINITE_DIFFERENCE = "finite_difference"  # the paper's backward difference
     FILTERED = "filtered"  # a first-order filtered derivative
+    OBSERVER = "observer"  # a steady-state Kalman filter, stored in its gain file
+
+
+# What the config may name for gain files that carry no estimator of their own.
+CONFIG_ESTIMATORS = (EstimatorKind.FINITE_DIFFERENCE, EstimatorKind.FILTERED)
 
 
 @dataclass(frozen=True)
 class EstimatorParams:
+    """The estimator for gain files that name none, and the observer design's noise."""
+
     kind: str = EstimatorKind.FINITE_DIFFERENCE.value
     cutoff_hz: float = 50.0  # the filtered derivative's, Hz
+    # `rtctl gains synth`'s observer: sensor noise beyond the encoders' quantization
+    # (1 sigma, counts), and the disturbance bounds' variance as process noise, times this.
+    # 1000: the paper's bounds alone make an observer too slow to follow x0's release (max
+    # |x_c| 0.1190 m vs 0.1185 m with finite differences, in lockstep); at 1000 it follows
+    # it (0.11852 m) with 0.05 N*m of torque chatter, and holds 4 counts of noise.
+    extra_sensor_noise_counts: float = 0.0
+    process_noise_scale: float = 1000.0
 
     def __post_init__(self) -> None:
-        if self.kind not in tuple(EstimatorKind):
+        if self.kind not in CONFIG_ESTIMATORS:
             raise ConfigError("[estimator] kind must be "
-                              + " or ".join(repr(k.value) for k in EstimatorKind))
-        _require_positive(self, "estimator")
+                              + " or ".join(repr(k.value) for k in CONFIG_ESTIMATORS)
+                              + f", not {self.kind!r} (an observer comes in its gain file: "
+                              "`rtctl gains synth` designs one)")
+        if not (math.isfinite(self.extra_sensor_noise_counts)
+                and 0 <= self.extra_sensor_noise_counts <= 1000):
+            raise ConfigError("[estimator] extra_sensor_noise_counts must be in 0..1000, not "
+                              f"{self.extra_sensor_noise_counts:g}")
+        if not (math.isfinite(self.process_noise_scale)
+                and 1e-6 <= self.process_noise_scale <= 1e6):
+            raise ConfigError("[estimator] process_noise_scale must be in 1e-6..1e6, not "
+                              f"{self.process_noise_scale:g}")
+        if not (math.isfinite(self.cutoff_hz) and self.cutoff_hz > 0):
+            raise ConfigError(f"[estimator] cutoff_hz must be > 0, not {self.cutoff_hz:g}")
 
 
 @dataclass(frozen=True)

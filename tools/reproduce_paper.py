@@ -81,7 +81,7 @@ def main() -> int:
 
     print("\n== lowest safe loop rate (ZOH, finite-difference velocities, one-cycle delay)")
     for name, K in (("paper K*", paper.K), ("our K", ours.K)):
-        rate = certify.min_stable_rate(model, K)
+        rate = certify.min_stable_rate(model, K, lambda rate_hz: certify.PAPER_ESTIMATOR)
         alpha = synth.disturbance_margin(model, K=K, opts=opts).alpha
         sat = certify.saturation(K, paper.cert.P if name == "paper K*" else ours.cert.P)[0]
         print(f"{name:9} min safe rate {rate:6.0f} Hz   disturbance margin alpha {alpha:.3f}   "

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 from rtctl import __version__
-from rtctl.config import DEFAULT_CONFIG, load_config
+from rtctl.config import DEFAULT_CONFIG, EstimatorKind, load_config
 from rtctl.errors import USER_ERRORS
 from rtctl.runtime import control
 from rtctl.runtime.commands import CommandName
@@ -32,15 +32,19 @@ def _weights(text: str) -> list[float]:
     return weights
 
 
-def _positive(unit: str):
-    """An argparse type: a finite number > 0, in `unit` (0, negatives, nan and inf refused)."""
+def _positive(unit: str, zero_ok: bool = False):
+    """An argparse type: a finite number > 0 (>= 0 if zero_ok), in `unit` (negatives, nan and
+    inf refused)."""
+    least = ">= 0" if zero_ok else "> 0"
+
     def parse(text: str) -> float:
         try:
             value = float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected a number in {unit}, got {text!r}") from None
-        if not (math.isfinite(value) and value > 0):
-            raise argparse.ArgumentTypeError(f"must be a finite number > 0 {unit}, got {text!r}")
+        if not (math.isfinite(value) and (value > 0 or (zero_ok and value == 0))):
+            raise argparse.ArgumentTypeError(f"must be a finite number {least} {unit}, got "
+                                             f"{text!r}")
         return value
     return parse
 
@@ -61,6 +65,14 @@ def _add_socket(p: argparse.ArgumentParser) -> None:
                    help="the daemon's control socket (default: [paths] control_socket)")
 
 
+def _add_estimator(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--estimator", default="observer", choices=[str(k) for k in EstimatorKind],
+                   help="the estimator stored with K and certified with it: observer (a "
+                        "steady-state Kalman filter at the config's rate, from [estimator]'s "
+                        "noise; the default), filtered ([estimator] cutoff_hz) or "
+                        "finite_difference (the paper's)")
+
+
 def _add_config(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=None, metavar="F",
                    help=f"rig config TOML (default: {DEFAULT_CONFIG})")
@@ -71,7 +83,9 @@ def cmd_gains_synth(args: argparse.Namespace) -> int:
     from rtctl.design.plant import polytope
     from rtctl.design.workflow import (
         checks_record,
+        design_estimator,
         design_record,
+        encoder_counts,
         format_judgement,
         judge,
         load_synth,
@@ -103,9 +117,12 @@ def cmd_gains_synth(args: argparse.Namespace) -> int:
         design=design_record(cfg, model, d.problem, opts, d.w_upper, d.w_lower),
         solver={"name": d.solver, "status": d.status, "objective": d.objective,
                 "wall_s": d.wall_s, "solve_s": d.solve_s},
+        estimator=design_estimator(cfg, model, args.estimator),
     )
     rate = cfg.control.rate_hz
-    j = judge(model, gain, rate, cfg.control.torque_limit_Nm, cfg.design.check_tol)
+    print(f"estimator: {gain.estimator.describe()}")
+    j = judge(model, gain, rate, cfg.control.torque_limit_Nm, cfg.design.check_tol,
+              est=gain.estimator, counts=encoder_counts(cfg))
     if not j.report.passed:
         print(format_judgement(j))
         failed = "; ".join(c.name for c in j.report.failed())
@@ -114,8 +131,9 @@ def cmd_gains_synth(args: argparse.Namespace) -> int:
         return 1
     gain.checks = checks_record(j)
     sha = gains.save(gain, args.output)
-    print(f"certified at {rate:g} Hz (minimum safe rate {j.report.min_stable_rate_hz:.0f} Hz, "
-          f"disturbance margin {j.alpha:.3f}); wrote {args.output} (sha256 {sha[:12]})")
+    print(f"certified at {rate:g} Hz with the {args.estimator} estimator (minimum safe rate "
+          f"{j.report.min_stable_rate_hz:.0f} Hz, disturbance margin {j.alpha:.3f}, sampled "
+          f"{j.report.sampled_margin:.2f}); wrote {args.output} (sha256 {sha[:12]})")
     return 0
 
 
@@ -123,10 +141,9 @@ def cmd_gains_verify(args: argparse.Namespace) -> int:
     import numpy as np
 
     from rtctl.design import gains
-    from rtctl.design.certify import EstimatorSpec
     from rtctl.design.gain_text import read_stream
     from rtctl.design.plant import polytope
-    from rtctl.design.workflow import format_judgement, judge
+    from rtctl.design.workflow import encoder_counts, estimator_for, format_judgement, judge
 
     cfg = load_config(args.config)
     model = polytope(cfg.plant, cfg.platform)
@@ -135,11 +152,13 @@ def cmd_gains_verify(args: argparse.Namespace) -> int:
             else gains.load(args.file))
     rate = args.rate if args.rate is not None else cfg.control.rate_hz
     torque = args.torque_limit if args.torque_limit is not None else cfg.control.torque_limit_Nm
-    est = EstimatorSpec(cfg.estimator.kind, cfg.estimator.cutoff_hz)
+    est = estimator_for(gain, cfg)
     if not args.json:
         print(f"{source}: {gain.id}  K = " + str(np.round(gain.K, 4).tolist()))
+        print(f"estimator: {est.describe()}"
+              + ("" if gain.estimator is not None else " (from the config: the file names none)"))
     j = judge(model, gain, rate, torque, cfg.design.check_tol,
-              with_margin=not args.no_margin, est=est)
+              with_margin=not args.no_margin, est=est, counts=encoder_counts(cfg))
     if args.json:
         print(json.dumps({"passed": j.report.passed,
                           "failed": [c.name for c in j.report.failed()],
@@ -148,6 +167,25 @@ def cmd_gains_verify(args: argparse.Namespace) -> int:
     else:
         print(format_judgement(j))
     return 0 if j.report.passed else 1
+
+
+def cmd_gains_estimator(args: argparse.Namespace) -> int:
+    from rtctl.design import gains
+    from rtctl.design.plant import polytope
+    from rtctl.design.workflow import format_judgement, with_estimator
+
+    cfg = load_config(args.config)
+    model = polytope(cfg.plant, cfg.platform)
+    new, j = with_estimator(cfg, model, gains.load(args.file), args.estimator, args.name)
+    print(f"estimator: {new.estimator.describe()}")
+    print(format_judgement(j))
+    if not j.report.passed:
+        print(f"rtctl gains estimator: {new.name} fails with this estimator; {args.output} "
+              "not written", file=sys.stderr)
+        return 1
+    sha = gains.save(new, args.output)
+    print(f"wrote {args.output} ({new.name}, sha256 {sha[:12]})")
+    return 0
 
 
 def _socket(args: argparse.Namespace) -> Path:
@@ -226,17 +264,15 @@ def cmd_gains_install(args: argparse.Namespace) -> int:
 def install_offline(args: argparse.Namespace) -> int:
     """Provisioning a stopped rig: verify here, write the store directly."""
     from rtctl.design import gains
-    from rtctl.design.certify import EstimatorSpec
     from rtctl.design.plant import polytope
-    from rtctl.design.workflow import format_judgement, judge
+    from rtctl.design.workflow import estimator_for, format_judgement, judge
     from rtctl.runtime.gain_store import GainStore
 
     cfg = load_config(args.config)
     model = polytope(cfg.plant, cfg.platform)
     gain = gains.load(args.file)
-    est = EstimatorSpec(cfg.estimator.kind, cfg.estimator.cutoff_hz)
     j = judge(model, gain, cfg.control.rate_hz, cfg.control.torque_limit_Nm,
-              cfg.design.check_tol, with_margin=False, est=est)
+              cfg.design.check_tol, with_margin=False, est=estimator_for(gain, cfg))
     if not j.report.passed:
         print(format_judgement(j), file=sys.stderr)
         print(f"rtctl: {args.file} refused at {cfg.control.rate_hz:g} Hz; the store is "
@@ -276,7 +312,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from rtctl.apps.demo import run_demo
 
-    return run_demo(args.seconds, args.gains, args.realtime, quiet=args.quiet)
+    return run_demo(args.seconds, args.gains, args.realtime, quiet=args.quiet,
+                    encoder_noise_counts=args.encoder_noise_counts)
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -344,13 +381,28 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-track", action="store_true",
                    help="drop the track constraint (32): Theorem 1 alone")
     s.add_argument("--solver", default="CLARABEL", choices=["CLARABEL", "SCS"])
+    _add_estimator(s)
     s.add_argument("--name", default="synthesized", help="name stored in the gain file")
     s.set_defaults(func=cmd_gains_synth)
+
+    e = gsub.add_parser(
+        "estimator", help="give a certified K.json another estimator, certified with it",
+        description="Keep K and its certificate, design the estimator for this rig and rate "
+                    "(an observer from [estimator]'s noise), certify the sampled loop with it, "
+                    "and write the result only if it passes.",
+    )
+    _add_config(e)
+    e.add_argument("file", type=Path, metavar="K.json", help="a gain file with a certificate")
+    e.add_argument("-o", "--output", type=Path, required=True, metavar="OUT.json")
+    _add_estimator(e)
+    e.add_argument("--name", help="name stored in the new file (default: <name>-<estimator>)")
+    e.set_defaults(func=cmd_gains_estimator)
 
     v = gsub.add_parser(
         "verify", help="check a K.json: LMI certificate, discrete loop at the rate, track",
         description="Exit status 0 only if every check passes. A file with a bare K gets the best "
-                    "certificate a solver finds for that fixed K.",
+                    "certificate a solver finds for that fixed K. The sampled loop is checked "
+                    "with the file's estimator (printed), or the config's where it names none.",
     )
     _add_config(v)
     v.add_argument("file", type=Path, metavar="K.json", help="the gain file; - reads stdin")
@@ -469,7 +521,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     d.add_argument("--seconds", type=float, default=20.0, help="plant time to run (default 20)")
     d.add_argument("--gains", type=Path, metavar="K.json",
-                   help="gain file (default: configs/gains/paper.json, the paper's K*)")
+                   help="gain file (default: configs/gains/paper-observer.json, the paper's K* "
+                        "with the observer; configs/gains/paper.json is K* with the paper's "
+                        "finite differences)")
+    d.add_argument("--encoder-noise-counts", type=_positive("counts", zero_ok=True), default=0.0,
+                   metavar="SIGMA", help="Gaussian noise on both encoders, 1 sigma in counts "
+                                         "(default 0: quantization only)")
     d.add_argument("--realtime", action="store_true",
                    help="the loop on the wall clock at the configured rate, not lockstep")
     d.add_argument("--quiet", action="store_true", help="no live status line")

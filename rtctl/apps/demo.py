@@ -29,8 +29,11 @@ from rtctl.runtime.service import GIL_SWITCH_INTERVAL_S
 from rtctl.runtime.supervisor import Mode
 from rtctl.sim.service import SIM_CONFIG
 from rtctl.sim.simulator import Simulator
+from rtctl.telemetry.report import entered_at
+from rtctl.telemetry.ring import RingReader
 
-PAPER_GAINS = configs_dir() / "gains" / "paper.json"
+PAPER_GAINS = configs_dir() / "gains" / "paper.json"  # K*, the paper's finite differences
+DEMO_GAINS = configs_dir() / "gains" / "paper-observer.json"  # K*, with the observer
 
 
 @dataclass
@@ -38,7 +41,8 @@ class Summary:
     seconds: float
     max_abs_xc_m: float
     max_abs_theta_rad: float
-    entered_ultimate_bound_s: float | None
+    entered_ultimate_bound_s: float | None  # the simulator's true state
+    estimate_entered_ultimate_bound_s: float | None  # the loop's x̂, as `rtctl plot` shows
     torque_rms_Nm: float
     faults: list[str]
     crashed: bool
@@ -51,14 +55,17 @@ class Summary:
         return not (self.faults or self.crashed or self.fallen) and self.max_abs_theta_rad < 0.35
 
     def lines(self, tau_inv: float) -> list[str]:
-        entered = ("never" if self.entered_ultimate_bound_s is None
-                   else f"{self.entered_ultimate_bound_s:.2f} s")
+        def when(t: float | None) -> str:
+            return "never" if t is None else f"{t:.2f} s"
+
         lp = self.loop
         out = [
             f"plant time {self.seconds:.1f} s, final mode {self.final_mode}",
             f"max |x_c| {self.max_abs_xc_m:.4f} m (track +/-0.15 m), max |theta| "
             f"{self.max_abs_theta_rad:.4f} rad",
-            f"entered the ultimate bound x'Px <= tau_inv = {tau_inv:.3g} and stayed: {entered}",
+            f"entered the ultimate bound x'Px <= tau_inv = {tau_inv:.3g} and stayed: true state "
+            f"{when(self.entered_ultimate_bound_s)}, estimate x^ (as rtctl plot shows it) "
+            f"{when(self.estimate_entered_ultimate_bound_s)}",
             f"torque RMS {self.torque_rms_Nm:.3f} N*m",
             f"loop: {lp['cycles']} cycles, {lp['late']} late, TPDOs missing "
             f"{lp['drive_tpdo_missing']}/{lp['encoder_tpdo_missing']} (drive/encoder), replies "
@@ -76,27 +83,27 @@ class Summary:
         return out
 
 
-def summarize(sim: Simulator, loop: ControlLoop, daemon_events: list[str]) -> Summary:
+def summarize(sim: Simulator, loop: ControlLoop, daemon_events: list[str],
+              records: np.ndarray) -> Summary:
+    """From the simulator's truth, and the loop's `records` (the ring's, RUNNING ones)."""
     truth = sim.truth[:sim.truth_count]
     released = truth[truth[:, 0] > 0] if len(truth) else truth
     x = released[:, 1:5] if len(released) else np.zeros((0, 4))
     P = np.array(loop.gains.P).reshape(4, 4)
     xPx = np.einsum("ij,jk,ik->i", x, P, x) if len(x) else np.zeros(0)
-    outside = np.nonzero(xPx > loop.gains.tau_inv)[0]
-    if len(x) == 0:
-        entered = None
-    elif len(outside) == 0:
-        entered = float(released[0, 0])
-    elif outside[-1] + 1 < len(x):
-        entered = float(released[outside[-1] + 1, 0])
-    else:
-        entered = None
+    tau_inv = loop.gains.tau_inv
+    t_released = released[:, 0] if len(released) else np.zeros(0)
+    # The loop's records on its own clock (k*T in lockstep), from its first RUNNING cycle;
+    # on the plant's clock as the truth is: both start at the release.
+    t_est = (records["t_s"] - records["t_s"][0]) / loop.slowdown if len(records) else t_released
     torque = released[:, 5] if len(released) else np.zeros(1)
     return Summary(
         seconds=float(released[-1, 0]) if len(released) else 0.0,
         max_abs_xc_m=float(np.max(np.abs(x[:, 0]))) if len(x) else 0.0,
         max_abs_theta_rad=float(np.max(np.abs(x[:, 2]))) if len(x) else 0.0,
-        entered_ultimate_bound_s=entered,
+        entered_ultimate_bound_s=entered_at(t_released, xPx, tau_inv),
+        estimate_entered_ultimate_bound_s=entered_at(t_est, records["xPx"], tau_inv)
+        if len(records) else None,
         torque_rms_Nm=float(np.sqrt(np.mean(torque**2))),
         faults=[e for e in daemon_events if "-> FAULT" in e],
         crashed=sim.crashed, fallen=sim.fallen, final_mode=loop.sup.mode.name,
@@ -104,14 +111,25 @@ def summarize(sim: Simulator, loop: ControlLoop, daemon_events: list[str]) -> Su
     )
 
 
-def run_demo(seconds: float, gains: Path | None, realtime: bool, quiet: bool = False) -> int:
-    lockstep = not realtime
+def run_demo(seconds: float, gains: Path | None, realtime: bool, quiet: bool = False,
+             encoder_noise_counts: float = 0.0) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     logging.getLogger("canopen").setLevel(logging.ERROR)
+    summary = balance(seconds, gains, lockstep=not realtime, quiet=quiet,
+                      encoder_noise_counts=encoder_noise_counts)
+    return 0 if summary.balanced and summary.seconds >= 0.95 * seconds else 1
+
+
+def balance(seconds: float, gains: Path | None, lockstep: bool = True, quiet: bool = False,
+            encoder_noise_counts: float = 0.0, record: bool = True,
+            silent: bool = False) -> Summary:
+    """One run of the paper's scenario on the embedded simulator: a live status line unless
+    `quiet`, a summary unless `silent`; recorded to ./recordings if `record`."""
     cfg = load_config(SIM_CONFIG)
-    channel = f"rtctl-demo-{os.getpid()}"
-    cfg = dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, interface="virtual",
-                                                           channel=channel))
+    channel = f"rtctl-demo-{os.getpid()}-{threading.get_ident()}"
+    cfg = dataclasses.replace(
+        cfg, bus=dataclasses.replace(cfg.bus, interface="virtual", channel=channel),
+        sim=dataclasses.replace(cfg.sim, encoder_noise_counts=encoder_noise_counts))
     rate = cfg.control.rate_hz
     cycles = round(seconds * rate)
     # Real time: the simulator's own thread only keeps the devices' timers (10 ms); the
@@ -121,29 +139,32 @@ def run_demo(seconds: float, gains: Path | None, realtime: bool, quiet: bool = F
     work = Path(tempfile.mkdtemp(prefix="rtctl-demo-"))
     # The recording outlives the demo: in the current directory's recordings/.
     cfg = dataclasses.replace(cfg, telemetry=dataclasses.replace(
-        cfg.telemetry, record_dir=str(Path.cwd() / "recordings")))
-    daemon = Daemon(cfg, config_path=SIM_CONFIG, gains_file=gains or PAPER_GAINS,
+        cfg.telemetry, record_dir=str(Path.cwd() / "recordings"), record=record))
+    daemon = Daemon(cfg, config_path=SIM_CONFIG, gains_file=gains or DEMO_GAINS,
                     lockstep=lockstep, state_dir=work / "state",
                     control_socket=work / "control.sock", realtime=True,
                     telemetry_log_level="WARNING")
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # as `rtctl run` at full speed
     stop = threading.Event()
+    say = (lambda *a, **k: None) if silent else print
     sim.start()
     try:
         daemon.start()
         loop = daemon.loop
         assert loop is not None
-        print(f"rtctl demo: {seconds:g} s of the paper's scenario, gains {loop.gains.id}, "
-              f"{rate:g} Hz {'lockstep' if lockstep else 'real time'}; control socket "
-              f"{daemon.socket_path}")
+        records = RingReader(daemon.ring)
+        noise = f", encoder noise {encoder_noise_counts:g} counts" if encoder_noise_counts else ""
+        say(f"rtctl demo: {seconds:g} s of the paper's scenario{noise}, gains {loop.gains.id} "
+            f"({loop.gains.estimator.describe()}), {rate:g} Hz "
+            f"{'lockstep' if lockstep else 'real time'}; control socket {daemon.socket_path}")
         runner = threading.Thread(target=daemon.run, args=(stop, cycles + 400), daemon=True)
         runner.start()
-        print("arm: " + loop.request(CommandName.ARM, timeout=10).get("message", "refused"))
+        say("arm: " + loop.request(CommandName.ARM, timeout=10).get("message", "refused"))
         tty = sys.stdout.isatty()
         next_print = time.monotonic()
         while runner.is_alive() and loop.k < cycles:
             time.sleep(0.05)
-            if not quiet and time.monotonic() >= next_print:
+            if not (quiet or silent) and time.monotonic() >= next_print:
                 line = stats_line(loop)
                 print("\r" + line if tty else line, end="" if tty else "\n", flush=True)
                 next_print += 0.5 if tty else 2.0
@@ -151,18 +172,18 @@ def run_demo(seconds: float, gains: Path | None, realtime: bool, quiet: bool = F
                 break
         stop.set()
         runner.join(timeout=10)
-        if tty and not quiet:
+        if tty and not (quiet or silent):
             print()
-        summary = summarize(sim, loop, daemon.events)
-        print("\n".join(summary.lines(loop.gains.tau_inv)))
-        print(f"realtime: {daemon.rt.summary()}")
+        got = records.read()
+        summary = summarize(sim, loop, daemon.events, got[got["mode"] == int(Mode.RUNNING)])
+        say("\n".join(summary.lines(loop.gains.tau_inv)))
+        say(f"realtime: {daemon.rt.summary()}")
         if daemon.telemetry is not None and daemon.telemetry.recording:
-            print(f"recording: {daemon.telemetry.recording} (rtctl plot / rtctl record info)")
+            say(f"recording: {daemon.telemetry.recording} (rtctl plot / rtctl record info)")
         ok = summary.balanced and summary.seconds >= 0.95 * seconds
-        print("BALANCED" if ok else "NOT BALANCED")
-        return 0 if ok else 1
+        say("BALANCED" if ok else "NOT BALANCED")
+        return summary
     finally:
         stop.set()
         daemon.close()
         sim.stop()
-

@@ -3,8 +3,10 @@
 A gain is judged on three things, each a list of named checks with a margin:
 - the LMI certificate of Theorem 1 / Corollary 1 (eqs. 8, 10, 32), recomputed from
   (K, P, τ1⁻¹, ε̂) by eigenvalues at every vertex and disturbance corner;
-- the discrete-time loop the daemon really runs: ZOH at the loop rate, the finite-difference
-  velocity estimator, and the one-cycle actuation delay of the RPDO applied at the next SYNC;
+- the discrete-time loop the daemon really runs: ZOH at the loop rate, the estimator it runs
+  with (finite differences, the filtered derivative or the observer, as a linear system), and
+  the one-cycle actuation delay of the RPDO applied at the next SYNC; its worst-case ultimate
+  bounds from the disturbance and the encoders' rounding (the sampled disturbance margin);
 - saturation: the largest |Kx| on the certified set {xᵀPx ≤ 1}, √(K Q Kᵀ), against the
   drive's torque limit: a gain that asks for more than the drive gives is refused.
 
@@ -24,8 +26,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import expm
 
-from rtctl.config import EstimatorKind
-from rtctl.design.estimator_model import linear_estimator
+from rtctl.design.estimator_model import (
+    MEASURED,
+    PAPER_ESTIMATOR,
+    EstimatorSpec,
+    linear_estimator,
+)
 from rtctl.design.plant import INPUT_NAMES, INPUT_UNITS, Polytope
 from rtctl.errors import RtctlError
 
@@ -89,6 +95,16 @@ class Report:
     min_stable_rate_hz: float | None = None
     saturation_Nm: list[float] = field(default_factory=list)
     torque_limit_Nm: float | None = None
+    estimator: EstimatorSpec = PAPER_ESTIMATOR
+    sampled: list[SampledBound] = field(default_factory=list)  # per vertex
+    track_half_length_m: float = 0.0
+
+    @property
+    def sampled_margin(self) -> float | None:
+        """The sampled loop's disturbance margin α, the least over the vertices."""
+        if not self.sampled:
+            return None
+        return min(b.margin(self.track_half_length_m) for b in self.sampled)
 
     @property
     def passed(self) -> bool:
@@ -246,32 +262,19 @@ def discretize(A: np.ndarray, B: np.ndarray, period_s: float) -> tuple[np.ndarra
     return E[:n, :n], E[:n, n:]
 
 
-MEASURED = np.array([[1, 0, 0, 0], [0, 0, 1, 0]], float)  # y = [x_c, θ], the encoders
-
-
-@dataclass(frozen=True)
-class EstimatorSpec:
-    """Which estimator the daemon runs (rtctl.runtime.estimator), for the sampled-loop check."""
-
-    kind: str = EstimatorKind.FINITE_DIFFERENCE.value
-    cutoff_hz: float = 50.0
-
-
-PAPER_ESTIMATOR = EstimatorSpec()
-
-
 def closed_loop_matrix(A: np.ndarray, Bu: np.ndarray, K: np.ndarray, rate_hz: float,
                        est: EstimatorSpec = PAPER_ESTIMATOR) -> np.ndarray:
     """The sampled loop the daemon runs, on z_k = [x_k, e_k, u_{k-1}].
 
     At SYNC k the encoders read y_k = C x_k; the estimator forms x̂_k from y_k and its
-    state e_k (y_{k-1} for finite differences); u_k = K x̂_k goes out in the RPDO and the
-    drive applies it from SYNC k+1 on, so the plant is driven by u_{k-1} during period k:
+    state e_k (y_{k-1} for finite differences, the prediction of x_k for the observer, whose
+    x̂_k is the prediction of x_{k+1}); u_k = K x̂_k goes out in the RPDO and the drive
+    applies it from SYNC k+1 on, so the plant is driven by u_{k-1} during period k:
     x_{k+1} = Ad x_k + Bd u_{k-1}.
     """
     T = 1.0 / rate_hz
     Ad, Bd = discretize(A, Bu, T)
-    e = linear_estimator(est.kind, T, est.cutoff_hz)
+    e = linear_estimator(est, T)
     n, m = Bu.shape
     ne = e.Ae.shape[0]
     C = MEASURED
@@ -280,8 +283,10 @@ def closed_loop_matrix(A: np.ndarray, Bu: np.ndarray, K: np.ndarray, rate_hz: fl
     Z[:n, n + ne:] = Bd
     Z[n:n + ne, :n] = e.Be @ C
     Z[n:n + ne, n:n + ne] = e.Ae
+    Z[n:n + ne, n + ne:] = e.Fe
     Z[n + ne:, :n] = K @ e.De @ C
     Z[n + ne:, n:n + ne] = K @ e.Ce
+    Z[n + ne:, n + ne:] = K @ e.Ge
     return Z
 
 
@@ -294,33 +299,97 @@ def spectral_radii(model: Polytope, K: np.ndarray, rate_hz: float,
     ]
 
 
-def _stable_at(model: Polytope, K: np.ndarray, rate_hz: float, est: EstimatorSpec) -> bool:
-    return max(spectral_radii(model, K, rate_hz, est)) < 1.0
+EstimatorAt = Callable[[float], EstimatorSpec]  # the estimator the daemon would run at a rate
 
 
-def min_stable_rate(model: Polytope, K: np.ndarray, est: EstimatorSpec = PAPER_ESTIMATOR,
+def _same_estimator(est: EstimatorSpec) -> EstimatorAt:
+    return lambda rate_hz: est
+
+
+def _stable_at(model: Polytope, K: np.ndarray, rate_hz: float, est_at: EstimatorAt) -> bool:
+    return max(spectral_radii(model, K, rate_hz, est_at(rate_hz))) < 1.0
+
+
+def min_stable_rate(model: Polytope, K: np.ndarray, est_at: EstimatorAt,
                     scan: Sequence[float] = RATE_SCAN_HZ,
                     rel_tol: float = 1e-3) -> float | None:
     """The lowest loop rate (Hz) from which every faster rate up to the scan's top is stable.
 
+    `est_at(rate)` is the estimator at that rate (an observer is redesigned for each).
     `None` when K is not stable even at the top of the scan. Scans a geometric grid from
     the top down to the first unstable rate, then bisects between it and the stable one
     above it.
     """
     lo, hi = scan
     grid = np.geomspace(hi, lo, 240)
-    if not _stable_at(model, K, grid[0], est):
+    if not _stable_at(model, K, grid[0], est_at):
         return None
     prev = grid[0]
     for rate in grid[1:]:
-        if not _stable_at(model, K, rate, est):
+        if not _stable_at(model, K, rate, est_at):
             a, b = rate, prev  # a unstable, b stable
             while (b - a) / b > rel_tol:
                 mid = math.sqrt(a * b)
-                a, b = (a, mid) if _stable_at(model, K, mid, est) else (mid, b)
+                a, b = (a, mid) if _stable_at(model, K, mid, est_at) else (mid, b)
             return float(b)
         prev = rate
     return float(lo)
+
+
+@dataclass(frozen=True)
+class SampledBound:
+    """The sampled loop's worst-case ultimate bounds at one vertex (ℓ1 of its impulse
+    responses, exact for an LTI loop): |x_c| and |u| from the disturbance at its bounds, and
+    from the encoders' rounding (half a count) alone."""
+
+    xc_from_w_m: float
+    xc_from_rounding_m: float
+    u_from_w_Nm: float
+    u_from_rounding_Nm: float
+
+    def margin(self, track_half_length_m: float) -> float:
+        """α: the disturbance bounds times α keep |x_c| within the track (0: the rounding
+        alone uses it up)."""
+        room = track_half_length_m - self.xc_from_rounding_m
+        return max(room, 0.0) / self.xc_from_w_m if self.xc_from_w_m > 0 else math.inf
+
+
+def sampled_bounds(model: Polytope, K: np.ndarray, rate_hz: float, est: EstimatorSpec,
+                   half_count: tuple[float, float], horizon_s: float = 60.0
+                   ) -> list[SampledBound]:
+    """Per vertex: Σ_k |c Z^k G| · bound over `horizon_s` of plant time, for x_c and u, with
+    G the disturbance held over a period (w) or the encoders' rounding (half a count)."""
+    T = 1.0 / rate_hz
+    out = []
+    for j in range(model.q):
+        Z = closed_loop_matrix(model.A[j], model.Bu[j], K, rate_hz, est)
+        e = linear_estimator(est, T)
+        n, ne = model.n, e.Ae.shape[0]
+        _, Bwd = discretize(model.A[j], model.Bw[j], T)
+        G = np.zeros((Z.shape[0], model.p + 2))
+        G[:n, :model.p] = Bwd * np.maximum(np.abs(model.w_upper), np.abs(model.w_lower))
+        G[n:n + ne, model.p:] = e.Be * half_count
+        G[n + ne:, model.p:] = K @ e.De * half_count
+        # Row 0 of z_{k+1} is x_c at k+1; its last row u_k, which sees y_k's rounding.
+        # Z^k G in chunks of 200 steps: one stacked product per chunk, not 200.
+        chunk = 200
+        powers = np.empty((chunk, *Z.shape))
+        powers[0] = np.eye(Z.shape[0])
+        for i in range(1, chunk):
+            powers[i] = Z @ powers[i - 1]
+        Z_chunk = Z @ powers[-1]
+        sums = np.zeros((2, model.p + 2))
+        M = G
+        for _ in range(math.ceil(horizon_s * rate_hz / chunk)):
+            R = powers @ M
+            sums[0] += np.abs(R[:, 0, :]).sum(axis=0)
+            sums[1] += np.abs(R[:, -1, :]).sum(axis=0)
+            M = Z_chunk @ M
+            if np.max(np.abs(M)) < 1e-12:
+                break
+        out.append(SampledBound(float(sums[0, :model.p].sum()), float(sums[0, model.p:].sum()),
+                                float(sums[1, :model.p].sum()), float(sums[1, model.p:].sum())))
+    return out
 
 
 def saturation(K: np.ndarray, P: np.ndarray) -> np.ndarray:
@@ -333,23 +402,38 @@ def verify(
     model: Polytope, K: np.ndarray, cert: Certificate, rate_hz: float,
     torque_limit_Nm: float | None = None, tol: float = DEFAULT_TOL,
     rounding: dict[str, float] | None = None, est: EstimatorSpec = PAPER_ESTIMATOR,
+    est_at: EstimatorAt | None = None, half_count: tuple[float, float] | None = None,
 ) -> Report:
-    """All installability checks of DESIGN.md §6 for one gain at one loop rate.
+    """All installability checks of DESIGN.md §6 for one gain at one loop rate, with the
+    estimator `est` it runs with (`est_at(rate)`: the same estimator designed for another
+    rate, for the lowest safe rate; `half_count` (m, rad): the encoders' rounding, for the
+    sampled loop's disturbance margin).
 
     With a torque limit, |K_i x| on the certified set above it is a failing check: the drive
     would clip the torque the certificate counts on.
     """
     K = np.atleast_2d(np.asarray(K, float))
-    report = Report(rate_hz=rate_hz, torque_limit_Nm=torque_limit_Nm)
+    report = Report(rate_hz=rate_hz, torque_limit_Nm=torque_limit_Nm, estimator=est,
+                    track_half_length_m=model.track_half_length_m)
     report.checks.extend(certificate_checks(model, K, cert, tol, rounding))
     with _finite_arithmetic(f"checks at {rate_hz:g} Hz"):
-        report.spectral_radius = spectral_radii(model, K, rate_hz, est)
-        report.min_stable_rate_hz = min_stable_rate(model, K, est)
         report.saturation_Nm = [float(s) for s in saturation(K, cert.P)]
+        report.min_stable_rate_hz = min_stable_rate(model, K, est_at or _same_estimator(est))
+        if est.observer is not None and est.observer.rate_hz != rate_hz:
+            # Its matrices are for another period: no loop at this rate to check.
+            report.checks.append(Check(
+                f"observer designed for {rate_hz:g} Hz", 1.0, 0.0,
+                f"the observer's model and gain are for {est.observer.rate_hz:g} Hz; the "
+                f"loop runs at {rate_hz:g} Hz (design one for this rate: rtctl gains synth)"))
+        else:
+            report.spectral_radius = spectral_radii(model, K, rate_hz, est)
+        if half_count is not None and report.spectral_radius \
+                and max(report.spectral_radius) < 1.0:
+            report.sampled = sampled_bounds(model, K, rate_hz, est, half_count)
     for j, rho in enumerate(report.spectral_radius):
         report.checks.append(Check(
             f"discrete loop at {rate_hz:g} Hz, vertex {j + 1}", rho - 1.0, 1e-9,
-            f"spectral radius {rho:.6f} (ZOH, {est.kind} velocities, one-cycle delay)",
+            f"spectral radius {rho:.6f} (ZOH, {est.describe()}, one-cycle delay)",
         ))
     if torque_limit_Nm is not None:
         for name, unit, sat in zip(INPUT_NAMES, INPUT_UNITS, report.saturation_Nm, strict=True):

@@ -1,7 +1,8 @@
 """The `rtctl.gains/1` gain file (K.json): strict parsing, canonical hashing, atomic writes.
 
 A gain file holds K (m×n) with the names and units of its state and input, the Lyapunov
-certificate of Theorem 1 (P, τ1⁻¹, ε̂, γ0), how it was designed (vertices, disturbance
+certificate of Theorem 1 (P, τ1⁻¹, ε̂, γ0), the estimator K was certified with (optional:
+without one the daemon runs its config's `[estimator]`), how it was designed (vertices, disturbance
 bounds, constraints, weights), the solver and what it said, what was checked, and a
 SHA-256 of its canonical content. A bare `{"K": [[...]]}` is also read: it carries no
 certificate, and `rtctl gains verify` then searches one for that fixed K.
@@ -27,16 +28,24 @@ from typing import Any
 
 import numpy as np
 
+from rtctl.config import EstimatorKind
 from rtctl.design.certify import Certificate
+from rtctl.design.estimator_model import EstimatorSpec, ObserverGain
 from rtctl.design.gain_text import MAX_FILE_BYTES, GainFileError, read_text
 from rtctl.design.plant import INPUT_NAMES, INPUT_UNITS, STATE_NAMES, STATE_UNITS
 
 SCHEMA = "rtctl.gains/1"
 TOP_LEVEL_KEYS = {
-    "schema", "name", "description", "state", "input", "K", "certificate", "design",
-    "solver", "checks", "sha256",
+    "schema", "name", "description", "state", "input", "K", "certificate", "estimator",
+    "design", "solver", "checks", "sha256",
 }
 CERTIFICATE_KEYS = {"P", "tau_inv", "eps", "gamma0", "rounding"}
+ESTIMATOR_KEYS = {
+    EstimatorKind.FINITE_DIFFERENCE: {"kind"},
+    EstimatorKind.FILTERED: {"kind", "cutoff_hz"},
+    EstimatorKind.OBSERVER: {"kind", "rate_hz", "A", "B", "L", "sensor_sigma", "process_scale"},
+}
+MAX_RATE_HZ = 100_000.0  # the top of certify's rate scan
 ROUNDED_FIELDS = ("K", "P", "tau_inv", "eps")
 SYMMETRY_RTOL = 1e-9
 MAX_JSON_DEPTH = 16  # nested arrays/objects; the format needs 5 (design.A is q x n x n)
@@ -60,6 +69,7 @@ class GainFile:
     state: list[dict[str, str]] = field(default_factory=lambda: _signals(STATE_NAMES, STATE_UNITS))
     input: list[dict[str, str]] = field(default_factory=lambda: _signals(INPUT_NAMES, INPUT_UNITS))
     rounding: dict[str, float] | None = None
+    estimator: EstimatorSpec | None = None
     design: dict[str, Any] = field(default_factory=dict)
     solver: dict[str, Any] = field(default_factory=dict)
     checks: dict[str, Any] = field(default_factory=dict)
@@ -101,10 +111,24 @@ def to_document(gain: GainFile) -> dict[str, Any]:
         if gain.rounding:
             cert["rounding"] = gain.rounding
         doc["certificate"] = cert
+    if gain.estimator is not None:
+        doc["estimator"] = estimator_document(gain.estimator)
     for key in ("design", "solver", "checks"):
         if getattr(gain, key):
             doc[key] = getattr(gain, key)
     doc["sha256"] = canonical_hash(doc)
+    return doc
+
+
+def estimator_document(spec: EstimatorSpec) -> dict[str, Any]:
+    doc: dict[str, Any] = {"kind": str(spec.kind)}
+    if spec.kind == EstimatorKind.FILTERED:
+        doc["cutoff_hz"] = spec.cutoff_hz
+    elif spec.kind == EstimatorKind.OBSERVER and spec.observer is not None:
+        o = spec.observer
+        doc.update(rate_hz=o.rate_hz, A=[list(r) for r in o.A], B=[[b] for b in o.B],
+                   L=[list(r) for r in o.L], sensor_sigma=list(o.sensor_sigma),
+                   process_scale=o.process_scale)
     return doc
 
 
@@ -207,6 +231,9 @@ def _parse_document(doc: dict[str, Any], source: str) -> GainFile:
     cert, rounding = None, None
     if doc.get("certificate") is not None:
         cert, rounding = _certificate(doc["certificate"], source, K)
+    estimator = None
+    if doc.get("estimator") is not None:
+        estimator = _estimator(doc["estimator"], source, len(state), len(inputs))
     for key in ("design", "solver", "checks"):
         if not isinstance(doc.get(key, {}), dict):
             raise GainFileError(source, key, "must be an object")
@@ -228,7 +255,8 @@ def _parse_document(doc: dict[str, Any], source: str) -> GainFile:
                             " (edited after it was written?)")
     return GainFile(
         K=K, cert=cert, name=doc.get("name", ""), description=doc.get("description", ""),
-        state=state, input=inputs, rounding=rounding, design=doc.get("design", {}),
+        state=state, input=inputs, rounding=rounding, estimator=estimator,
+        design=doc.get("design", {}),
         solver=doc.get("solver", {}), checks=doc.get("checks", {}), sha256=doc["sha256"],
     )
 
@@ -317,6 +345,57 @@ def _certificate(value: Any, source: str, K: np.ndarray
         rounding = _rounding(value["rounding"], source, {"K": K, "P": P, "tau_inv": cert.tau_inv,
                                                          "eps": cert.eps})
     return cert, rounding
+
+
+def _estimator(value: Any, source: str, n: int, m: int) -> EstimatorSpec:
+    """The estimator object: its kind, and exactly that kind's fields."""
+    where = "estimator"
+    if not isinstance(value, dict):
+        raise GainFileError(source, where, "must be an object")
+    kinds = [str(k) for k in EstimatorKind]
+    kind = value.get("kind")
+    if kind not in kinds:
+        raise GainFileError(source, f"{where}.kind", f"must be one of {kinds}, got {kind!r}")
+    keys = ESTIMATOR_KEYS[EstimatorKind(kind)]
+    unknown = sorted(set(value) - keys)
+    if unknown:
+        raise GainFileError(source, f"{where}.{unknown[0]}",
+                            f"not a field of the {kind} estimator; its fields: {sorted(keys)}")
+    missing = sorted(keys - set(value))
+    if missing:
+        raise GainFileError(source, f"{where}.{missing[0]}", f"missing (the {kind} estimator "
+                            f"needs {sorted(keys)})")
+    if kind == EstimatorKind.FINITE_DIFFERENCE:
+        return EstimatorSpec(kind)
+    if kind == EstimatorKind.FILTERED:
+        cutoff = _number(value["cutoff_hz"], source, f"{where}.cutoff_hz", limit=MAX_RATE_HZ)
+        if cutoff <= 0:
+            raise GainFileError(source, f"{where}.cutoff_hz", f"must be > 0 Hz, got {cutoff:g}")
+        return EstimatorSpec(kind, cutoff_hz=cutoff)
+    rate = _number(value["rate_hz"], source, f"{where}.rate_hz", limit=MAX_RATE_HZ)
+    if rate <= 0:
+        raise GainFileError(source, f"{where}.rate_hz", f"must be > 0 Hz, got {rate:g}")
+    shapes = {"A": (n, n), "B": (n, m), "L": (n, 2)}
+    mats = {}
+    for key, shape in shapes.items():
+        mats[key] = _matrix(value[key], source, f"{where}.{key}")
+        if mats[key].shape != shape:
+            raise GainFileError(source, f"{where}.{key}",
+                                f"shape {mats[key].shape}, expected {shape}")
+    sigma = value["sensor_sigma"]
+    if not isinstance(sigma, list) or len(sigma) != 2:
+        raise GainFileError(source, f"{where}.sensor_sigma", "must be [cart m, stick rad]")
+    sig = tuple(_number(v, source, f"{where}.sensor_sigma[{i}]") for i, v in enumerate(sigma))
+    if min(sig) < 0:
+        raise GainFileError(source, f"{where}.sensor_sigma", f"must be >= 0, got {list(sig)}")
+    scale = _number(value["process_scale"], source, f"{where}.process_scale")
+    if scale <= 0:
+        raise GainFileError(source, f"{where}.process_scale", f"must be > 0, got {scale:g}")
+    return EstimatorSpec(kind, observer=ObserverGain(
+        rate_hz=rate, A=tuple(tuple(map(float, r)) for r in mats["A"]),
+        B=tuple(float(b) for b in mats["B"][:, 0]),
+        L=tuple(tuple(map(float, r)) for r in mats["L"]),
+        sensor_sigma=(sig[0], sig[1]), process_scale=scale))
 
 
 def printed_half_unit(values: Any) -> Decimal:

@@ -12,9 +12,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rtctl.config import RigConfig
+from rtctl.config import EstimatorKind, RigConfig, driver_units
 from rtctl.design import certify
+from rtctl.design.estimator_model import EstimatorSpec
 from rtctl.design.gains import GainFile
+from rtctl.design.observer import design_observer, redesign_at, sensor_sigma
 from rtctl.design.plant import Polytope
 from rtctl.errors import RtctlError
 
@@ -55,11 +57,57 @@ def check_shape(model: Polytope, K: np.ndarray, source: str) -> None:
                              f"({model.m}, {model.n}) (inputs x states)")
 
 
+def config_estimator(cfg: RigConfig) -> EstimatorSpec:
+    """`[estimator]`: what runs with a gain file that names no estimator."""
+    return EstimatorSpec(cfg.estimator.kind, cfg.estimator.cutoff_hz)
+
+
+def estimator_for(gain: GainFile, cfg: RigConfig) -> EstimatorSpec:
+    """The estimator a gain runs with: its file's, or else the config's."""
+    return gain.estimator if gain.estimator is not None else config_estimator(cfg)
+
+
+def encoder_counts(cfg: RigConfig) -> tuple[float, float]:
+    """One count of the cart's and the stick's encoders, in m and rad."""
+    u = driver_units(cfg.sensors, cfg.plant)
+    return u.cart_m_per_count, u.stick_rad_per_count
+
+
+def design_estimator(cfg: RigConfig, model: Polytope, kind: str) -> EstimatorSpec:
+    """The estimator `rtctl gains synth` stores: an observer designed from `[estimator]`'s
+    noise, or a difference estimator."""
+    if kind == EstimatorKind.OBSERVER:
+        sigma = sensor_sigma(encoder_counts(cfg), cfg.estimator.extra_sensor_noise_counts)
+        return EstimatorSpec(kind, observer=design_observer(
+            model, cfg.control.rate_hz, sigma, cfg.estimator.process_noise_scale))
+    return EstimatorSpec(kind, cfg.estimator.cutoff_hz)
+
+
+def with_estimator(cfg: RigConfig, model: Polytope, gain: GainFile, kind: str,
+                   name: str | None = None) -> tuple[GainFile, Judgement]:
+    """The same K and certificate with the estimator `kind` designed for this rig, judged
+    at the config's rate (the caller writes it only if it passed)."""
+    if gain.cert is None:
+        raise GainShapeError(f"{gain.name or 'gain'}: a bare K; certify it first with "
+                             "`rtctl gains verify`, then give it an estimator")
+    new = dataclasses.replace(gain, estimator=design_estimator(cfg, model, kind),
+                              name=name or f"{gain.name}-{kind}"[:100], checks={}, sha256="",
+                              description=f"{gain.description}; with the {kind} estimator of "
+                                          "`rtctl gains estimator`")
+    j = judge(model, new, cfg.control.rate_hz, cfg.control.torque_limit_Nm,
+              cfg.design.check_tol, est=new.estimator, counts=encoder_counts(cfg))
+    new.checks = checks_record(j)
+    return new, j
+
+
 def judge(model: Polytope, gain: GainFile, rate_hz: float, torque_limit_Nm: float,
           tol: float, with_margin: bool = True,
-          est: certify.EstimatorSpec = certify.PAPER_ESTIMATOR) -> Judgement:
-    """All checks of a gain at a rate; a bare K first gets the best certificate we can find
-    (one whose set keeps |Kx| within the torque limit, which the checks require)."""
+          est: EstimatorSpec = certify.PAPER_ESTIMATOR,
+          counts: tuple[float, float] | None = None) -> Judgement:
+    """All checks of a gain at a rate, with the estimator it runs with (`est`: see
+    `estimator_for`); a bare K first gets the best certificate we can find (one whose set
+    keeps |Kx| within the torque limit, which the checks require). `counts` (m, rad per
+    count): the encoders, for the sampled loop's disturbance margin."""
     check_shape(model, gain.K, gain.name or "gain")
     searched = gain.cert is None
     cert = gain.cert
@@ -67,8 +115,9 @@ def judge(model: Polytope, gain: GainFile, rate_hz: float, torque_limit_Nm: floa
         synth = load_synth()
         opts = synth.SynthOptions(torque_limit_Nm=torque_limit_Nm)
         cert = synth.certificate_for_gain(model, gain.K, opts).cert
+    half = (0.5 * counts[0], 0.5 * counts[1]) if with_margin and counts else None
     report = certify.verify(model, gain.K, cert, rate_hz, torque_limit_Nm, tol, gain.rounding,
-                            est)
+                            est, redesign_at(model, est), half)
     alpha, note = None, ""
     if with_margin:
         try:
@@ -107,6 +156,8 @@ def checks_record(j: Judgement) -> dict:
         "saturation_Nm": r.saturation_Nm,
         "torque_limit_Nm": r.torque_limit_Nm,
         "disturbance_margin": j.alpha,
+        "sampled_disturbance_margin": r.sampled_margin,
+        "estimator": str(r.estimator.kind),
     }
 
 
@@ -125,12 +176,14 @@ def format_judgement(j: Judgement) -> str:
         lines.append(f"  {verdict}  {c.name:<{width}}  margin {c.margin:+.3e}{slack}{within}")
         if not c.passed:
             lines.append(f"        {c.detail}")
-    radii = ", ".join(f"{x:.6f}" for x in r.spectral_radius)
+    lines.append(f"estimator: {r.estimator.describe()}")
+    radii = ", ".join(f"{x:.6f}" for x in r.spectral_radius) or "not computed"
     lines.append(f"discrete loop at {r.rate_hz:g} Hz: spectral radius per vertex {radii}")
+    redesigned = " (the observer redesigned for each rate)" if r.estimator.observer else ""
     if r.min_stable_rate_hz is None:
         lines.append("minimum safe loop rate: none (unstable at every rate scanned)")
     else:
-        lines.append(f"minimum safe loop rate: {r.min_stable_rate_hz:.0f} Hz")
+        lines.append(f"minimum safe loop rate: {r.min_stable_rate_hz:.0f} Hz{redesigned}")
     sat = ", ".join(f"{s:.3f}" for s in r.saturation_Nm)
     limit = r.torque_limit_Nm
     verdict = ""
@@ -144,6 +197,14 @@ def format_judgement(j: Judgement) -> str:
                      " are still certified for this K)")
     elif j.alpha_note:
         lines.append(f"disturbance margin: {j.alpha_note}")
+    if r.sampled:
+        worst = max(r.sampled, key=lambda b: b.xc_from_w_m + b.xc_from_rounding_m)
+        lines.append(
+            f"sampled loop at {r.rate_hz:g} Hz with its estimator: worst-case ultimate |x_c| "
+            f"{worst.xc_from_w_m:.4f} m from the disturbance + {worst.xc_from_rounding_m:.5f} m "
+            f"from the encoders' rounding, |u| {worst.u_from_w_Nm:.3f} + "
+            f"{worst.u_from_rounding_Nm:.3f} N*m; disturbance margin alpha = "
+            f"{r.sampled_margin:.2f} (within the track +/-{r.track_half_length_m:g} m)")
     failed = r.failed()
     lines.append("VERIFIED" if not failed else
                  f"NOT VERIFIED: {len(failed)} check(s) failed: "

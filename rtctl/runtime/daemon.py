@@ -43,14 +43,13 @@ from drivers.device import SDO_TIMEOUT_S, DeviceWatch
 from drivers.rig import CanRig, RigIds
 from rtctl.config import RigConfig, drive_setup, driver_units, encoder_setup
 from rtctl.design import gains as gainfile
-from rtctl.design.certify import Certificate, EstimatorSpec
+from rtctl.design.certify import Certificate
 from rtctl.design.gains import GainFile
 from rtctl.design.plant import polytope
-from rtctl.design.workflow import check_shape, format_judgement, judge
+from rtctl.design.workflow import check_shape, estimator_for, format_judgement, judge
 from rtctl.errors import RtctlError
 from rtctl.runtime.commands import LOOP_COMMANDS, CommandName
 from rtctl.runtime.control import ControlServer
-from rtctl.runtime.estimator import Estimator
 from rtctl.runtime.gain_store import GainStore, StoredGain
 from rtctl.runtime.loop import ControlLoop
 from rtctl.runtime.realtime import RealtimeState, enter_realtime, freeze_heap, ordinary
@@ -83,7 +82,6 @@ class Daemon:
         self.socket_path = Path(control_socket or cfg.paths.control_socket)
         self.store = GainStore(self.state_dir / "gains")
         self.model = polytope(cfg.plant, cfg.platform)
-        self.est = EstimatorSpec(cfg.estimator.kind, cfg.estimator.cutoff_hz)
         self.rate = cfg.control.rate_hz
         self.gains_file = gains_file
         self.telemetry_log_level = telemetry_log_level
@@ -133,7 +131,6 @@ class Daemon:
                      bcm=self.cfg.loop.sync_source == "bcm")
         update = Update(
             units=rig.units, period_s=period, gains=self._active(stored),
-            estimator=Estimator(self.cfg.estimator.kind, period, self.cfg.estimator.cutoff_hz),
             supervisor=Supervisor(self.cfg.supervisor, period, c.torque_limit_Nm))
         self.loop = ControlLoop(
             rig=rig, update=update, ring=RingWriter(self.ring), rate_hz=self.rate,
@@ -197,7 +194,8 @@ class Daemon:
         """Start-up only (no loop yet): the same checks the install subprocess runs."""
         check_shape(self.model, gain.K, gain.name or "gain")
         j = judge(self.model, gain, self.rate, self.cfg.control.torque_limit_Nm,
-                  self.cfg.design.check_tol, with_margin=False, est=self.est)
+                  self.cfg.design.check_tol, with_margin=False,
+                  est=estimator_for(gain, self.cfg))
         if not j.report.passed:
             raise GainsRefusedError(f"gains {gain.id} refused at {self.rate:g} Hz: "
                                + "; ".join(c.name for c in j.report.failed())
@@ -213,7 +211,8 @@ class Daemon:
     def _active(self, stored: StoredGain) -> ActiveGains:
         g = stored.gain
         cert = self._certificate(g)
-        return ActiveGains.of(g.K, cert.P, cert.tau_inv, stored.version, g.id)
+        return ActiveGains.of(g.K, cert.P, cert.tau_inv, stored.version, g.id,
+                              estimator_for(g, self.cfg))
 
     # -- running ---------------------------------------------------------------------------
     def run(self, stop: threading.Event, cycles: int | None = None,

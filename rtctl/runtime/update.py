@@ -14,25 +14,28 @@ import numpy as np
 from drivers import cia402
 from drivers.rig import Reading
 from drivers.units import Units
-from rtctl.runtime.estimator import Estimator
+from rtctl.design.estimator_model import PAPER_ESTIMATOR, EstimatorSpec
+from rtctl.runtime.estimator import Estimator, Observer, make_estimator
 from rtctl.runtime.supervisor import Slots, Supervisor
 
 
 @dataclass(frozen=True)
 class ActiveGains:
-    """What u = Kx and the capture window need, as flat float tuples for the hot path."""
+    """What u = K x̂ and the capture window need, as flat float tuples for the hot path, and
+    the estimator that x̂ comes from (the one these gains were certified with)."""
 
     K: tuple[float, ...]
     P: tuple[float, ...]
     tau_inv: float
     version: int
     id: str
+    estimator: EstimatorSpec = PAPER_ESTIMATOR
 
     @classmethod
-    def of(cls, K: np.ndarray, P: np.ndarray, tau_inv: float, version: int, gid: str
-           ) -> ActiveGains:
+    def of(cls, K: np.ndarray, P: np.ndarray, tau_inv: float, version: int, gid: str,
+           estimator: EstimatorSpec = PAPER_ESTIMATOR) -> ActiveGains:
         return cls(tuple(float(v) for v in np.ravel(K)), tuple(float(v) for v in np.ravel(P)),
-                   float(tau_inv), version, gid)
+                   float(tau_inv), version, gid, estimator)
 
 
 # Two SYNCs can come close together after a late cycle: one count over 20 µs would look
@@ -44,21 +47,34 @@ QUANTIZATION_ALLOWANCE_COUNTS = 2
 class Update:
     """Readings in, (torque N*m, controlword) out; `slots` holds what the supervisor saw.
 
-    `period_s` is the plant period (s); `gains` may be swapped between cycles.
+    `period_s` is the plant period (s); `gains` may be swapped between cycles, and with
+    them the estimator, which goes on from the old one's x̂.
     """
 
     def __init__(self, *, units: Units, period_s: float, gains: ActiveGains,
-                 estimator: Estimator, supervisor: Supervisor) -> None:
+                 supervisor: Supervisor) -> None:
         self.units = units
         self.period = period_s
-        self.gains = gains
-        self.estimator = estimator
+        self._gains = gains
+        self.estimator: Estimator | Observer = make_estimator(gains.estimator, period_s)
         self.sup = supervisor
         self.slots = Slots()
         self._primed = False  # both devices have answered at least once
         # Each device's last reply: position (m or rad), plant time (s).
         self._last_cart: tuple[float, float] | None = None
         self._last_stick: tuple[float, float] | None = None
+
+    @property
+    def gains(self) -> ActiveGains:
+        return self._gains
+
+    @gains.setter
+    def gains(self, new: ActiveGains) -> None:
+        if new.estimator != self._gains.estimator:
+            old, self.estimator = self.estimator, make_estimator(new.estimator, self.period)
+            if self._primed:
+                self.estimator.seed(old.x, old.t, self.sup.torque_Nm)
+        self._gains = new
 
     def __call__(self, r: Reading, heartbeat_age_s: float, emcy_count: int,
                  late_streak: int) -> tuple[float, int]:
@@ -71,8 +87,10 @@ class Update:
         if not self._primed:
             self.estimator.reset()
             self._primed = self._last_cart is not None and self._last_stick is not None
+        # The supervisor's torque is still last cycle's: the command sent then.
         x = self.estimator.update(r.cart_m if r.got_drive else None,
-                                  r.stick_rad if r.got_encoder else None, r.cart_t, r.stick_t)
+                                  r.stick_rad if r.got_encoder else None, r.cart_t, r.stick_t,
+                                  self.sup.torque_Nm)
         K, P = self.gains.K, self.gains.P
         u = K[0] * x[0] + K[1] * x[1] + K[2] * x[2] + K[3] * x[3]
         if not (r.got_drive and r.got_encoder):

@@ -40,8 +40,21 @@ def info(path: str | Path) -> str:
     return "\n".join(lines)
 
 
+def entered_at(t: np.ndarray, xPx: np.ndarray, bound: float) -> float | None:
+    """The time (s) after which x'Px stays within the bound; None if it ends outside."""
+    if len(t) == 0:
+        return None
+    outside = np.nonzero(xPx > bound)[0]
+    if len(outside) == 0:
+        return float(t[0])
+    return float(t[outside[-1] + 1]) if outside[-1] + 1 < len(t) else None
+
+
 def plot(path: str | Path, out: str | Path, limits: SupervisorParams | None = None) -> Path:
-    """Cart position, stick angle, torque and x'Px against time, as in Figure 4."""
+    """Cart position, stick angle, torque and x'Px against time, as in Figure 4.
+
+    The recording holds the loop's estimate x̂, not the true state: every state panel is
+    x̂ (the demo's summary gives when the simulator's true state entered the bound too)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -57,13 +70,13 @@ def plot(path: str | Path, out: str | Path, limits: SupervisorParams | None = No
     gains = [m for _, m in data.get("/gains", [])]
     tau_inv = gains[-1]["tau_inv"] if gains else None
     fig, ax = plt.subplots(4, 1, figsize=(10, 10), sharex=True)
-    ax[0].plot(t, [m["x_c_m"] for m in state], lw=0.8, label="x_c")
+    ax[0].plot(t, [m["x_c_m"] for m in state], lw=0.8, label="x_c (estimate)")
     for y, style, name in ((0.15, "k-", "track end"), (limits.hard_track_m, "r--", "hard limit"),
                            (limits.soft_track_m, "y--", "soft limit")):
         ax[0].axhline(y, color=style[0], ls=style[1:], lw=0.8, label=name)
         ax[0].axhline(-y, color=style[0], ls=style[1:], lw=0.8)
     ax[0].set_ylabel("cart position x_c (m)")
-    ax[1].plot(t, [m["theta_rad"] for m in state], lw=0.8, label="theta")
+    ax[1].plot(t, [m["theta_rad"] for m in state], lw=0.8, label="theta (estimate)")
     for s in (1, -1):
         ax[1].axhline(s * limits.stick_angle_rad, color="r", ls="--", lw=0.8,
                       label="angle limit" if s > 0 else None)
@@ -74,11 +87,15 @@ def plot(path: str | Path, out: str | Path, limits: SupervisorParams | None = No
         ax[2].plot(tc, [m["torque_actual_Nm"] for m in cmd], lw=0.5, alpha=0.7,
                    label="torque actual (0x6077)")
     ax[2].set_ylabel("motor torque (N*m)")
-    ax[3].semilogy(t, np.maximum([m["xPx"] for m in state], 1e-6), lw=0.6, label="x'Px")
+    xPx = np.array([m["xPx"] for m in state])
+    ax[3].semilogy(t, np.maximum(xPx, 1e-6), lw=0.6, label="x'Px of the estimate")
     ax[3].axhline(1.0, color="k", ls="--", lw=0.8, label="certified set x'Px = 1")
     if tau_inv:
-        ax[3].axhline(tau_inv, color="g", ls="--", lw=0.8, label=f"ultimate bound {tau_inv:.3g}")
-    ax[3].set_ylabel("x'Px")
+        entered = entered_at(t, xPx, tau_inv)
+        when = "never" if entered is None else f"from {entered:.2f} s"
+        ax[3].axhline(tau_inv, color="g", ls="--", lw=0.8,
+                      label=f"ultimate bound {tau_inv:.3g} (estimate inside {when})")
+    ax[3].set_ylabel("x'Px (estimate)")
     ax[3].set_xlabel("time (s)")
     for a in ax:
         a.grid(alpha=0.3)

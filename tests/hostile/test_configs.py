@@ -205,3 +205,14 @@ def test_load_config_of_mutated_sim_toml_returns_a_config_or_names_the_key(mutat
             assert any(name in text for name in touched), (touched, text)
         else:
             assert isinstance(cfg, RigConfig)
+
+
+@pytest.mark.parametrize(("keys", "words"), [
+    ({"kind": "observer"}, "an observer comes in its gain file"),
+    ({"kind": "kalman"}, "[estimator] kind must be 'finite_difference' or 'filtered'"),
+    ({"extra_sensor_noise_counts": -1.0}, "[estimator] extra_sensor_noise_counts must be in"),
+    ({"process_noise_scale": 0.0}, "[estimator] process_noise_scale must be in 1e-6..1e6, not 0"),
+    ({"cutoff_hz": -50.0}, "[estimator] cutoff_hz must be > 0"),
+], ids=["observer", "unknown kind", "negative noise", "zero scale", "negative cutoff"])
+def test_bad_estimator_tables_are_refused_naming_the_key(tmp_path, keys, words):
+    assert words in refused(write(tmp_path, estimator=keys))

@@ -182,10 +182,11 @@ def _parent(doc, path):
 
 
 @st.composite
-def mutated(draw) -> dict:
-    doc = paper_doc()
+def mutated(draw, base: dict = PAPER, under: str | None = None) -> dict:
+    """1 to 3 mutations of `base`; with `under`, only of what lies under that key."""
+    doc = copy.deepcopy(base)
     for _ in range(draw(st.integers(1, 3))):
-        paths = _paths(doc)
+        paths = [p for p in _paths(doc) if under is None or (p[0] == under and len(p) > 1)]
         if not paths:
             break
         path = draw(st.sampled_from(paths))
@@ -216,7 +217,8 @@ def _verdict(model, text: str):
     """GainFile + report, or the RtctlError that refused it: nothing else may come out."""
     try:
         g = gains.parse(text, "mutant.json")
-        return g, judge(model, g, 1000.0, 8.0, TOL, with_margin=False)
+        est = g.estimator or certify.PAPER_ESTIMATOR
+        return g, judge(model, g, 1000.0, 8.0, TOL, with_margin=False, est=est)
     except RtctlError as exc:
         return exc, None
 
@@ -239,6 +241,55 @@ def test_mutated_documents_are_judged_or_refused_never_crash(model, doc):
         assert Q[0, 0] <= model.track_half_length_m**2 * (1 + 1e-6)
         assert certify.saturation(gain.K, cert.P)[0] <= 8.0
         assert max(certify.spectral_radii(model, gain.K, 1000.0)) < 1.0
+
+
+OBSERVED = json.loads((ROOT / "configs" / "gains" / "paper-observer.json").read_text())
+
+
+# 80: a judged observer costs ~0.5 s (its lowest safe rate redesigns it for each rate).
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(mutated(OBSERVED, under="estimator"))
+def test_mutated_estimators_are_judged_or_refused_never_crash(model, doc):
+    """Whatever estimator object a file holds: refused with its field named, or judged; and
+    what passes really makes a stable sampled loop with that estimator at 1 kHz."""
+    gain, j = _verdict(model, json.dumps(doc))
+    if isinstance(gain, gains.GainFileError):
+        assert str(gain).startswith("mutant.json: ") and gain.field
+    if j is not None and j.report.passed:
+        est = gain.estimator or certify.PAPER_ESTIMATOR
+        assert max(certify.spectral_radii(model, gain.K, 1000.0, est)) < 1.0
+
+
+def observer_doc() -> dict:
+    return copy.deepcopy(OBSERVED)
+
+
+@pytest.mark.parametrize(("edit", "field", "words"), [
+    (lambda e: e.update(kind="kalman"), "estimator.kind", "must be one of"),
+    (lambda e: e.pop("L"), "estimator.L", "missing"),
+    (lambda e: e.update(cutoff_hz=50.0), "estimator.cutoff_hz", "not a field of the observer"),
+    (lambda e: e.update(L=e["L"][:3]), "estimator.L", "shape (3, 2), expected (4, 2)"),
+    (lambda e: e.update(B=[[1.0, 2.0]] * 4), "estimator.B", "shape (4, 2), expected (4, 1)"),
+    (lambda e: e.update(rate_hz=-1000), "estimator.rate_hz", "must be > 0 Hz"),
+    (lambda e: e.update(rate_hz=1e12), "estimator.rate_hz", "over the magnitude limit"),
+    (lambda e: e["A"][0].__setitem__(0, "1"), "estimator.A[0][0]", "must be a number"),
+    (lambda e: e.update(sensor_sigma=[1e-6]), "estimator.sensor_sigma", "[cart m, stick rad]"),
+    (lambda e: e.update(process_scale=0), "estimator.process_scale", "must be > 0"),
+    (lambda e: e.clear() or e.update(kind="filtered", cutoff_hz=-5), "estimator.cutoff_hz",
+     "must be > 0 Hz"),
+], ids=["unknown kind", "no L", "a filtered field", "L short", "B wide", "negative rate",
+        "huge rate", "a string in A", "one sigma", "zero scale", "negative cutoff"])
+def test_bad_estimator_objects_are_refused_naming_the_field(edit, field, words):
+    doc = observer_doc()
+    edit(doc["estimator"])
+    err = refusal(sealed(doc))
+    assert err.field == field and words in str(err), str(err)
+
+
+def test_an_edited_observer_gain_breaks_the_hash():
+    doc = observer_doc()
+    doc["estimator"]["L"][3][1] *= 2
+    assert refusal(json.dumps(doc)).field == "sha256"
 
 
 NUMBERS = [("K", (0, i)) for i in range(4)] + [

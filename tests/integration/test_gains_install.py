@@ -13,6 +13,7 @@ import pytest
 
 from rtctl.design import gains
 from rtctl.runtime import control
+from rtctl.runtime.estimator import Estimator, Observer
 from rtctl.runtime.supervisor import Mode
 
 from ..conftest import PAPER_GAINS, ROOT
@@ -25,6 +26,16 @@ def our_gains(tmp_path_factory):
     from rtctl.apps.cli import main
     path = tmp_path_factory.mktemp("gains") / "K.json"
     assert main(["gains", "synth", "-o", str(path)]) == 0
+    return path
+
+
+@pytest.fixture(scope="module")
+def our_fd_gains(tmp_path_factory):
+    """Ours with the paper's finite differences: valid at any rate its loop is stable at
+    (an observer is valid only at the rate it was designed for)."""
+    from rtctl.apps.cli import main
+    path = tmp_path_factory.mktemp("gains") / "K-fd.json"
+    assert main(["gains", "synth", "--estimator", "finite_difference", "-o", str(path)]) == 0
     return path
 
 
@@ -80,19 +91,25 @@ def test_bad_gain_file_is_refused_and_changes_nothing(rig_factory, case):
     assert rig.loop.sup.mode == Mode.RUNNING
 
 
-def test_paper_gain_is_refused_by_a_500_Hz_daemon(rig_factory, our_gains):
-    rig = running_rig(rig_factory, our_gains, control={"rate_hz": 500.0})
+def test_paper_gain_is_refused_by_a_500_Hz_daemon(rig_factory, our_fd_gains, our_gains):
+    rig = running_rig(rig_factory, our_fd_gains, control={"rate_hz": 500.0})
     before = rig.loop.gains
     reply = install(rig, PAPER_GAINS.read_text())
     assert not reply["ok"]
     assert "discrete loop at 500 Hz" in reply["error"]
     assert rig.loop.gains is before
+    # An observer designed for 1 kHz is refused by a 500 Hz loop, whatever its K.
+    reply = install(rig, our_gains.read_text())
+    assert not reply["ok"] and "observer designed for 500 Hz" in reply["error"], reply
+    assert rig.loop.gains is before
 
 
 def test_good_gain_swaps_while_running_without_a_missed_cycle(rig_factory, our_gains):
     rig = running_rig(rig_factory)
+    assert isinstance(rig.loop.update.estimator, Estimator)  # K*: finite differences
     reply = install(rig, our_gains.read_text())
     assert reply["ok"], reply
+    assert isinstance(rig.loop.update.estimator, Observer)  # ours: its observer, seeded
     swap_cycle = reply["cycle"]
     time.sleep(0.3)
     rig.stop.set()
@@ -113,6 +130,7 @@ def test_good_gain_swaps_while_running_without_a_missed_cycle(rig_factory, our_g
     back = control.call(rig.daemon.socket_path, {"cmd": "gains_rollback"}, timeout=120)
     assert back["ok"] and back["version"] == 1, back
     assert rig.loop.gains.version == 1 and rig.daemon.store.current().version == 1
+    assert isinstance(rig.loop.update.estimator, Estimator)
 
 
 def rtctl(*args: str) -> subprocess.CompletedProcess:

@@ -36,7 +36,7 @@ def test_paper_K_star_as_printed_fails_strictly_but_holds_within_rounding(model,
 
 
 def test_paper_K_star_minimum_safe_rate_between_500_and_1000_Hz(model, paper_gain):
-    rate = certify.min_stable_rate(model, paper_gain.K)
+    rate = certify.min_stable_rate(model, paper_gain.K, lambda rate_hz: certify.PAPER_ESTIMATOR)
     assert 500 < rate < 1000
     assert max(certify.spectral_radii(model, paper_gain.K, 1000)) < 1
     assert max(certify.spectral_radii(model, paper_gain.K, 500)) > 1

@@ -26,10 +26,30 @@ def test_synth_then_verify(tmp_path):
     doc = json.loads(out.read_text())
     assert doc["schema"] == "rtctl.gains/1" and doc["checks"]["passed"] is True
     assert doc["checks"]["rates_hz"] == [1000.0]
+    assert doc["estimator"]["kind"] == "observer" and doc["checks"]["estimator"] == "observer"
     v = rtctl("gains", "verify", str(out))
     assert v.returncode == 0, v.stdout + v.stderr
-    assert "VERIFIED" in v.stdout and "minimum safe loop rate: 393 Hz" in v.stdout
+    assert "VERIFIED" in v.stdout and "estimator: observer (steady-state Kalman) at 1000 Hz" \
+        in v.stdout
+    # With finite differences this K is safe from 393 Hz; with its observer from 158 Hz.
+    assert "minimum safe loop rate: 158 Hz (the observer redesigned for each rate)" in v.stdout
     assert "disturbance margin: alpha = 1.27" in v.stdout
+    assert "sampled loop at 1000 Hz with its estimator" in v.stdout
+
+
+def test_synth_with_the_papers_finite_differences(tmp_path):
+    out = tmp_path / "K.json"
+    r = rtctl("gains", "synth", "--estimator", "finite_difference", "-o", str(out))
+    assert r.returncode == 0, r.stderr
+    v = rtctl("gains", "verify", str(out), "--no-margin")
+    assert "estimator: finite differences (the paper's)" in v.stdout
+    assert "minimum safe loop rate: 393 Hz" in v.stdout
+
+
+def test_verify_says_a_file_without_an_estimator_runs_the_configs():
+    v = rtctl("gains", "verify", str(PAPER_GAINS), "--no-margin")
+    assert "estimator: finite differences (the paper's) (from the config: the file names " \
+           "none)" in v.stdout
 
 
 def test_verify_refuses_the_paper_gain_at_500_Hz():

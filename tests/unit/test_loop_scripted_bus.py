@@ -30,7 +30,6 @@ from drivers.canopen_ids import SYNC_ID
 from drivers.rig import CanRig, RigIds
 from drivers.units import Units
 from rtctl.config import SupervisorParams
-from rtctl.runtime.estimator import Estimator
 from rtctl.runtime.loop import ControlLoop, stats_line
 from rtctl.runtime.supervisor import Cause, Mode, Request, Supervisor
 from rtctl.runtime.update import ActiveGains, Update
@@ -139,7 +138,6 @@ def make_loop(channel: str, ring: Ring) -> ControlLoop:
                  max_lag=params.stale_cycles, plant_now=time.monotonic)
     update = Update(units=UNITS, period_s=T,
                     gains=ActiveGains.of(zeros, np.zeros((4, 4)), 0.1, 1, "zero"),
-                    estimator=Estimator("finite_difference", T),
                     supervisor=Supervisor(params, T, 1.0))
     return ControlLoop(rig=rig, update=update, ring=RingWriter(ring), rate_hz=RATE_HZ,
                        heartbeat_ms=1000)

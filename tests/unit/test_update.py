@@ -12,7 +12,6 @@ import pytest
 from drivers import cia402
 from drivers.rig import Reading
 from rtctl.config import PlantParams, SensorParams, SupervisorParams, driver_units
-from rtctl.runtime.estimator import Estimator
 from rtctl.runtime.supervisor import Cause, Mode, Request, Supervisor
 from rtctl.runtime.update import ActiveGains, Update
 
@@ -25,7 +24,6 @@ K = np.array([2.0, 3.0, 5.0, 0.7])  # |K x| stays below the 3 N*m limit here
 def make_update() -> Update:
     return Update(units=UNITS, period_s=T,
                   gains=ActiveGains.of(K, 1e-3 * np.eye(4), 0.1, 1, "test"),
-                  estimator=Estimator("finite_difference", T),
                   supervisor=Supervisor(SupervisorParams(), T, 3.0))
 
 

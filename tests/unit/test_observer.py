@@ -1,0 +1,103 @@
+"""The observer: the runtime recursion equals the linear model certify checks; the stored
+observer is certified at 1 kHz; a mistuned or mis-rated one is refused; files keep it."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from rtctl.design import certify, gains
+from rtctl.design.estimator_model import EstimatorSpec, linear_estimator
+from rtctl.design.observer import design_observer
+from rtctl.design.workflow import encoder_counts, judge
+from rtctl.runtime.estimator import Observer
+
+from ..conftest import ROOT
+
+OBSERVER_GAINS = ROOT / "configs" / "gains" / "paper-observer.json"
+T = 1e-3
+
+
+@pytest.fixture(scope="module")
+def observed():
+    return gains.load(OBSERVER_GAINS)
+
+
+def test_runtime_observer_equals_its_linear_model(observed):
+    spec = observed.estimator
+    lin = linear_estimator(spec, T)
+    obs = Observer(spec.observer, T)
+    rng = np.random.default_rng(1)
+    ys = np.cumsum(rng.normal(0, 1e-4, size=(300, 2)), axis=0)
+    us = rng.normal(0, 0.5, size=300)
+    # The runtime starts from [y_0, 0]; its prediction for k = 1 is the model's e_1.
+    e = np.array([ys[0][0], 0.0, ys[0][1], 0.0])
+    u_prev = 0.0
+    for k, (y, u) in enumerate(zip(ys, us, strict=True)):
+        xhat = lin.Ce @ e + lin.De @ y + lin.Ge[:, 0] * u_prev
+        e = lin.Ae @ e + lin.Be @ y + lin.Fe[:, 0] * u_prev
+        x = obs.update(float(y[0]), float(y[1]), k * T, k * T, u_prev)
+        assert x == pytest.approx(xhat, abs=1e-12)
+        u_prev = float(u)
+
+
+def test_a_missing_reading_is_predicted_through(observed):
+    """The prediction carries x̂ over a cycle without the encoder: no jump when it returns."""
+    obs = Observer(observed.estimator.observer, T)
+    for k in range(200):  # at rest
+        obs.update(0.0, 0.0, k * T, k * T, 0.0)
+    obs.update(0.0, None, 200 * T, 0.0, 0.0)
+    held = list(obs.x)
+    obs.update(0.0, 0.0, 201 * T, 201 * T, 0.0)
+    assert max(abs(a - b) for a, b in zip(held, obs.x, strict=True)) < 1e-9
+
+
+def test_the_stored_observer_is_certified_at_1_kHz(model, cfg, observed):
+    j = judge(model, observed, 1000.0, cfg.control.torque_limit_Nm, cfg.design.check_tol,
+              est=observed.estimator, counts=encoder_counts(cfg))
+    assert j.report.passed, [c.name for c in j.report.failed()]
+    assert j.report.estimator.kind == "observer"
+    assert max(j.report.spectral_radius) < 1.0
+    # The sampled loop's bound on |u| from the encoders' rounding: what the observer is for.
+    fd = judge(model, observed, 1000.0, cfg.control.torque_limit_Nm, cfg.design.check_tol,
+               est=certify.PAPER_ESTIMATOR, counts=encoder_counts(cfg))
+    rounding_u = max(b.u_from_rounding_Nm for b in j.report.sampled)
+    assert rounding_u < 0.2 * min(b.u_from_rounding_Nm for b in fd.report.sampled)
+
+
+def test_an_observer_mistuned_to_be_unstable_fails_the_certificate(model, cfg, observed):
+    o = observed.estimator.observer
+    # The innovation fed back with the wrong sign: A (I + L C) has eigenvalues outside 1.
+    wrong = dataclasses.replace(o, L=tuple(tuple(-v for v in row) for row in o.L))
+    est = EstimatorSpec("observer", observer=wrong)
+    j = judge(model, dataclasses.replace(observed, estimator=est), 1000.0,
+              cfg.control.torque_limit_Nm, cfg.design.check_tol, with_margin=False, est=est)
+    failed = [c.name for c in j.report.failed()]
+    assert failed == ["discrete loop at 1000 Hz, vertex 1", "discrete loop at 1000 Hz, vertex 2"]
+    assert j.report.min_stable_rate_hz is not None  # redesigned per rate, it would be fine
+
+
+def test_an_observer_for_another_rate_is_refused(model, cfg, observed):
+    j = judge(model, observed, 500.0, cfg.control.torque_limit_Nm, cfg.design.check_tol,
+              with_margin=False, est=observed.estimator)
+    assert [c.name for c in j.report.failed()] == ["observer designed for 500 Hz"]
+    assert "for 1000 Hz" in j.report.failed()[0].detail
+    with pytest.raises(ValueError, match="designed for 1000 Hz"):
+        Observer(observed.estimator.observer, 1 / 500)
+
+
+def test_the_observer_survives_a_save_and_load(tmp_path, observed, model):
+    path = tmp_path / "K.json"
+    gains.save(observed, path)
+    again = gains.load(path)
+    assert again.estimator == observed.estimator
+    assert again.sha256 == observed.sha256  # the stored file is canonical already
+
+
+def test_more_sensor_noise_designs_a_slower_observer(model):
+    counts = (2e-6, 2 * np.pi / 1e4)
+    quiet = design_observer(model, 1000.0, counts, 1000.0)
+    noisy = design_observer(model, 1000.0, (4 * counts[0], 4 * counts[1]), 1000.0)
+    assert noisy.L_matrix[3, 1] < quiet.L_matrix[3, 1]  # less of θ's innovation into θ̇
