@@ -386,8 +386,9 @@ def _estimator(value: Any, source: str, n: int, m: int) -> EstimatorSpec:
     if not isinstance(sigma, list) or len(sigma) != 2:
         raise GainFileError(source, f"{where}.sensor_sigma", "must be [cart m, stick rad]")
     sig = tuple(_number(v, source, f"{where}.sensor_sigma[{i}]") for i, v in enumerate(sigma))
-    if min(sig) < 0:
-        raise GainFileError(source, f"{where}.sensor_sigma", f"must be >= 0, got {list(sig)}")
+    if min(sig) <= 0:
+        raise GainFileError(source, f"{where}.sensor_sigma",
+                            f"must be > 0 (a noiseless sensor makes no filter), got {list(sig)}")
     scale = _number(value["process_scale"], source, f"{where}.process_scale")
     if scale <= 0:
         raise GainFileError(source, f"{where}.process_scale", f"must be > 0, got {scale:g}")

@@ -161,6 +161,8 @@ class Daemon:
                 "--status-hz", str(t.status_hz), "--rotate-mb", str(t.rotate_mb),
                 "--chunk-kb", str(t.chunk_kb), "--log-level", self.telemetry_log_level,
                 "--slowdown", repr(self.cfg.loop.slowdown)]
+        if self.config_path is not None:
+            args += ["--config", str(self.config_path)]
         if t.zenoh_config:
             inline = t.zenoh_config.lstrip().startswith("{")
             base = Path(self.cfg.source).parent if self.cfg.source else Path.cwd()

@@ -67,11 +67,7 @@ class Estimator:
         self.cart = Channel(filtered, cutoff_hz, 0.5 * period_s)
         self.stick = Channel(filtered, cutoff_hz, 0.5 * period_s)
         self.x = [0.0, 0.0, 0.0, 0.0]
-
-    @property
-    def t(self) -> float:
-        """The plant time (s) of the newest reading in x̂."""
-        return max(self.cart.t, self.stick.t)
+        self._u_applied = 0.0  # the torque (N*m) the drive applies after the newest reading
 
     def reset(self) -> None:
         """Forget the past: the next readings start afresh (zero velocity)."""
@@ -79,9 +75,15 @@ class Estimator:
             ch.last_y = None
             ch.v = 0.0
 
+    def handover(self) -> tuple[list[float], float, float]:
+        """For a gain swap that changes the estimator: the state at the newest reading's
+        plant time (positions as read), that time (s), and the torque (N*m) applied from
+        then until the next SYNC."""
+        return list(self.x), max(self.cart.t, self.stick.t), self._u_applied
+
     def seed(self, x: list[float], t: float, u_applied_Nm: float) -> None:
-        """Go on from another estimator's x̂ at plant time t (a gain swap that changes the
-        estimator): its positions are the last readings, its velocities the last ones."""
+        """Go on from another estimator's `handover`: its positions are the last readings,
+        its velocities the last velocities (the torque is not used here)."""
         for ch, y, v in ((self.cart, x[0], x[1]), (self.stick, x[2], x[3])):
             ch.y, ch.v, ch.last_y, ch.last_t, ch.t = y, v, y, t, t
         self.x[:] = x
@@ -89,7 +91,9 @@ class Estimator:
     def update(self, xc: float | None, th: float | None, t_cart: float, t_stick: float,
                u_sent_Nm: float) -> list[float]:
         """This cycle's readings (None: missing, held), each sampled at the time (s) of the
-        SYNC its reply answers. The torque sent (N*m) is not used."""
+        SYNC its reply answers; the torque sent last cycle (N*m) is only kept for a
+        handover."""
+        self._u_applied = u_sent_Nm
         if xc is not None:
             self.cart.update(xc, t_cart)
         if th is not None:
@@ -102,12 +106,12 @@ class Estimator:
 class Observer:
     """The steady-state Kalman filter of the gain file, in plain floats.
 
-    It holds x̂ as the prediction for its time `t`. Each cycle: correct that prediction with
-    each fresh reading that answers this cycle's SYNC (a missing reading, or one answering
-    an older SYNC, corrects nothing); then predict one period on with the torque the drive
-    now applies (sent last cycle). So x̂ is the state at the next SYNC, when this cycle's
-    command takes effect. After skipped SYNCs it first predicts the periods in between. On
-    even SYNCs with no misses this is exactly `linear_estimator`.
+    x̂ is the prediction for the next SYNC, when this cycle's command takes effect. Each
+    cycle: correct the prediction with each reading that answers a newer SYNC than the last
+    one used (first predicting through any SYNCs skipped in between, counted on the SYNCs'
+    own times); then predict one period on with the torque the drive now applies (sent last
+    cycle). A missing reading, or one answering an older SYNC, corrects nothing. On even
+    SYNCs with no misses this is exactly `linear_estimator`.
     """
 
     def __init__(self, gain: ObserverGain, period_s: float) -> None:
@@ -119,18 +123,29 @@ class Observer:
         self.L = tuple(v for row in gain.L for v in row)  # row-major (4, 2)
         self.period = period_s
         self.x = [0.0, 0.0, 0.0, 0.0]
-        self.t = 0.0  # the plant time (s) the prediction x̂ is for
         self._started = False
+        self._anchor = 0.0  # the plant time (s) of the SYNC the last used reading answers
+        self._steps = 0  # predictions made since that SYNC
+        # For a handover: the corrected state at that SYNC (positions as read), and the
+        # torque applied from then on.
+        self._at_anchor = [0.0, 0.0, 0.0, 0.0]
+        self._u_applied = 0.0
 
     def reset(self) -> None:
         """Forget the past: the next cycle with both readings starts afresh (zero velocity)."""
         self._started = False
 
+    def handover(self) -> tuple[list[float], float, float]:
+        """As `Estimator.handover`: state at the newest reading, its time, the torque."""
+        return list(self._at_anchor), self._anchor, self._u_applied
+
     def seed(self, x: list[float], t: float, u_applied_Nm: float) -> None:
-        """Go on from another estimator's x̂ at plant time t, the drive applying u_applied_Nm
-        (N*m) until the next SYNC."""
+        """Go on from another estimator's `handover`: the state at plant time t, the drive
+        applying u_applied_Nm (N*m) until the next SYNC."""
         self.x[:] = x
-        self.t, self._started = t, True
+        self._at_anchor[:] = x
+        self._anchor, self._steps, self._started = t, 0, True
+        self._u_applied = u_applied_Nm
         self._predict(u_applied_Nm)
 
     def update(self, xc: float | None, th: float | None, t_cart: float, t_stick: float,
@@ -138,23 +153,36 @@ class Observer:
         """This cycle's readings (None: missing) at the plant times (s) of the SYNCs they
         answer, and the torque (N*m) sent last cycle, which the drive applies now."""
         x, T = self.x, self.period
+        self._u_applied = u_sent_Nm
         if not self._started:
             if xc is None or th is None:
                 return x
             x[0], x[1], x[2], x[3] = xc, 0.0, th, 0.0
-            self.t, self._started = max(t_cart, t_stick), True
-        newest = max([t for y, t in ((xc, t_cart), (th, t_stick)) if y is not None],
-                     default=self.t)
-        while newest - self.t >= 0.5 * T:  # SYNCs skipped since the last cycle
-            self._predict(u_sent_Nm)
-        # Both innovations against the prediction: x̂ = x̂⁻ + L (y − C x̂⁻).
-        dc = xc - x[0] if xc is not None and abs(t_cart - self.t) < 0.5 * T else 0.0
-        ds = th - x[2] if th is not None and abs(t_stick - self.t) < 0.5 * T else 0.0
-        L = self.L
-        x[0] += L[0] * dc + L[1] * ds
-        x[1] += L[2] * dc + L[3] * ds
-        x[2] += L[4] * dc + L[5] * ds
-        x[3] += L[6] * dc + L[7] * ds
+            self._anchor, self._steps, self._started = max(t_cart, t_stick) - T, 1, True
+        newer = self._anchor + 0.25 * T  # a later SYNC than the last used
+        new_c = xc is not None and t_cart > newer
+        new_s = th is not None and t_stick > newer
+        dc = ds = 0.0
+        if new_c or new_s:
+            newest = max(t_cart if new_c else newer, t_stick if new_s else newer)
+            for _ in range(round((newest - self._anchor) / T) - self._steps):
+                self._predict(u_sent_Nm)  # SYNCs skipped since the last prediction
+            self._anchor, self._steps = newest, 0
+            # Only readings of that SYNC; both innovations against the prediction:
+            # x̂ = x̂⁻ + L (y − C x̂⁻).
+            use_c = new_c and newest - t_cart < 0.5 * T
+            use_s = new_s and newest - t_stick < 0.5 * T
+            if use_c:
+                dc = xc - x[0]
+            if use_s:
+                ds = th - x[2]
+            L = self.L
+            x[0] += L[0] * dc + L[1] * ds
+            x[1] += L[2] * dc + L[3] * ds
+            x[2] += L[4] * dc + L[5] * ds
+            x[3] += L[6] * dc + L[7] * ds
+            h = self._at_anchor
+            h[0], h[1], h[2], h[3] = xc if use_c else x[0], x[1], th if use_s else x[2], x[3]
         self._predict(u_sent_Nm)
         return x
 
@@ -166,7 +194,7 @@ class Observer:
         x[1] = A[4] * x0 + A[5] * x1 + A[6] * x2 + A[7] * x3 + B[1] * u
         x[2] = A[8] * x0 + A[9] * x1 + A[10] * x2 + A[11] * x3 + B[2] * u
         x[3] = A[12] * x0 + A[13] * x1 + A[14] * x2 + A[15] * x3 + B[3] * u
-        self.t += self.period
+        self._steps += 1
 
 
 def make_estimator(spec: EstimatorSpec, period_s: float) -> Estimator | Observer:

@@ -31,6 +31,7 @@ from drivers import cia402
 from drivers.device import DeviceWatch
 from drivers.rig import CanRig, Reading
 from rtctl.runtime.commands import MODE_COMMANDS, CommandName
+from rtctl.runtime.estimator import Estimator, Observer
 from rtctl.runtime.supervisor import DESCRIPTIONS, Cause, Mode, Request
 from rtctl.runtime.update import ActiveGains, Update
 from rtctl.telemetry.ring import (
@@ -150,7 +151,7 @@ class ControlLoop:
         self.spin = spin_us * 1e-6
         self.heartbeat_every = max(1, round(heartbeat_ms / 1000 / self.period))
         # The update's parts, by the names the daemon, the status and the tests use.
-        self.sup, self.slots, self.estimator = update.sup, update.slots, update.estimator
+        self.sup, self.slots = update.sup, update.slots
         self.commands: queue.SimpleQueue[Command] = queue.SimpleQueue()
         self.stats = CycleStats()
         self.k = 0
@@ -169,6 +170,11 @@ class ControlLoop:
     @property
     def gains(self) -> ActiveGains:
         return self.update.gains
+
+    @property
+    def estimator(self) -> Estimator | Observer:
+        """The update's, which a gain swap may replace."""
+        return self.update.estimator
 
     # -- clock -----------------------------------------------------------------------------
     def now(self) -> float:

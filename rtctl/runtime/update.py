@@ -73,7 +73,7 @@ class Update:
         if new.estimator != self._gains.estimator:
             old, self.estimator = self.estimator, make_estimator(new.estimator, self.period)
             if self._primed:
-                self.estimator.seed(old.x, old.t, self.sup.torque_Nm)
+                self.estimator.seed(*old.handover())
         self._gains = new
 
     def __call__(self, r: Reading, heartbeat_age_s: float, emcy_count: int,

@@ -29,8 +29,10 @@ from typing import Any
 
 import numpy as np
 
+from rtctl import __version__
+from rtctl.config import RigConfig, load_config
 from rtctl.runtime.realtime import ordinary
-from rtctl.telemetry import schema
+from rtctl.telemetry import foxglove, schema
 from rtctl.telemetry.recorder import Recorder
 from rtctl.telemetry.ring import (
     FLAG_DISCARDED,
@@ -55,7 +57,7 @@ class Telemetry:
     def __init__(self, ring: Ring, rig: str, zenoh_config: str | None, record_dir: Path | None,
                  gains_dir: Path, state_batch: int = 20, status_hz: float = 10.0,
                  rotate_bytes: int = 256 << 20, chunk_bytes: int = 256 << 10,
-                 skip_backlog: bool = False) -> None:
+                 skip_backlog: bool = False, config: RigConfig | None = None) -> None:
         self.reader = RingReader(ring)
         # A restarted process starts at the head: the one before it recorded the rest.
         self.reader.next_seq = ring.head() + 1 if skip_backlog else max(
@@ -64,7 +66,17 @@ class Telemetry:
         self.gains_dir = gains_dir
         self.state_batch = state_batch
         self.status_period = 1.0 / status_hz
-        self.recorder = Recorder(record_dir, rig, rotate_bytes, chunk_bytes) if record_dir else None
+        cfg = config or load_config()
+        self.geometry = foxglove.Geometry(
+            cfg.plant.track_half_length_m, cfg.supervisor.soft_track_m,
+            cfg.supervisor.hard_track_m, 2 * cfg.plant.stick_half_length_m)
+        # What every file of the run says it was made by, with which config and gains.
+        config_text = Path(cfg.source).read_text() if cfg.source else ""
+        self._standing = {"rtctl": {"version": __version__, "rig": rig},
+                          "rtctl.config": {"path": str(cfg.source or "(defaults)"),
+                                           "toml": config_text}}
+        self.recorder = Recorder(record_dir, rig, rotate_bytes, chunk_bytes,
+                                 self._standing) if record_dir else None
         self._next_recording_check = 0.0
         self._said_off = False  # one event per outage, not one a second
         self.session = None
@@ -143,6 +155,11 @@ class Telemetry:
                "P": cert.get("P", []), "file": text}
         self._gains_reply = text.encode() if text else b"{}"
         self._safe_record("/gains", float(r["t_s"]), msg)
+        gains_meta = {"version": str(version), "id": msg["id"], "file": text}
+        if self.recorder is not None and self.recorder.is_open:
+            self.recorder.metadata("rtctl.gains", gains_meta)
+        else:  # the next file to open writes it
+            self._standing["rtctl.gains"] = gains_meta
         if before >= 0:
             self._event(float(r["t_s"]), "gains", f"gains version {before} -> {version}")
 
@@ -153,7 +170,8 @@ class Telemetry:
                 "event=%s: %s", kind, text)
         if "events" in self._pubs:
             self._pubs["events"].put(schema.encode(msg))
-        self._safe_record("/events", t_s, msg)
+        if self._safe_record("/events", t_s, msg):
+            self._safe_record("/log", t_s, foxglove.log(self._ns(t_s), kind, text))
 
     def _record(self, recs: np.ndarray) -> None:
         for r in recs:
@@ -162,8 +180,11 @@ class Telemetry:
                                 ("/timing", schema.timing)):
                 if not self._safe_record(topic, t, make(r)):
                     return
+            if int(r["seq"]) % foxglove.SCENE_EVERY == 0:
+                self._safe_record("/scene", t, foxglove.scene(
+                    self._ns(t), self.geometry, float(r["x_c_m"]), float(r["theta_rad"])))
 
-    def _safe_record(self, topic: str, t_s: float, msg: dict) -> bool:
+    def _safe_record(self, topic: str, t_s: float, msg: Any) -> bool:
         """Record, or end the file readable (disk full, I/O error) and say so once."""
         if self.recorder is None or not self.recorder.is_open:
             return False
@@ -277,6 +298,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--slowdown", type=float, default=1.0,
                    help="the loop's wall s per plant s: the ring is polled every 10 ms and "
                         "status sent at --status-hz, both of plant time")
+    p.add_argument("--config", type=Path, help="the daemon's rig config (default: rig.toml):"
+                   " the 3D scene's sizes, and a metadata record of the recording")
     p.add_argument("--skip-backlog", action="store_true",
                    help="start at the ring's head (a restart after a crash)")
     args = p.parse_args(argv)
@@ -292,7 +315,8 @@ def main(argv: list[str] | None = None) -> int:
     tele = Telemetry(ring, args.rig, zenoh_text, args.record_dir, args.gains_dir,
                      args.state_batch, args.status_hz / args.slowdown,
                      int(args.rotate_mb * 2**20),
-                     int(args.chunk_kb * 2**10), skip_backlog=args.skip_backlog)
+                     int(args.chunk_kb * 2**10), skip_backlog=args.skip_backlog,
+                     config=load_config(args.config))
     if tele.recorder is not None:
         print(tele.start_recording(), flush=True)
     daemon_pid = os.getppid()

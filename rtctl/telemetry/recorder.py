@@ -18,13 +18,23 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from google.protobuf.json_format import MessageToDict
+from google.protobuf.message import Message
+from mcap import __version__ as mcap_version
 from mcap.data_stream import RecordBuilder
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 from mcap.records import DataEnd, Footer
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
+from mcap_protobuf.decoder import DecoderFactory
+from mcap_protobuf.schema import build_file_descriptor_set
 
+from rtctl import __version__
+from rtctl.telemetry import foxglove
 from rtctl.telemetry.schema import SCHEMAS, TOPICS, encode
+
+PROFILE = "rtctl"
+LIBRARY = f"rtctl {__version__}; mcap {mcap_version}"
 
 # Kept allocated beside the open file and freed to end it after a failed write: a footer
 # is 50 bytes, and a full filesystem may have no block left for them.
@@ -56,7 +66,10 @@ class _WholeWrites:
 
 class Recorder:
     def __init__(self, directory: str | Path, rig: str, rotate_bytes: int = 256 << 20,
-                 chunk_bytes: int = 256 << 10) -> None:
+                 chunk_bytes: int = 256 << 10,
+                 metadata: dict[str, dict[str, str]] | None = None) -> None:
+        """`metadata`: records every file of the run starts with (the caller's dict: what
+        it adds goes into the next file too)."""
         self.dir = Path(directory)
         self.rig = rig
         self.rotate_bytes = rotate_bytes
@@ -66,6 +79,8 @@ class Recorder:
         self._stream: _WholeWrites | None = None
         self._reserve: Path | None = None
         self._channels: dict[str, int] = {}
+        self._sequence: dict[str, int] = {}  # per channel, from 1 in each file
+        self._standing = metadata if metadata is not None else {}
         self._part = 0
 
     @property
@@ -95,13 +110,22 @@ class Recorder:
             self._stream = _WholeWrites(path)
             w = Writer(self._stream, chunk_size=self.chunk_bytes,
                        compression=CompressionType.ZSTD)
-            w.start(profile="", library="rtctl")
+            w.start(profile=PROFILE, library=LIBRARY)
             schema_ids = {name: w.register_schema(name=name, encoding="jsonschema",
                                                   data=json.dumps(schema).encode())
                           for name, schema in SCHEMAS.items()}
             self._channels = {topic: w.register_channel(topic=topic, message_encoding="json",
                                                         schema_id=schema_ids[name])
                               for topic, name in TOPICS.items()}
+            for topic, cls in foxglove.MESSAGES.items():
+                sid = w.register_schema(
+                    name=cls.DESCRIPTOR.full_name, encoding="protobuf",
+                    data=build_file_descriptor_set(cls).SerializeToString())
+                self._channels[topic] = w.register_channel(
+                    topic=topic, message_encoding="protobuf", schema_id=sid)
+            self._sequence = dict.fromkeys(self._channels, 0)
+            for name, data in self._standing.items():
+                w.add_metadata(name, data)
         except OSError:
             self._close()
             path.unlink(missing_ok=True)  # a file without its schemas is no recording
@@ -110,11 +134,22 @@ class Recorder:
         self.files.append(path)
         return path
 
+    def metadata(self, name: str, data: dict[str, str]) -> None:
+        """A metadata record now, and in every later file of the run (rotation): the last
+        one of each name stands."""
+        assert self._writer is not None, "open() first"
+        self._standing[name] = data
+        self._writer.add_metadata(name, data)
+
     def write(self, topic: str, log_time_ns: int, obj: Any) -> None:
-        """One message into the open file; an OSError leaves it at its last whole write."""
+        """One message (a JSON object, or one of Foxglove's protobuf messages) into the open
+        file; an OSError leaves it at its last whole write."""
         assert self._writer is not None and self._stream is not None, "open() first"
+        data = obj.SerializeToString() if isinstance(obj, Message) else encode(obj)
+        self._sequence[topic] += 1
         self._writer.add_message(self._channels[topic], log_time=log_time_ns,
-                                 publish_time=log_time_ns, data=encode(obj))
+                                 publish_time=log_time_ns, data=data,
+                                 sequence=self._sequence[topic])
         if self._stream.tell() >= self.rotate_bytes:
             self._finish()
             self._part += 1
@@ -167,14 +202,23 @@ class Recorder:
 
 
 def read_recording(path: str | Path) -> Iterator[tuple[str, int, dict[str, Any]]]:
-    """(topic, log_time_ns, message) for every message, oldest first; a file cut short by
-    a killed recorder yields what its complete chunks hold and then stops."""
+    """(topic, log_time_ns, message) for every message, oldest first, each as a dict (the
+    protobuf ones by their field names); a file cut short by a killed recorder yields what
+    its complete chunks hold and then stops."""
+    protobuf = DecoderFactory()
     with open(path, "rb") as f:
         reader = NonSeekingReader(f)
         try:
             # File order: sorting by log time would read the whole file before the first
             # message, and a truncated file would then give nothing at all.
-            for _schema, channel, message in reader.iter_messages(log_time_order=False):
-                yield channel.topic, message.log_time, json.loads(message.data)
+            for schema, channel, message in reader.iter_messages(log_time_order=False):
+                if channel.message_encoding == "protobuf":
+                    decode = protobuf.decoder_for(channel.message_encoding, schema)
+                    if decode is None:
+                        continue
+                    yield channel.topic, message.log_time, MessageToDict(
+                        decode(message.data), preserving_proto_field_name=True)
+                else:
+                    yield channel.topic, message.log_time, json.loads(message.data)
         except (McapError, EOFError, ValueError, OSError):
             return

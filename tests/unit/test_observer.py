@@ -4,6 +4,7 @@ observer is certified at 1 kHz; a mistuned or mis-rated one is refused; files ke
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ from rtctl.design import certify, gains
 from rtctl.design.estimator_model import EstimatorSpec, linear_estimator
 from rtctl.design.observer import design_observer
 from rtctl.design.workflow import encoder_counts, judge
-from rtctl.runtime.estimator import Observer
+from rtctl.runtime.estimator import Observer, make_estimator
 
 from ..conftest import ROOT
 
@@ -101,3 +102,54 @@ def test_more_sensor_noise_designs_a_slower_observer(model):
     quiet = design_observer(model, 1000.0, counts, 1000.0)
     noisy = design_observer(model, 1000.0, (4 * counts[0], 4 * counts[1]), 1000.0)
     assert noisy.L_matrix[3, 1] < quiet.L_matrix[3, 1]  # less of θ's innovation into θ̇
+
+
+def at_rest_then(obs, times, theta=1e-3):
+    """Readings of a stick held at theta (rad) at the given SYNC times (s); the last x̂."""
+    for t in times:
+        obs.update(0.0, theta, t, t, 0.0)
+    return list(obs.x)
+
+
+@pytest.mark.parametrize("late", [0.6, 0.4, 1.6, 3.0], ids=lambda p: f"{p} periods late")
+def test_a_late_or_stalled_cycle_does_not_stop_the_corrections(observed, late):
+    """One SYNC late (or a stall skipping SYNCs), then on time again: the readings keep
+    correcting x̂ (a wedged observer would run open loop and drift off)."""
+    obs = Observer(observed.estimator.observer, T)
+    times = [k * T for k in range(100)] + [(100 + late) * T] + [
+        (k + math.ceil(late)) * T for k in range(101, 600)]
+    x = at_rest_then(obs, times)
+    # Against the same readings on time: the model's gravity makes a held stick look like
+    # it is starting to fall (0.5 mrad/s), in both alike.
+    on_time = at_rest_then(Observer(observed.estimator.observer, T),
+                           [k * T for k in range(600)])
+    assert x == pytest.approx(on_time, abs=1e-5), (x, on_time)
+
+
+def test_a_reading_of_an_older_sync_corrects_nothing(observed):
+    obs = Observer(observed.estimator.observer, T)
+    at_rest_then(obs, [k * T for k in range(200)])
+    before = list(obs.x)
+    obs.update(0.0, 0.5, 200 * T, 100 * T, 0.0)  # the stick's reply answers SYNC 100
+    after_cart_only = Observer(observed.estimator.observer, T)
+    at_rest_then(after_cart_only, [k * T for k in range(200)])
+    after_cart_only.update(0.0, None, 200 * T, 0.0, 0.0)
+    assert obs.x == pytest.approx(after_cart_only.x, abs=1e-15) and before != obs.x
+
+
+@pytest.mark.parametrize(("first", "second"), [("observer", "finite_difference"),
+                                               ("finite_difference", "observer"),
+                                               ("observer", "observer")])
+def test_a_swap_of_estimators_goes_on_from_the_state(observed, first, second):
+    """A stick turning at 0.5 rad/s: after a handover the new estimator's velocity is the
+    old one's, within a count over a period, from the first cycle on."""
+    spec = {"observer": observed.estimator, "finite_difference": certify.PAPER_ESTIMATOR}
+    q = 2 * np.pi / 1e4
+    old = make_estimator(spec[first], T)
+    for k in range(400):
+        old.update(0.0, round(0.5 * k * T / q) * q, k * T, k * T, 0.0)
+    new = make_estimator(spec[second], T)
+    new.seed(*old.handover())
+    for k in range(400, 410):
+        x = new.update(0.0, round(0.5 * k * T / q) * q, k * T, k * T, 0.0)
+        assert x[3] == pytest.approx(0.5, abs=q / T), (k, x)
