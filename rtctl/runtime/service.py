@@ -18,13 +18,14 @@ import threading
 from collections.abc import Callable
 
 import can
-import sdnotify
 
 from rtctl.config import load_config, with_slowdown
+from rtctl.journal import setup_logging
 from rtctl.runtime.commands import CommandName
 from rtctl.runtime.control import SELECT_TIMEOUT_S
 from rtctl.runtime.daemon import Daemon
 from rtctl.runtime.loop import ControlLoop, stats_line
+from rtctl.runtime.notify import Notifier
 
 log = logging.getLogger("rtctl")
 # Any other thread (the control server's, a request's) hands the GIL back to the loop within
@@ -43,7 +44,7 @@ def watchdog_every_cycles(rate_hz: float) -> int:
     return max(1, round(int(usec) / 2e6 * rate_hz))
 
 
-def watchdog_ping(notifier: sdnotify.SystemdNotifier, daemon: Daemon
+def watchdog_ping(notifier: Notifier, daemon: Daemon
                   ) -> Callable[[ControlLoop], None]:
     """The loop's watchdog callback: WATCHDOG=1 only while the command path is alive too."""
     max_age_s = COMMAND_PATH_MAX_AGE_S * daemon.cfg.loop.slowdown  # a slowed VM, slowed
@@ -61,10 +62,10 @@ def watchdog_ping(notifier: sdnotify.SystemdNotifier, daemon: Daemon
 
 
 def run_daemon(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s rtctl %(message)s")
+    setup_logging("rtctl")
     logging.getLogger("canopen").setLevel(logging.WARNING)
     cfg = with_slowdown(load_config(args.config), args.slowdown)
-    notifier = sdnotify.SystemdNotifier()
+    notifier = Notifier()
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:

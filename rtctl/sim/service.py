@@ -11,6 +11,7 @@ import threading
 
 from drivers.bus import open_bus
 from rtctl.config import ConfigError, configs_dir, load_config, with_slowdown
+from rtctl.journal import setup_logging
 from rtctl.sim.faults import load_scenario, parse_step
 from rtctl.sim.simulator import Simulator
 
@@ -19,7 +20,7 @@ log = logging.getLogger("rtctl.sim")
 
 
 def run_simulator(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s rtctl-sim %(message)s")
+    setup_logging("rtctl-sim")
     logging.getLogger("canopen").setLevel(logging.WARNING)  # one line per SDO otherwise
     # The config's slowdown is the loop's too: one setting keeps sim and daemon together.
     cfg = with_slowdown(load_config(args.config or SIM_CONFIG), args.slowdown)

@@ -31,6 +31,7 @@ import numpy as np
 
 from rtctl import __version__
 from rtctl.config import RigConfig, load_config
+from rtctl.journal import setup_logging
 from rtctl.runtime.realtime import ordinary
 from rtctl.telemetry import foxglove, schema
 from rtctl.telemetry.recorder import Recorder
@@ -303,7 +304,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--skip-backlog", action="store_true",
                    help="start at the ring's head (a restart after a crash)")
     args = p.parse_args(argv)
-    logging.basicConfig(level=args.log_level, format="%(asctime)s rtctl-telemetry %(message)s")
+    setup_logging("rtctl-telemetry", args.log_level, journal_tag="telemetry: ")
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

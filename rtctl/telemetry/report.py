@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from rtctl.config import SupervisorParams
+from rtctl.errors import RtctlError
 from rtctl.telemetry.recorder import read_recording
 
 
@@ -55,7 +56,11 @@ def plot(path: str | Path, out: str | Path, limits: SupervisorParams | None = No
 
     The recording holds the loop's estimate x̂, not the true state: every state panel is
     x̂ (the demo's summary gives when the simulator's true state entered the bound too)."""
-    import matplotlib
+    try:
+        import matplotlib
+    except ImportError:
+        raise RtctlError("rtctl plot needs matplotlib, which the daemon's install leaves out: "
+                         "pip install 'rtctl[plot]'") from None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

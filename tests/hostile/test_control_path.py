@@ -12,7 +12,6 @@ import time
 from pathlib import Path
 
 import pytest
-import sdnotify
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
@@ -24,6 +23,7 @@ from rtctl.runtime.control import (
     ControlError,
     ControlServer,
 )
+from rtctl.runtime.notify import Notifier
 from rtctl.runtime.supervisor import Mode
 
 from ..conftest import PAPER_GAINS, ROOT
@@ -305,7 +305,7 @@ def test_watchdog_pings_stop_when_the_control_server_thread_is_gone(tmp_path, mo
     monkeypatch.setenv("NOTIFY_SOCKET", str(notify.path))
     rig = make_rig(tmp_path, lockstep=False)
     try:
-        rig.loop.watchdog = watchdog_ping(sdnotify.SystemdNotifier(), rig.daemon)
+        rig.loop.watchdog = watchdog_ping(Notifier(), rig.daemon)
         rig.loop.watchdog_every = 50  # every 50 ms at 1 kHz
         rig.run_async()
         end = time.monotonic() + ANSWER_TIMEOUT_S

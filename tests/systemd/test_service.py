@@ -125,7 +125,18 @@ def service():
         out["idle"] = wait_status(lambda s: s["mode"] in ("IDLE", "FAULT"), 60 * SLOWDOWN,
                                   "the loop to run")
         wait_for_steady_loop(status)  # arming into the start-up's late cycles overruns
-        if status()["mode"] == "FAULT":  # what the slow start-up tripped
+        # A fault journald must file as a warning: the simulated rig frozen (SIGSTOP) past
+        # the stale limit, then thawed.
+        sh("systemctl", "kill", "--signal=SIGSTOP", "rtctl-sim.service")
+        try:
+            out["fault"] = wait_status(lambda s: s["mode"] == "FAULT", 60 * SLOWDOWN,
+                                       "a fault from the frozen rig")
+        finally:
+            sh("systemctl", "kill", "--signal=SIGCONT", "rtctl-sim.service")
+        out["warnings"] = sh("journalctl", "-u", "rtctl.service", "-b", "-p", "warning",
+                             "--no-pager", "-o", "cat").stdout
+        wait_for_steady_loop(status)
+        if status()["mode"] == "FAULT":  # the frozen rig's, or what the slow start-up tripped
             sh(RTCTL, "reset", "--config", str(ETC / "sim.toml"), timeout=300)
         sh(RTCTL, "arm", "--config", str(ETC / "sim.toml"), timeout=300)
         out["armed"] = wait_status(lambda s: s["mode"] not in ("IDLE", "ARMED"), 60 * SLOWDOWN,
@@ -195,6 +206,23 @@ def test_it_runs_armed_with_the_watchdog_fed_from_the_loop(service):
     print(f"STATUS= with the loop's ping: {service['watchdog_status']!r}")
     # The loop's STATUS= comes with every WATCHDOG=1: it is the loop's line, not start-up's.
     assert "RUNNING" in service["watchdog_status"] and "wake max=" in service["watchdog_status"]
+
+
+def test_journalctl_p_warning_shows_the_fault_and_no_info_line(service):
+    warnings = service["warnings"]
+    print(f"journalctl -p warning -u rtctl.service:\n{warnings[-1500:]}")
+    assert re.search(r"mode \w+ -> FAULT \(", warnings), warnings[-2000:]
+    journal_all = service["journal"]
+    assert "ready: drive node" in journal_all  # an INFO line, there in the whole journal
+    assert "ready: drive node" not in warnings and "event=info" not in warnings
+    # journald stamps the lines itself: no second timestamp, no "rtctl" name in them.
+    assert not re.search(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d", journal_all, re.M)
+
+
+def test_the_simulator_has_its_own_tag_in_the_journal(service):
+    tags = sh("journalctl", "-u", "rtctl-sim.service", "-b", "--no-pager", "-o",
+              "verbose", "--output-fields=SYSLOG_IDENTIFIER").stdout
+    assert "SYSLOG_IDENTIFIER=rtctl-sim" in tags and "SYSLOG_IDENTIFIER=rtctl\n" not in tags
 
 
 def test_systemctl_stop_is_a_controlled_stop_and_the_drive_ends_disabled(service):

@@ -95,3 +95,19 @@ def test_synth_with_torque_limit_and_free_disturbance(tmp_path):
     r = rtctl("gains", "synth", "--free-disturbance", "-o", str(tmp_path / "K15.json"))
     assert r.returncode == 0, r.stderr
     assert "problem (15)" in r.stdout
+
+
+def test_python_m_rtctl_is_the_rtctl_command():
+    r = subprocess.run([sys.executable, "-m", "rtctl", "gains", "verify", str(PAPER_GAINS),
+                        "--no-margin"], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert r.returncode == 0 and "VERIFIED" in r.stdout, r.stderr
+
+
+def test_plot_without_matplotlib_says_how_to_get_it(tmp_path):
+    """The daemon's install leaves matplotlib out; `rtctl plot` then says what to install."""
+    code = ("import sys; sys.modules['matplotlib'] = None; from rtctl.apps.cli import main; "
+            f"sys.exit(main(['plot', {str(tmp_path / 'run.mcap')!r}]))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
+                       timeout=120)
+    assert r.returncode == 2 and "pip install 'rtctl[plot]'" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr
