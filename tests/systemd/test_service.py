@@ -138,14 +138,18 @@ def service():
         wait_for_steady_loop(status)
         if status()["mode"] == "FAULT":  # the frozen rig's, or what the slow start-up tripped
             sh(RTCTL, "reset", "--config", str(ETC / "sim.toml"), timeout=300)
+        # The last ping's STATUS= may still be the frozen rig's FAULT line: the armed loop's
+        # is a newer one.
+        before_arm = prop("rtctl.service", "StatusText")
         sh(RTCTL, "arm", "--config", str(ETC / "sim.toml"), timeout=300)
         out["armed"] = wait_status(lambda s: s["mode"] not in ("IDLE", "ARMED"), 60 * SLOWDOWN,
                                    "RUNNING")
         # The loop's next WATCHDOG=1 brings its STATUS= line, now RUNNING (pings come every
         # WatchdogSec/2 of wall time).
-        out["watchdog_status"] = wait_for(lambda: prop("rtctl.service", "StatusText"),
-                                          lambda t: "RUNNING" in t or "FAULT" in t,
-                                          3 * SLOWDOWN + 60, "a ping from the armed loop")
+        out["watchdog_status"] = wait_for(
+            lambda: prop("rtctl.service", "StatusText"),
+            lambda t: t != before_arm and ("RUNNING" in t or "FAULT" in t),
+            3 * SLOWDOWN + 60, "a ping from the armed loop")
         out["before_stop"] = status()
         out["drive_running"] = drive_word()
         t0 = time.monotonic()
