@@ -302,7 +302,8 @@ def spectral_radii(model: Polytope, K: np.ndarray, rate_hz: float,
 EstimatorAt = Callable[[float], EstimatorSpec]  # the estimator the daemon would run at a rate
 
 
-def _same_estimator(est: EstimatorSpec) -> EstimatorAt:
+def same_estimator(est: EstimatorSpec) -> EstimatorAt:
+    """An estimator that is the same at every rate (the difference estimators)."""
     return lambda rate_hz: est
 
 
@@ -360,11 +361,11 @@ def sampled_bounds(model: Polytope, K: np.ndarray, rate_hz: float, est: Estimato
     """Per vertex: Σ_k |c Z^k G| · bound over `horizon_s` of plant time, for x_c and u, with
     G the disturbance held over a period (w) or the encoders' rounding (half a count)."""
     T = 1.0 / rate_hz
+    e = linear_estimator(est, T)  # the same at every vertex
+    n, ne = model.n, e.Ae.shape[0]
     out = []
     for j in range(model.q):
         Z = closed_loop_matrix(model.A[j], model.Bu[j], K, rate_hz, est)
-        e = linear_estimator(est, T)
-        n, ne = model.n, e.Ae.shape[0]
         _, Bwd = discretize(model.A[j], model.Bw[j], T)
         G = np.zeros((Z.shape[0], model.p + 2))
         G[:n, :model.p] = Bwd * np.maximum(np.abs(model.w_upper), np.abs(model.w_lower))
@@ -418,7 +419,7 @@ def verify(
     report.checks.extend(certificate_checks(model, K, cert, tol, rounding))
     with _finite_arithmetic(f"checks at {rate_hz:g} Hz"):
         report.saturation_Nm = [float(s) for s in saturation(K, cert.P)]
-        report.min_stable_rate_hz = min_stable_rate(model, K, est_at or _same_estimator(est))
+        report.min_stable_rate_hz = min_stable_rate(model, K, est_at or same_estimator(est))
         if est.observer is not None and est.observer.rate_hz != rate_hz:
             # Its matrices are for another period: no loop at this rate to check.
             report.checks.append(Check(

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
-from rtctl.design.certify import EstimatorAt, discretize
+from rtctl.design.certify import EstimatorAt, discretize, same_estimator
 from rtctl.design.estimator_model import MEASURED, EstimatorSpec, ObserverGain
 from rtctl.design.plant import Polytope
 
@@ -59,6 +59,6 @@ def redesign_at(model: Polytope, spec: EstimatorSpec) -> EstimatorAt:
     """The same observer (its noise) designed for any rate: for the lowest safe rate."""
     o = spec.observer
     if o is None:
-        return lambda rate_hz: spec
+        return same_estimator(spec)
     return lambda rate_hz: EstimatorSpec(spec.kind, observer=design_observer(
         model, rate_hz, o.sensor_sigma, o.process_scale))
