@@ -157,9 +157,12 @@ def balance(seconds: float, gains: Path | None, lockstep: bool = True, quiet: bo
         say(f"rtctl demo: {seconds:g} s of the paper's scenario{noise}, gains {loop.gains.id} "
             f"({loop.gains.estimator.describe()}), {rate:g} Hz "
             f"{'lockstep' if lockstep else 'real time'}; control socket {daemon.socket_path}")
+        # Armed at the first cycle, not whenever this thread gets there: in lockstep the
+        # release, and so the whole run, is then the same every time.
+        arm = loop.submit(CommandName.ARM, timeout=10)
         runner = threading.Thread(target=daemon.run, args=(stop, cycles + 400), daemon=True)
         runner.start()
-        say("arm: " + loop.request(CommandName.ARM, timeout=10).get("message", "refused"))
+        say("arm: " + arm.wait(10).get("message", "refused"))
         tty = sys.stdout.isatty()
         next_print = time.monotonic()
         while runner.is_alive() and loop.k < cycles:

@@ -361,9 +361,14 @@ class ControlLoop:
         """From another thread: queue a command and wait for the loop's answer."""
         if self.stopped.is_set():
             return {"ok": False, "error": "the loop is not running"}
+        return self.submit(name, timeout, **args).wait(timeout)
+
+    def submit(self, name: str, timeout: float = 2.0, **args: Any) -> Command:
+        """Queue a command, taken at the next cycle boundary (before the first cycle, if the
+        loop has not started: what makes a lockstep run the same every time); `.wait` it."""
         cmd = Command(name, args, deadline_s=time.monotonic() + timeout)
         self.commands.put(cmd)
-        return cmd.wait(timeout)
+        return cmd
 
 
 def stats_line(loop: ControlLoop) -> str:
