@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import can
 
-from drivers import cia402, cia406
-from drivers.canopen_ids import COB_ID_MASK
-from drivers.errors import DriverError
+from rtctl_drivers import cia402, cia406
+from rtctl_drivers.canopen_ids import COB_ID_MASK
+from rtctl_drivers.errors import DriverError
 
 # Data bytes of the frames of one cycle: SYNC, the drive's RPDO, the two TPDOs.
 CYCLE_FRAMES = {"SYNC": 0, "RPDO1 drive": cia402.RPDO.size, "TPDO1 drive": cia402.TPDO.size,

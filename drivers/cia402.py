@@ -15,8 +15,8 @@ from enum import StrEnum
 
 import canopen
 
-from drivers.canopen_ids import rpdo1_id, tpdo1_id
-from drivers.device import (
+from rtctl_drivers.canopen_ids import rpdo1_id, tpdo1_id
+from rtctl_drivers.device import (
     SDO_TIMEOUT_S,
     Device,
     DeviceError,

@@ -7,8 +7,8 @@ from dataclasses import dataclass
 
 import canopen
 
-from drivers.canopen_ids import tpdo1_id
-from drivers.device import SDO_TIMEOUT_S, Device, Heartbeats, Setting, heartbeat_settings
+from rtctl_drivers.canopen_ids import tpdo1_id
+from rtctl_drivers.device import SDO_TIMEOUT_S, Device, Heartbeats, Setting, heartbeat_settings
 
 EDS = "cia406_encoder.eds"
 

@@ -13,7 +13,7 @@ import canopen
 from canopen.objectdictionary import ODVariable
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
-from drivers.errors import DriverError
+from rtctl_drivers.errors import DriverError
 
 EDS_DIR = Path(__file__).resolve().parent / "eds"
 SDO_TIMEOUT_S = 0.5

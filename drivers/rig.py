@@ -1,6 +1,6 @@
 """The rig as the loop sees it, in the way ros2_control's hardware interface is one: `sync`
 starts a cycle, `read` gives each device's newest reply decoded, in SI units, with the plant
-time of the SYNC it answers (`drivers.sync_pairing`), and `write` sends the drive's RPDO
+time of the SYNC it answers (`rtctl_drivers.sync_pairing`), and `write` sends the drive's RPDO
 and, when due, the master's heartbeat. One CAN socket (the loop's, kernel-filtered to the
 two TPDOs), frames built once: only their bytes change, nothing is allocated per cycle.
 """
@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import can
 
-from drivers import cia402, cia406
-from drivers.canopen_ids import (
+from rtctl_drivers import cia402, cia406
+from rtctl_drivers.canopen_ids import (
     STATE_OPERATIONAL,
     SYNC_ID,
     heartbeat_data,
@@ -22,8 +22,8 @@ from drivers.canopen_ids import (
     rpdo1_id,
     tpdo1_id,
 )
-from drivers.sync_pairing import NONE, ReplyCount, SyncLog
-from drivers.units import Units
+from rtctl_drivers.sync_pairing import NONE, ReplyCount, SyncLog
+from rtctl_drivers.units import Units
 
 
 @dataclass(frozen=True)

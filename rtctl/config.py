@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import re
 import sys
 import tomllib
 from dataclasses import dataclass, field
@@ -17,11 +18,11 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any, get_type_hints
 
-from drivers import cia402, cia406
-from drivers.bus import bits_per_cycle
-from drivers.device import Heartbeats, out_of_range, value_range
-from drivers.units import Units
 from rtctl.errors import RtctlError
+from rtctl_drivers import cia402, cia406
+from rtctl_drivers.bus import bits_per_cycle
+from rtctl_drivers.device import Heartbeats, out_of_range, value_range
+from rtctl_drivers.units import Units
 
 log = logging.getLogger("rtctl.config")
 
@@ -43,7 +44,13 @@ class ConfigError(RtctlError, ValueError):
 
 @dataclass(frozen=True)
 class RigInfo:
+    # One chunk of a Zenoh key (rtctl/<name>/status): letters, digits, "-" and "_".
     name: str = "pendulum"
+
+    def __post_init__(self) -> None:
+        if not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", self.name):
+            raise ConfigError(f"[rig] name must be 1 to 64 letters, digits, '-' or '_' (it "
+                              f"names the rig's Zenoh keys rtctl/<name>/...), got {self.name!r}")
 
 
 @dataclass(frozen=True)

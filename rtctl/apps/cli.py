@@ -9,15 +9,18 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import signal
 import sys
+import traceback
 from pathlib import Path
 
 from rtctl import __version__
 from rtctl.config import DEFAULT_CONFIG, EstimatorKind, load_config
-from rtctl.errors import USER_ERRORS
+from rtctl.errors import USER_ERRORS, ExitStatus, describe_exit_statuses, exit_status_of
 from rtctl.runtime import control
 from rtctl.runtime.commands import CommandName
 from rtctl.sim.faults import Fault
+from rtctl.telemetry.keyspace import ROUTER_ENDPOINT
 
 
 def _weights(text: str) -> list[float]:
@@ -128,13 +131,13 @@ def cmd_gains_synth(args: argparse.Namespace) -> int:
         failed = "; ".join(c.name for c in j.report.failed())
         print(f"rtctl gains synth: the solver said {d.status}, but the result fails: {failed};"
               f" {args.output} not written", file=sys.stderr)
-        return 1
+        return ExitStatus.FAILED
     gain.checks = checks_record(j)
     sha = gains.save(gain, args.output)
     print(f"certified at {rate:g} Hz with the {args.estimator} estimator (minimum safe rate "
           f"{j.report.min_stable_rate_hz:.0f} Hz, disturbance margin {j.alpha:.3f}, sampled "
           f"{j.report.sampled_margin:.2f}); wrote {args.output} (sha256 {sha[:12]})")
-    return 0
+    return ExitStatus.OK
 
 
 def cmd_gains_verify(args: argparse.Namespace) -> int:
@@ -166,7 +169,7 @@ def cmd_gains_verify(args: argparse.Namespace) -> int:
                           "report": format_judgement(j)}))
     else:
         print(format_judgement(j))
-    return 0 if j.report.passed else 1
+    return ExitStatus.OK if j.report.passed else ExitStatus.FAILED
 
 
 def cmd_gains_estimator(args: argparse.Namespace) -> int:
@@ -182,10 +185,10 @@ def cmd_gains_estimator(args: argparse.Namespace) -> int:
     if not j.report.passed:
         print(f"rtctl gains estimator: {new.name} fails with this estimator; {args.output} "
               "not written", file=sys.stderr)
-        return 1
+        return ExitStatus.FAILED
     sha = gains.save(new, args.output)
     print(f"wrote {args.output} ({new.name}, sha256 {sha[:12]})")
-    return 0
+    return ExitStatus.OK
 
 
 def _socket(args: argparse.Namespace) -> Path:
@@ -199,11 +202,11 @@ def _print_reply(reply: dict) -> int:
         print(f"rtctl: {reply.get('error', 'refused')}", file=sys.stderr)
         if reply.get("report"):
             print(reply["report"], file=sys.stderr)
-        return 1
+        return ExitStatus.FAILED
     for key in ("message",):
         if key in reply:
             print(reply[key])
-    return 0
+    return ExitStatus.OK
 
 
 def cmd_control(args: argparse.Namespace) -> int:
@@ -214,9 +217,9 @@ def cmd_control(args: argparse.Namespace) -> int:
     if args.command == CommandName.STATUS and reply.get("ok"):
         if args.json:
             print(json.dumps(reply, indent=2))
-            return 0
+            return ExitStatus.OK
         print(format_status(reply))
-        return 0
+        return ExitStatus.OK
     return _print_reply(reply)
 
 
@@ -257,7 +260,7 @@ def cmd_gains_install(args: argparse.Namespace) -> int:
                                          "name": str(args.file)}, timeout=args.timeout_s)
     if reply.get("ok"):
         print(f"installed as version {reply['version']}: {reply['message']}")
-        return 0
+        return ExitStatus.OK
     return _print_reply(reply)
 
 
@@ -277,12 +280,12 @@ def install_offline(args: argparse.Namespace) -> int:
         print(format_judgement(j), file=sys.stderr)
         print(f"rtctl: {args.file} refused at {cfg.control.rate_hz:g} Hz; the store is "
               "unchanged", file=sys.stderr)
-        return 1
+        return ExitStatus.FAILED
     store = GainStore(Path(args.state_dir or cfg.paths.state_dir) / "gains")
     version = store.add(gain)
     store.activate(version)
     print(f"installed {gain.id} as version {version} in {store.root} (offline)")
-    return 0
+    return ExitStatus.OK
 
 
 def cmd_gains_list(args: argparse.Namespace) -> int:
@@ -292,14 +295,14 @@ def cmd_gains_list(args: argparse.Namespace) -> int:
     for v in reply["versions"]:
         mark = "*" if v["version"] == reply["current"] else " "
         print(f"{mark} {v['version']:4d}  {v['file']}")
-    return 0
+    return ExitStatus.OK
 
 
 def cmd_gains_rollback(args: argparse.Namespace) -> int:
     reply = control.call(_socket(args), {"cmd": CommandName.GAINS_ROLLBACK}, timeout=180)
     if reply.get("ok"):
         print(f"rolled back to version {reply['version']}: {reply['message']}")
-        return 0
+        return ExitStatus.OK
     return _print_reply(reply)
 
 
@@ -328,19 +331,25 @@ def cmd_watch(args: argparse.Namespace) -> int:
     return watch(args.rig, args.connect, args.seconds)
 
 
+def cmd_router(args: argparse.Namespace) -> int:
+    from rtctl.telemetry.router import run_router
+
+    return run_router(args.listen or [ROUTER_ENDPOINT])
+
+
 def cmd_plot(args: argparse.Namespace) -> int:
     from rtctl.telemetry.report import plot
 
     out = args.output or args.recording.with_suffix(".png")
     print(f"wrote {plot(args.recording, out, load_config(args.config).supervisor)}")
-    return 0
+    return ExitStatus.OK
 
 
 def cmd_record_info(args: argparse.Namespace) -> int:
     from rtctl.telemetry.report import info
 
     print(info(args.recording))
-    return 0
+    return ExitStatus.OK
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -356,6 +365,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "(Hsu & Fong 2002): the control daemon and its control socket, a simulated "
                     "rig, LMI gain design and certification, telemetry and recordings. "
                     "Start with `rtctl demo`.",
+        epilog=describe_exit_statuses(), formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"rtctl {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -476,13 +486,30 @@ def build_parser() -> argparse.ArgumentParser:
                         "vcan): for trying the daemon and for tests")
     r.set_defaults(func=cmd_run)
 
-    w = sub.add_parser("watch", help="live view of a rig over Zenoh",
-                       description="Subscribes to rtctl/<rig>/status and events and prints "
-                                   "them; works from any machine that reaches the rig.")
-    w.add_argument("--rig", default="sim", help="rig name ([rig] name; the demo's is 'sim')")
-    w.add_argument("--connect", default="tcp/127.0.0.1:7447", metavar="tcp/HOST:PORT")
-    w.add_argument("--seconds", type=float, help="stop after S seconds")
+    w = sub.add_parser(
+        "watch", help="live view of every rig (or some) over Zenoh: one row per rig",
+        description="Connects to the Zenoh router, lists the rigs that are up (their "
+                    "liveliness tokens rtctl/<rig>) and follows their status and events: a "
+                    "row per rig, refreshed twice a second (each second when not a terminal), "
+                    "and a line when a rig joins or leaves. Waits for the router and for rigs "
+                    "that are not up yet. Exit status 0 if a rig's status was seen, 1 if none.")
+    w.add_argument("--rig", action="append", metavar="NAME",
+                   help="follow only this rig ([rig] name; the simulator's is 'sim'); "
+                        "repeatable (default: every rig)")
+    w.add_argument("--connect", default=ROUTER_ENDPOINT, metavar="tcp/HOST:PORT",
+                   help=f"the Zenoh router (default {ROUTER_ENDPOINT}: `rtctl router` here)")
+    w.add_argument("--seconds", type=_positive("s"), help="stop after S seconds")
     w.set_defaults(func=cmd_watch)
+    ro = sub.add_parser(
+        "router", help="the Zenoh router that rigs and watchers meet at (one per host or lab)",
+        description="A router-mode Zenoh session of the eclipse-zenoh package (zenohd is not "
+                    "packaged for pip or Debian). Rigs are Zenoh clients of it, so any number "
+                    "share one host; `rtctl watch --connect` reaches them all through it. "
+                    "Runs until SIGINT/SIGTERM.")
+    ro.add_argument("--listen", action="append", metavar="tcp/HOST:PORT",
+                    help=f"endpoint to listen on, repeatable (default {ROUTER_ENDPOINT}, this "
+                         "host only; tcp/0.0.0.0:7447 for watchers on the lab network)")
+    ro.set_defaults(func=cmd_router)
     pl = sub.add_parser("plot", help="the paper's Figure 4 for a recorded run (PNG)")
     _add_config(pl)
     pl.add_argument("recording", type=Path, metavar="RUN.mcap")
@@ -570,7 +597,14 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except USER_ERRORS as exc:
         print(f"rtctl: {exc}", file=sys.stderr)
-        return 2
+        return exit_status_of(exc)
+    except KeyboardInterrupt:
+        return 128 + signal.SIGINT
+    except Exception:  # a bug: its traceback, and a status no other outcome has
+        traceback.print_exc()
+        print(f"rtctl {__version__}: this is a bug in rtctl (exit status {ExitStatus.BUG})",
+              file=sys.stderr)
+        return ExitStatus.BUG
 
 
 if __name__ == "__main__":

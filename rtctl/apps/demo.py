@@ -22,6 +22,7 @@ import can
 import numpy as np
 
 from rtctl.config import configs_dir, load_config
+from rtctl.errors import ExitStatus
 from rtctl.runtime.commands import CommandName
 from rtctl.runtime.daemon import Daemon
 from rtctl.runtime.loop import ControlLoop, stats_line
@@ -117,7 +118,8 @@ def run_demo(seconds: float, gains: Path | None, realtime: bool, quiet: bool = F
     logging.getLogger("canopen").setLevel(logging.ERROR)
     summary = balance(seconds, gains, lockstep=not realtime, quiet=quiet,
                       encoder_noise_counts=encoder_noise_counts)
-    return 0 if summary.balanced and summary.seconds >= 0.95 * seconds else 1
+    ok = summary.balanced and summary.seconds >= 0.95 * seconds
+    return ExitStatus.OK if ok else ExitStatus.FAILED
 
 
 def balance(seconds: float, gains: Path | None, lockstep: bool = True, quiet: bool = False,

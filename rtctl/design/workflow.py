@@ -18,10 +18,10 @@ from rtctl.design.estimator_model import EstimatorSpec
 from rtctl.design.gains import GainFile
 from rtctl.design.observer import design_observer, redesign_at, sensor_sigma
 from rtctl.design.plant import Polytope
-from rtctl.errors import RtctlError
+from rtctl.errors import RtctlError, UnavailableError
 
 
-class SynthUnavailableError(RtctlError):
+class SynthUnavailableError(UnavailableError):
     """cvxpy/clarabel are not installed; the message says how to get them."""
 
 

@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from rtctl.design.gain_text import MAX_FILE_BYTES
-from rtctl.errors import USER_ERRORS, RtctlError
+from rtctl.errors import USER_ERRORS, ExitStatus, RtctlError, UnavailableError
 from rtctl.runtime.commands import SOCKET_COMMANDS, CommandName
 
 log = logging.getLogger("rtctl")
@@ -61,6 +61,8 @@ _NOT_BRACKETS = bytes(b for b in range(256) if b not in b"[]{}")
 
 class ControlError(RtctlError):
     """The daemon could not be reached or did not answer properly."""
+
+    exit_status = ExitStatus.NO_DAEMON
 
 
 Handler = Callable[[dict[str, Any]], dict[str, Any]]
@@ -144,7 +146,7 @@ class ControlServer:
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise ControlError(f"control socket {self.path}: cannot create its directory: "
+            raise UnavailableError(f"control socket {self.path}: cannot create its directory: "
                                f"{exc.strerror}") from None
         try:
             mode = self.path.lstat().st_mode
@@ -152,7 +154,7 @@ class ControlServer:
             mode = None
         if mode is not None:
             if not stat.S_ISSOCK(mode):
-                raise ControlError(f"control socket {self.path} exists and is not a socket: "
+                raise UnavailableError(f"control socket {self.path} exists and is not a socket: "
                                    "refusing to replace it; remove it or pass another --socket")
             self._refuse_if_in_use()
             self.path.unlink()
@@ -161,7 +163,7 @@ class ControlServer:
             sock.bind(str(self.path))
         except OSError as exc:
             sock.close()
-            raise ControlError(f"control socket {self.path}: cannot bind: {exc.strerror}"
+            raise UnavailableError(f"control socket {self.path}: cannot bind: {exc.strerror}"
                                ) from None
         os.chmod(self.path, 0o660)
         self._inode = self.path.lstat().st_ino
@@ -189,7 +191,7 @@ class ControlServer:
             return  # a stale socket from a daemon that died
         finally:
             probe.close()
-        raise ControlError(f"control socket {self.path} is in use: is another rtctl running?")
+        raise UnavailableError(f"control socket {self.path} is in use: is another rtctl running?")
 
     def stop(self) -> None:
         self._closing.set()

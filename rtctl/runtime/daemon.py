@@ -25,8 +25,24 @@ from typing import Any
 import can
 import canopen
 
-from drivers.bus import open_bus
-from drivers.canopen_ids import (
+from rtctl.config import RigConfig, drive_setup, driver_units, encoder_setup
+from rtctl.design import gains as gainfile
+from rtctl.design.certify import Certificate
+from rtctl.design.gains import GainFile
+from rtctl.design.plant import polytope
+from rtctl.design.workflow import check_shape, estimator_for, format_judgement, judge
+from rtctl.errors import ExitStatus, RtctlError
+from rtctl.runtime.commands import LOOP_COMMANDS, CommandName
+from rtctl.runtime.control import ControlServer
+from rtctl.runtime.gain_store import GainStore, StoredGain
+from rtctl.runtime.loop import ControlLoop
+from rtctl.runtime.realtime import RealtimeState, enter_realtime, freeze_heap, ordinary
+from rtctl.runtime.supervisor import DESCRIPTIONS, Cause, Mode, Supervisor
+from rtctl.runtime.update import ActiveGains, Update
+from rtctl.telemetry.process import TelemetryProcess
+from rtctl.telemetry.ring import Ring, RingWriter
+from rtctl_drivers.bus import open_bus
+from rtctl_drivers.canopen_ids import (
     NMT_ID,
     NMT_PRE_OPERATIONAL,
     NMT_START,
@@ -37,26 +53,10 @@ from drivers.canopen_ids import (
     sdo_tx_id,
     tpdo1_id,
 )
-from drivers.cia402 import Cia402Drive
-from drivers.cia406 import Cia406Encoder
-from drivers.device import SDO_TIMEOUT_S, DeviceWatch
-from drivers.rig import CanRig, RigIds
-from rtctl.config import RigConfig, drive_setup, driver_units, encoder_setup
-from rtctl.design import gains as gainfile
-from rtctl.design.certify import Certificate
-from rtctl.design.gains import GainFile
-from rtctl.design.plant import polytope
-from rtctl.design.workflow import check_shape, estimator_for, format_judgement, judge
-from rtctl.errors import RtctlError
-from rtctl.runtime.commands import LOOP_COMMANDS, CommandName
-from rtctl.runtime.control import ControlServer
-from rtctl.runtime.gain_store import GainStore, StoredGain
-from rtctl.runtime.loop import ControlLoop
-from rtctl.runtime.realtime import RealtimeState, enter_realtime, freeze_heap, ordinary
-from rtctl.runtime.supervisor import DESCRIPTIONS, Cause, Mode, Supervisor
-from rtctl.runtime.update import ActiveGains, Update
-from rtctl.telemetry.process import TelemetryProcess
-from rtctl.telemetry.ring import Ring, RingWriter
+from rtctl_drivers.cia402 import Cia402Drive
+from rtctl_drivers.cia406 import Cia406Encoder
+from rtctl_drivers.device import SDO_TIMEOUT_S, DeviceWatch
+from rtctl_drivers.rig import CanRig, RigIds
 
 log = logging.getLogger("rtctl")
 VERIFY_TIMEOUT_S = 120.0
@@ -66,6 +66,8 @@ SWAP_RESERVE_S = 0.5  # of an install's deadline, kept for the swap after the ve
 
 class GainsRefusedError(RtctlError):
     """A gain file failed verification; the message names the failing checks."""
+
+    exit_status = ExitStatus.FAILED
 
 
 class Daemon:

@@ -3,7 +3,7 @@
 t_k = t_0 + kT·S on CLOCK_MONOTONIC (S, the slowdown, is 1 on a rig; a slow VM stretches the
 wall-clock period while the estimator and the supervisor keep plant time kT): sleep to
 `spin_us` before the deadline, spin the rest. Then, each cycle:
-- the rig (`drivers.rig`, the frames' owner) sends SYNC (or, with the kernel's broadcast
+- the rig (`rtctl_drivers.rig`, the frames' owner) sends SYNC (or, with the kernel's broadcast
   manager, sees it come) and reads the two TPDOs within a budget, each decoded with the time
   of the SYNC it answers;
 - the update (`rtctl.runtime.update`, no I/O) turns them into a torque and a controlword:
@@ -27,9 +27,6 @@ from typing import Any
 
 import numpy as np
 
-from drivers import cia402
-from drivers.device import DeviceWatch
-from drivers.rig import CanRig, Reading
 from rtctl.runtime.commands import MODE_COMMANDS, CommandName
 from rtctl.runtime.estimator import Estimator, Observer
 from rtctl.runtime.supervisor import DESCRIPTIONS, Cause, Mode, Request
@@ -44,6 +41,9 @@ from rtctl.telemetry.ring import (
     FLAG_SATURATED,
     RingWriter,
 )
+from rtctl_drivers import cia402
+from rtctl_drivers.device import DeviceWatch
+from rtctl_drivers.rig import CanRig, Reading
 
 LOCKSTEP_READ_TIMEOUT_S = 0.5
 STATS_WINDOW = 1 << 16

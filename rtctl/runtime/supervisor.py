@@ -12,9 +12,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import IntEnum
 
-from drivers import cia402
-from drivers.cia402 import PowerState
 from rtctl.config import SupervisorParams
+from rtctl_drivers import cia402
+from rtctl_drivers.cia402 import PowerState
 
 
 class Mode(IntEnum):

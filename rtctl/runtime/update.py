@@ -11,12 +11,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers import cia402
-from drivers.rig import Reading
-from drivers.units import Units
 from rtctl.design.estimator_model import PAPER_ESTIMATOR, EstimatorSpec
 from rtctl.runtime.estimator import Estimator, Observer, make_estimator
 from rtctl.runtime.supervisor import Slots, Supervisor
+from rtctl_drivers import cia402
+from rtctl_drivers.rig import Reading
+from rtctl_drivers.units import Units
 
 
 @dataclass(frozen=True)

@@ -15,9 +15,9 @@ from collections.abc import Callable
 import canopen
 from canopen.sdo import SdoAbortedError
 
-from drivers.canopen_ids import STATE_OPERATIONAL, rpdo1_id
-from drivers.cia402 import MODE_CST, STATUS_BITS, PowerState, command_of
 from rtctl.sim.node import EMCY_RPDO_TIMEOUT, EMCY_SYNC_LOST, SimNode
+from rtctl_drivers.canopen_ids import STATE_OPERATIONAL, rpdo1_id
+from rtctl_drivers.cia402 import MODE_CST, STATUS_BITS, PowerState, command_of
 
 log = logging.getLogger("rtctl.sim")
 

@@ -15,7 +15,7 @@ from collections.abc import Callable
 import canopen
 from canopen.sdo import SdoAbortedError
 
-from drivers.canopen_ids import (
+from rtctl_drivers.canopen_ids import (
     NMT_PRE_OPERATIONAL,
     NMT_RESET_COMMUNICATION,
     NMT_RESET_NODE,
@@ -28,7 +28,7 @@ from drivers.canopen_ids import (
     emcy_id,
     heartbeat_id,
 )
-from drivers.device import EDS_DIR  # the same EDS files both sides of the bus use
+from rtctl_drivers.device import EDS_DIR  # the same EDS files both sides of the bus use
 
 log = logging.getLogger("rtctl.sim")
 

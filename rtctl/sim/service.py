@@ -9,11 +9,11 @@ import signal
 import sys
 import threading
 
-from drivers.bus import open_bus
 from rtctl.config import ConfigError, configs_dir, load_config, with_slowdown
 from rtctl.journal import setup_logging
 from rtctl.sim.faults import load_scenario, parse_step
 from rtctl.sim.simulator import Simulator
+from rtctl_drivers.bus import open_bus
 
 SIM_CONFIG = configs_dir() / "sim.toml"
 log = logging.getLogger("rtctl.sim")

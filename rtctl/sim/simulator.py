@@ -25,13 +25,13 @@ import can
 import canopen
 import numpy as np
 
-from drivers.canopen_ids import SYNC_ID
-from drivers.cia402 import PowerState
 from rtctl.config import RigConfig
 from rtctl.sim.drive import SimDrive
 from rtctl.sim.encoder import SimEncoder
 from rtctl.sim.faults import Fault, Step
 from rtctl.sim.physics import ActuatorBand, Physics, platform_profile
+from rtctl_drivers.canopen_ids import SYNC_ID
+from rtctl_drivers.cia402 import PowerState
 
 log = logging.getLogger("rtctl.sim")
 

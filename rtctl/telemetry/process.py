@@ -7,9 +7,9 @@ the loss is counted and reported as an event. When the daemon dies (SIGKILL, a c
 this process reads what the ring still holds, closes the MCAP file (so it is complete,
 footer and summary included) and exits: the run's last seconds are the ones wanted then.
 
-Zenoh key space (outward only: nothing here subscribes, so nothing received changes the
-rig): rtctl/<rig>/state (batches of State), rtctl/<rig>/status (~10 Hz),
-rtctl/<rig>/events, and the queryable rtctl/<rig>/gains (the running K.json).
+Zenoh (outward only: nothing here subscribes, so nothing received changes the rig): a
+client of the router, with the key space of `rtctl.telemetry.keyspace`. While the router
+is down the process records on and tries again every second.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from rtctl import __version__
 from rtctl.config import RigConfig, load_config
 from rtctl.journal import setup_logging
 from rtctl.runtime.realtime import ordinary
-from rtctl.telemetry import foxglove, schema
+from rtctl.telemetry import foxglove, keyspace, schema
 from rtctl.telemetry.recorder import Recorder
 from rtctl.telemetry.ring import (
     FLAG_DISCARDED,
@@ -82,33 +82,71 @@ class Telemetry:
         self._said_off = False  # one event per outage, not one a second
         self.session = None
         self._pubs: dict[str, Any] = {}
+        self._declared: list[Any] = []  # the liveliness token and the queryables
         self._last: np.void | None = None
         self._lost_reported = 0
         self._gains_version = -1
-        self._gains_reply: bytes = b"{}"
+        # What the queryables answer: None until there is something (a reply_err then).
+        self._replies: dict[str, bytes | None] = {
+            "status": None, "gains": None, "config": schema.encode(self._standing["rtctl.config"])}
         self._next_status = 0.0
         # Loop time → wall time, for MCAP log times (Foxglove shows wall clock).
         self._wall_minus_loop: float | None = None
+        self._zenoh_config: str | None = None
+        self._next_zenoh_try = 0.0
         if zenoh_config is not None:
+            import zenoh
             try:
-                self._open_zenoh(zenoh_config)
-            except Exception as exc:  # zenoh's own error type; recording goes on without it
-                log.error("Zenoh not started (%s): recording only", exc)
+                zenoh.Config.from_json5(zenoh_config)
+            except zenoh.ZError as exc:  # a bad config is not retried: it stays bad
+                log.error("Zenoh not started, its config is refused (%s): recording only",
+                          keyspace.reason(exc))
+            else:
+                self._zenoh_config = zenoh_config
+                self._keep_zenoh()
 
-    def _open_zenoh(self, config_json5: str) -> None:
+    def _keep_zenoh(self) -> None:
+        """Open the session, or, while the router cannot be reached, try again every
+        keyspace.RETRY_S (it says so once); the session reconnects by itself after that."""
+        now = time.monotonic()
+        if self.session is not None or self._zenoh_config is None or now < self._next_zenoh_try:
+            return
         import zenoh
-        self.session = zenoh.open(zenoh.Config.from_json5(config_json5))
-        base = f"rtctl/{self.rig}"
-        for topic in ("state", "status", "events"):
-            self._pubs[topic] = self.session.declare_publisher(f"{base}/{topic}")
-        self._queryable = self.session.declare_queryable(f"{base}/gains", self._on_gains_query)
+        said = self._next_zenoh_try > 0
+        self._next_zenoh_try = now + keyspace.RETRY_S
+        try:
+            self.session = zenoh.open(zenoh.Config.from_json5(self._zenoh_config))
+        except zenoh.ZError as exc:
+            if not said:
+                log.info("event=zenoh: no Zenoh yet (%s): recording goes on; tried again "
+                            "every %g s", keyspace.reason(exc), keyspace.RETRY_S)
+            return
+        base = keyspace.rig_key(self.rig)
+        for topic in keyspace.TOPICS:
+            self._pubs[topic] = self.session.declare_publisher(
+                f"{base}/{topic}", encoding=keyspace.encoding(topic))
+        self._declared = [self.session.liveliness().declare_token(base)] + [
+            self.session.declare_queryable(f"{base}/{name}", self._answer(name))
+            for name in keyspace.QUERYABLES]
+        if said:
+            log.info("event=zenoh: Zenoh reached: publishing as %s", base)
 
-    def _on_gains_query(self, query) -> None:
-        query.reply(query.key_expr, self._gains_reply)
+    def _answer(self, name: str):
+        """A queryable's callback (a Zenoh thread): the newest `name`, on its concrete key."""
+        key = f"{keyspace.rig_key(self.rig)}/{name}"
+
+        def reply(query) -> None:
+            payload = self._replies[name]
+            if payload is None:
+                query.reply_err(schema.encode({"error": f"{key}: none yet"}))
+            else:
+                query.reply(key, payload, encoding=keyspace.encoding(name))
+        return reply
 
     # -- the work --------------------------------------------------------------------------
     def step(self) -> int:
         """Take what the ring has, send and record it; returns how many records."""
+        self._keep_zenoh()
         recs = self.reader.read()
         if self.reader.lost > self._lost_reported:
             self._event(time.time(), "dropped",
@@ -154,7 +192,7 @@ class Telemetry:
                "id": f"{doc.get('name', '')}@{doc.get('sha256', '')[:12]}",
                "K": doc.get("K", []), "tau_inv": cert.get("tau_inv", 0.0),
                "P": cert.get("P", []), "file": text}
-        self._gains_reply = text.encode() if text else b"{}"
+        self._replies["gains"] = text.encode() if text else None
         self._safe_record("/gains", float(r["t_s"]), msg)
         gains_meta = {"version": str(version), "id": msg["id"], "file": text}
         if self.recorder is not None and self.recorder.is_open:
@@ -268,8 +306,9 @@ class Telemetry:
                "wake_error_p99_us": float(np.percentile(wake, 99)),
                "x_c_m": float(r["x_c_m"]), "theta_rad": float(r["theta_rad"]),
                "torque_cmd_Nm": float(r["torque_cmd_Nm"]), "xPx": float(r["xPx"])}
+        self._replies["status"] = schema.encode(msg)
         if "status" in self._pubs:
-            self._pubs["status"].put(schema.encode(msg))
+            self._pubs["status"].put(self._replies["status"])
         self._safe_record("/status", float(r["t_s"]), msg)
 
     def close(self) -> None:
@@ -280,7 +319,7 @@ class Telemetry:
             except OSError as exc:  # the summary did not fit: ended at its last whole write
                 log.warning("event=recording: closing %s: %s; the file ends at its last "
                             "whole write", self.recorder.path, exc.strerror or exc)
-        if self.session is not None:
+        if self.session is not None:  # the token goes with it: watchers see the rig leave
             self.session.close()
 
 

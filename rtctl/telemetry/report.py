@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from rtctl.config import SupervisorParams
-from rtctl.errors import RtctlError
+from rtctl.errors import UnavailableError
 from rtctl.telemetry.recorder import read_recording
 
 
@@ -59,8 +59,8 @@ def plot(path: str | Path, out: str | Path, limits: SupervisorParams | None = No
     try:
         import matplotlib
     except ImportError:
-        raise RtctlError("rtctl plot needs matplotlib, which the daemon's install leaves out: "
-                         "pip install 'rtctl[plot]'") from None
+        raise UnavailableError("rtctl plot needs matplotlib, which the daemon's install leaves "
+                               "out: pip install 'rtctl[plot]'") from None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

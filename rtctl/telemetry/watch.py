@@ -1,59 +1,184 @@
-"""`rtctl watch`: a live terminal view of a rig over Zenoh, from any machine that reaches it."""
+"""`rtctl watch`: the fleet over Zenoh, from any machine that reaches the router.
+
+Rigs are found by their liveliness tokens (`rtctl/<rig>`), so a rig shows up when its
+telemetry starts and is marked gone when it stops, without polling. Zenoh's threads feed a
+`Fleet`; the main thread draws it: in a terminal one row per rig redrawn in place, in a pipe
+a row per rig whose status changed, each second. Events, joins and leaves are lines above.
+"""
 
 from __future__ import annotations
 
-import json
 import sys
 import threading
 import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from rtctl.errors import ExitStatus
+from rtctl.telemetry import keyspace
+
+TTY_PERIOD_S = 0.5
+PIPE_PERIOD_S = 1.0
+NUMBER = (int, float)
+STATUS_FIELDS: dict[str, Any] = {
+    "mode": str, "cause": str, "x_c_m": NUMBER, "theta_rad": NUMBER, "torque_cmd_Nm": NUMBER,
+    "xPx": NUMBER, "wake_error_p50_us": NUMBER, "wake_error_p99_us": NUMBER, "cycles": int,
+    "dropped_records": int}
+EVENT_FIELDS: dict[str, Any] = {"t_s": NUMBER, "kind": str, "text": str}
 
 
-def watch(rig: str, connect: str, seconds: float | None = None) -> int:
+@dataclass
+class RigRow:
+    status: dict | None = None
+    up: bool = True
+    since: float = field(default_factory=time.monotonic)  # of the last join or leave
+    changed: bool = True
+
+
+def row_text(name: str, r: RigRow) -> str:
+    if not r.up:
+        return f"{name:12s} GONE      (left {time.monotonic() - r.since:.0f} s ago)"
+    s = r.status
+    if s is None:
+        return f"{name:12s} UP        (no status yet)"
+    cause = f" {s['cause']}" if s["cause"] != "NONE" else ""
+    return (f"{name:12s} {s['mode']:8s}{cause}  x_c {s['x_c_m']:+.4f} m  theta "
+            f"{s['theta_rad']:+.4f} rad  tau {s['torque_cmd_Nm']:+6.2f} N*m  x'Px "
+            f"{s['xPx']:6.3f}  wake p50/p99 {s['wake_error_p50_us']:.0f}/"
+            f"{s['wake_error_p99_us']:.0f} us  cycles {s['cycles']} dropped "
+            f"{s['dropped_records']}")
+
+
+class Fleet:
+    """What the watcher knows of the rigs; written from Zenoh's threads, drawn from one."""
+
+    def __init__(self, only: set[str] | None) -> None:
+        self.only = only
+        self.rows: dict[str, RigRow] = {}
+        self.pending: list[str] = []  # event and join/leave lines not yet printed
+        self.statuses = 0
+        self._lock = threading.Lock()
+        self._drawn = 0  # rows of the last in-place drawing
+        self._refused: set[tuple[str, str]] = set()
+
+    def _follows(self, name: str) -> bool:
+        return self.only is None or name in self.only
+
+    def liveliness(self, sample) -> None:
+        import zenoh
+
+        name = keyspace.rig_of(sample.key_expr)
+        if not self._follows(name):
+            return
+        up = sample.kind == zenoh.SampleKind.PUT
+        with self._lock:
+            row = self.rows.setdefault(name, RigRow(up=not up))
+            if row.up != up:
+                row.up, row.since, row.changed = up, time.monotonic(), True
+                self.pending.append(f"rig {name} {'is up' if up else 'left'}")
+
+    def status(self, sample) -> None:
+        name = keyspace.rig_of(sample.key_expr)
+        if not self._follows(name):
+            return
+        s = self._message(name, "status", sample, STATUS_FIELDS)
+        if s is None:
+            return
+        with self._lock:
+            row = self.rows.setdefault(name, RigRow())
+            row.status, row.changed = s, True
+            self.statuses += 1
+
+    def event(self, sample) -> None:
+        name = keyspace.rig_of(sample.key_expr)
+        if not self._follows(name):
+            return
+        e = self._message(name, "event", sample, EVENT_FIELDS)
+        if e is not None:
+            with self._lock:
+                self.pending.append(f"{name}: event t={e['t_s']:.3f} s {e['kind']}: "
+                                    f"{e['text']}")
+
+    def _message(self, name: str, what: str, sample, fields: dict[str, Any]) -> dict | None:
+        """The message, if it is one of rtctl's; else None, and a line (once per rig and
+        kind): whatever another Zenoh client puts under rtctl/ must not stop the view."""
+        try:
+            msg = keyspace.decode(sample)
+            wrong = [k for k, t in fields.items() if not isinstance(msg.get(k), t)
+                     or isinstance(msg.get(k), bool)] if isinstance(msg, dict) else ["{...}"]
+        except ValueError as exc:
+            wrong = [f"not JSON ({exc})"]
+        if not wrong:
+            return msg
+        with self._lock:
+            if (name, what) not in self._refused:
+                self._refused.add((name, what))
+                self.pending.append(f"{name}: ignoring {what} messages that are not rtctl's "
+                                    f"(said once): {', '.join(wrong)} missing or wrong")
+        return None
+
+    def draw(self, tty: bool) -> str:
+        """What to write now: new lines, then the rows (all of them redrawn over the last
+        drawing in a terminal; in a pipe, the ones that changed)."""
+        with self._lock:
+            lines, self.pending = self.pending, []
+            names = sorted(self.rows)
+            shown = [n for n in names if tty or self.rows[n].changed]
+            rows = [row_text(n, self.rows[n]) for n in shown]
+            for n in names:
+                self.rows[n].changed = False
+        if not tty:
+            return "".join(line + "\n" for line in [*lines, *rows])
+        # Up to the first row drawn last time, clear to the end, write anew.
+        erase = f"\x1b[{self._drawn}F\x1b[J" if self._drawn else ""
+        self._drawn = len(rows)
+        return erase + "".join(line + "\n" for line in [*lines, *rows])
+
+
+def watch(rigs: list[str] | None, connect: str, seconds: float | None = None) -> int:
     import zenoh
 
-    conf = {"mode": "client", "connect": {"endpoints": [connect]},
-            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}
     try:
-        session = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
-    except Exception as exc:  # zenoh raises its own ZError
-        print(f"rtctl watch: cannot reach {connect}: {exc}", file=sys.stderr)
-        return 2
+        zenoh.Config.from_json5(keyspace.client_config(connect))
+    except zenoh.ZError as exc:
+        print(f"rtctl watch: --connect {connect!r}: {keyspace.reason(exc)}", file=sys.stderr)
+        return ExitStatus.BAD_INPUT
+    fleet = Fleet(set(rigs) if rigs else None)
+    what = ", ".join(f"rtctl/{r}" for r in rigs) if rigs else "every rig"
     tty = sys.stdout.isatty()
-    lock = threading.Lock()
-    seen = {"status": 0}
-
-    def on_status(sample) -> None:
-        s = json.loads(sample.payload.to_bytes())
-        seen["status"] += 1
-        line = (f"{s['rig']} {s['mode']:8s}" + (f" {s['cause']}" if s["cause"] != "NONE" else "")
-                + f"  x_c {s['x_c_m']:+.4f} m  theta {s['theta_rad']:+.4f} rad  tau "
-                f"{s['torque_cmd_Nm']:+6.2f} N*m  x'Px {s['xPx']:6.3f}  wake p50/p99 "
-                f"{s['wake_error_p50_us']:.0f}/{s['wake_error_p99_us']:.0f} us  cycles "
-                f"{s['cycles']} dropped {s['dropped_records']}")
-        with lock:
-            print("\r" + line if tty else line, end="" if tty else "\n", flush=True)
-
-    def on_event(sample) -> None:
-        e = json.loads(sample.payload.to_bytes())
-        with lock:
-            print(("\n" if tty else "") + f"event t={e['t_s']:.3f} s {e['kind']}: {e['text']}",
-                  flush=True)
-
-    subs = [session.declare_subscriber(f"rtctl/{rig}/status", on_status),
-            session.declare_subscriber(f"rtctl/{rig}/events", on_event)]
-    print(f"watching rtctl/{rig}/* via {connect} (Ctrl-C to stop)", flush=True)
+    period = TTY_PERIOD_S if tty else PIPE_PERIOD_S
+    end = None if seconds is None else time.monotonic() + seconds
+    session, declared, waiting_said = None, [], False
     try:
-        end = None if seconds is None else time.monotonic() + seconds
         while end is None or time.monotonic() < end:
-            time.sleep(0.1)
+            if session is None:
+                try:
+                    session = zenoh.open(zenoh.Config.from_json5(keyspace.client_config(connect)))
+                except zenoh.ZError as exc:
+                    if not waiting_said:
+                        print(f"waiting for the Zenoh router at {connect} (`rtctl router`): "
+                              f"{keyspace.reason(exc)}", flush=True)
+                        waiting_said = True
+                    time.sleep(keyspace.RETRY_S)
+                    continue
+                declared = [
+                    session.liveliness().declare_subscriber(keyspace.RIGS, fleet.liveliness,
+                                                            history=True),
+                    session.declare_subscriber(f"{keyspace.RIGS}/status", fleet.status),
+                    session.declare_subscriber(f"{keyspace.RIGS}/events", fleet.event)]
+                print(f"watching {what} via {connect} (Ctrl-C to stop)", flush=True)
+            sys.stdout.write(fleet.draw(tty))
+            sys.stdout.flush()
+            time.sleep(period)
+        sys.stdout.write(fleet.draw(tty))
     except KeyboardInterrupt:
         pass
     finally:
-        for s in subs:
-            s.undeclare()
-        session.close()
-    if seen["status"] == 0:
-        print(f"\nrtctl watch: no status from rig '{rig}' at {connect}", file=sys.stderr)
-        return 1
-    print()
-    return 0
+        for d in declared:
+            d.undeclare()
+        if session is not None:
+            session.close()
+    if fleet.statuses == 0:
+        print(f"rtctl watch: no status from {what} via {connect}", file=sys.stderr)
+        return ExitStatus.FAILED
+    return ExitStatus.OK

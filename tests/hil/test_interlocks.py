@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import pytest
 
-from drivers import cia402
+from rtctl_drivers import cia402
 
 from .hilrig import CENTRED_X0, DRIVE_TPDO, RPDO, SLOWDOWN, Candump, HilRig
 

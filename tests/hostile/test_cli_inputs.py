@@ -11,6 +11,7 @@ import sys
 import pytest
 
 from rtctl.design import gains
+from rtctl.errors import ExitStatus
 
 from ..conftest import PAPER_GAINS, ROOT
 
@@ -75,7 +76,8 @@ CASES = ["400 digits", "1e308", "deep", "invalid UTF-8", "100 MB", "/dev/zero", 
 def test_gains_verify_of_a_hostile_file_is_one_clear_line(tmp_path, case):
     path, words = hostile_files(tmp_path)[case]
     r = rtctl("gains", "verify", str(path), "--no-margin")
-    assert r.returncode == 2 and r.stderr.startswith(f"rtctl: {path}: ") and words in r.stderr
+    assert r.returncode == ExitStatus.BAD_INPUT, r.stderr
+    assert r.stderr.startswith(f"rtctl: {path}: ") and words in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
 
 
@@ -84,7 +86,7 @@ def test_gains_install_of_an_unreadable_file_is_refused_before_any_daemon(tmp_pa
     """What the CLI reads it checks; what the text says, the daemon's parse checks."""
     path, words = hostile_files(tmp_path)[case]
     r = rtctl("gains", "install", str(path), "--socket", str(tmp_path / "no.sock"))
-    assert r.returncode == 2 and words in r.stderr, r.stderr
+    assert r.returncode == ExitStatus.BAD_INPUT and words in r.stderr, r.stderr
     assert "no rtctl daemon" not in r.stderr  # the file is refused before the socket is tried
 
 
@@ -96,7 +98,7 @@ def test_offline_install_of_a_hostile_file_leaves_the_store_as_it_was(tmp_path, 
     before = sorted(os.listdir(state / "gains"))
     path, words = hostile_files(tmp_path)[case]
     r = rtctl("gains", "install", "--offline", str(path), "--state-dir", str(state))
-    assert r.returncode == 2 and words in r.stderr
+    assert r.returncode == ExitStatus.BAD_INPUT and words in r.stderr
     assert sorted(os.listdir(state / "gains")) == before
 
 
@@ -108,7 +110,7 @@ def test_offline_install_of_a_hostile_file_leaves_the_store_as_it_was(tmp_path, 
 ], ids=["invalid UTF-8", "over the size limit", "deep"])
 def test_gains_verify_from_stdin_is_bounded_and_checked(data, words):
     r = rtctl("gains", "verify", "-", "--no-margin", stdin=data)
-    assert r.returncode == 2 and words in r.stderr
+    assert r.returncode == ExitStatus.BAD_INPUT and words in r.stderr
 
 
 def test_degenerate_certificate_with_1e10_rounding_is_refused_by_verify(tmp_path):
@@ -120,19 +122,20 @@ def test_degenerate_certificate_with_1e10_rounding_is_refused_by_verify(tmp_path
     path = tmp_path / "K.json"
     path.write_text(json.dumps(doc))
     r = rtctl("gains", "verify", str(path), "--no-margin")
-    assert r.returncode == 2 and "VERIFIED" not in r.stdout
+    assert r.returncode == ExitStatus.BAD_INPUT and "VERIFIED" not in r.stdout
     assert "certificate.rounding.K: half-unit 1e+10 claims rounding" in r.stderr
 
 
 def test_synth_into_a_missing_directory_is_one_clear_line(tmp_path):
     pytest.importorskip("rtctl.design.synth")
     r = rtctl("gains", "synth", "-o", str(tmp_path / "none" / "K.json"))
-    assert r.returncode == 2 and "cannot write: No such file or directory" in r.stderr
+    assert r.returncode == ExitStatus.BAD_INPUT, r.stderr
+    assert "cannot write: No such file or directory" in r.stderr
 
 
 def test_a_driver_error_is_one_line_too():
     """drivers' errors are not RtctlErrors (drivers depends on nothing in rtctl); the CLI
-    still reports a bus that cannot be opened as one line, exit 2."""
+    still reports a bus that cannot be opened as one line, with the rig's exit status."""
     r = rtctl("sim", "--interface", "socketcan", "--channel", "rtctl-nosuch0", "--seconds", "1")
-    assert r.returncode == 2, r.stderr
+    assert r.returncode == ExitStatus.RIG, r.stderr
     assert r.stderr.splitlines()[-1].startswith("rtctl: cannot open CAN socketcan rtctl-nosuch0")

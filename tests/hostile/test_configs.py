@@ -17,11 +17,11 @@ import tomli_w
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from drivers.cia402 import Cia402Drive
-from drivers.device import DeviceError
 from rtctl.config import ConfigError, RigConfig, drive_setup, load_config
 from rtctl.sim.service import SIM_CONFIG
 from rtctl.sim.simulator import Simulator
+from rtctl_drivers.cia402 import Cia402Drive
+from rtctl_drivers.device import DeviceError
 
 BASE = tomllib.loads(SIM_CONFIG.read_text())
 
@@ -216,3 +216,9 @@ def test_load_config_of_mutated_sim_toml_returns_a_config_or_names_the_key(mutat
 ], ids=["observer", "unknown kind", "negative noise", "zero scale", "negative cutoff"])
 def test_bad_estimator_tables_are_refused_naming_the_key(tmp_path, keys, words):
     assert words in refused(write(tmp_path, estimator=keys))
+
+
+@pytest.mark.parametrize("name", ["a/b", "*", "rig 1", "", "x" * 65, "$(rm -rf)"])
+def test_a_rig_name_that_is_not_one_zenoh_key_chunk_is_refused(tmp_path, name):
+    text = refused(write(tmp_path, rig={"name": name}))
+    assert "[rig] name must be 1 to 64 letters, digits, '-' or '_'" in text and repr(name) in text

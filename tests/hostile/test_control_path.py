@@ -15,12 +15,12 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
+from rtctl.errors import ExitStatus, UnavailableError
 from rtctl.runtime import control
 from rtctl.runtime.commands import SOCKET_COMMANDS
 from rtctl.runtime.control import (
     MAX_CONNECTIONS,
     MAX_IN_FLIGHT,
-    ControlError,
     ControlServer,
 )
 from rtctl.runtime.notify import Notifier
@@ -275,19 +275,20 @@ def test_stop_and_status_answer_while_an_install_verifies_and_a_second_install_i
 def test_socket_at_an_existing_regular_file_is_refused_and_the_file_kept(tmp_path):
     path = tmp_path / "precious.txt"
     path.write_text("do not delete")
-    with pytest.raises(ControlError, match="exists and is not a socket"):
+    with pytest.raises(UnavailableError, match="exists and is not a socket"):
         ControlServer(path, lambda r: {"ok": True}).start()
     assert path.read_text() == "do not delete"
 
 
-def test_rtctl_run_with_socket_at_a_regular_file_exits_2_and_deletes_nothing(tmp_path):
+def test_rtctl_run_with_socket_at_a_regular_file_exits_unavailable_and_deletes_nothing(
+        tmp_path):
     path = tmp_path / "precious.txt"
     path.write_text("do not delete")
     r = subprocess.run([sys.executable, "-m", "rtctl.apps.cli", "run", "--embedded-sim", "--gains",
                         str(PAPER_GAINS), "--state-dir", str(tmp_path / "state"), "--socket",
                         str(path), "--no-realtime"], capture_output=True, text=True, cwd=ROOT,
                        timeout=120)
-    assert r.returncode == 2, r.stdout + r.stderr
+    assert r.returncode == ExitStatus.UNAVAILABLE, r.stdout + r.stderr
     assert f"control socket {path} exists and is not a socket" in r.stderr, r.stderr
     assert "Traceback" not in r.stderr
     assert path.read_text() == "do not delete"

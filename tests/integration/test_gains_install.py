@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from rtctl.design import gains
+from rtctl.errors import ExitStatus
 from rtctl.runtime import control
 from rtctl.runtime.estimator import Estimator, Observer
 from rtctl.runtime.supervisor import Mode
@@ -165,7 +166,7 @@ def test_cli_on_the_control_socket(rig_factory, our_gains, tmp_path):
     time.sleep(0.3)
     assert json.loads(rtctl("status", "--socket", sock, "--json").stdout)["mode"] == "IDLE"
     gone = rtctl("status", "--socket", str(tmp_path / "none.sock"))
-    assert gone.returncode == 2 and "no rtctl daemon at" in gone.stderr
+    assert gone.returncode == ExitStatus.NO_DAEMON and "no rtctl daemon at" in gone.stderr
 
 
 def test_offline_install_writes_the_store(tmp_path, our_gains):

@@ -37,7 +37,7 @@ def installed(tmp_path_factory):
 def test_systemd_analyze_verifies_every_installed_unit(installed):
     root, out = installed
     units = sorted((root / "etc/systemd/system").glob("*.service"))
-    assert [u.name for u in units] == ["rtctl-sim.service", "rtctl.service"]
+    assert [u.name for u in units] == ["rtctl-router.service", "rtctl-sim.service", "rtctl.service"]
     r = subprocess.run(["systemd-analyze", "verify", *map(str, units)], capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 0, r.stderr

@@ -19,11 +19,11 @@ import time
 
 import numpy as np
 
-from drivers import cia402
 from rtctl.runtime import control
 from rtctl.runtime.service import GIL_SWITCH_INTERVAL_S
 from rtctl.runtime.supervisor import Mode
 from rtctl.telemetry.ring import FLAG_LATE
+from rtctl_drivers import cia402
 
 from ..conftest import PAPER_GAINS, ROOT
 

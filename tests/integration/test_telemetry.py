@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -156,6 +157,7 @@ def test_rtctl_watch_shows_a_live_run(rig_factory, tmp_path):
     rig.run(2000)
     out, err = watcher.communicate(timeout=60)
     assert watcher.returncode == 0, err
-    assert "watching rtctl/sim/*" in out
-    assert "RUNNING" in out and "x_c" in out and "x'Px" in out
-    assert "event" in out and "ARMED -> RUNNING" in out
+    assert f"watching every rig via tcp/127.0.0.1:{port}" in out
+    assert "rig sim is up" in out
+    assert re.search(r"^sim +RUNNING .*x_c .*x'Px", out, re.M), out
+    assert re.search(r"^sim: event t=.* mode ARMED -> RUNNING", out, re.M), out

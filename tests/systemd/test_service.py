@@ -21,7 +21,7 @@ from typing import TypeVar
 
 import pytest
 
-from drivers import cia402
+from rtctl_drivers import cia402
 
 from ..conftest import ROOT
 from ..drive_sdo import drive_word

@@ -8,6 +8,8 @@ import sys
 
 import pytest
 
+from rtctl.errors import ExitStatus
+
 from ..conftest import PAPER_GAINS, ROOT
 
 pytest.importorskip("rtctl.design.synth")
@@ -54,7 +56,7 @@ def test_verify_says_a_file_without_an_estimator_runs_the_configs():
 
 def test_verify_refuses_the_paper_gain_at_500_Hz():
     r = rtctl("gains", "verify", str(PAPER_GAINS), "--rate", "500", "--no-margin")
-    assert r.returncode == 1
+    assert r.returncode == ExitStatus.FAILED
     assert "FAIL  discrete loop at 500 Hz, vertex 1" in r.stdout
     assert "NOT VERIFIED" in r.stdout
     assert "minimum safe loop rate: 564 Hz" in r.stdout
@@ -72,7 +74,7 @@ def test_verify_bad_file_is_one_clear_line(tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text('{"K": [[1, 2, 3]]}')
     r = rtctl("gains", "verify", str(bad))
-    assert r.returncode == 2
+    assert r.returncode == ExitStatus.BAD_INPUT
     assert r.stderr.strip().startswith("rtctl:") and "shape (1, 3)" in r.stderr
     assert "Traceback" not in r.stderr
 
@@ -81,10 +83,11 @@ def test_bad_config_is_named(tmp_path):
     cfg = tmp_path / "rig.toml"
     cfg.write_text("[plant]\ncart_mass_kg = -1\n")
     r = rtctl("gains", "verify", str(PAPER_GAINS), "--config", str(cfg))
-    assert r.returncode == 2 and "[plant] cart_mass_kg must be a finite number > 0" in r.stderr
+    assert r.returncode == ExitStatus.BAD_INPUT, r.stderr
+    assert "[plant] cart_mass_kg must be a finite number > 0" in r.stderr
     cfg.write_text("[plant]\ncart_mass = 5\n")
     r = rtctl("gains", "verify", str(PAPER_GAINS), "--config", str(cfg))
-    assert r.returncode == 2 and "unknown key(s) ['cart_mass']" in r.stderr
+    assert r.returncode == ExitStatus.BAD_INPUT and "unknown key(s) ['cart_mass']" in r.stderr
 
 
 def test_synth_with_torque_limit_and_free_disturbance(tmp_path):
@@ -109,5 +112,6 @@ def test_plot_without_matplotlib_says_how_to_get_it(tmp_path):
             f"sys.exit(main(['plot', {str(tmp_path / 'run.mcap')!r}]))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
                        timeout=120)
-    assert r.returncode == 2 and "pip install 'rtctl[plot]'" in r.stderr, r.stderr
+    assert r.returncode == ExitStatus.UNAVAILABLE, r.stderr
+    assert "pip install 'rtctl[plot]'" in r.stderr, r.stderr
     assert "Traceback" not in r.stderr

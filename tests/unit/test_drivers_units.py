@@ -6,8 +6,8 @@ import math
 
 import pytest
 
-from drivers import cia402
 from rtctl.config import PlantParams, SensorParams, driver_units
+from rtctl_drivers import cia402
 
 
 def test_units_round_trip_with_sign_and_zero():

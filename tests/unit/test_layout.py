@@ -1,5 +1,5 @@
-"""The architecture the tree promises (issue 14): drivers/ depends on nothing in rtctl,
-and the loop does no CANopen arithmetic of its own."""
+"""The architecture the tree promises (issue 14): drivers/ (installed as rtctl_drivers)
+depends on nothing in rtctl, and the loop does no CANopen arithmetic of its own."""
 
 from __future__ import annotations
 
@@ -21,8 +21,9 @@ def test_every_drivers_module_imports_without_rtctl():
     in with them."""
     code = (
         "import importlib, pkgutil, sys\n"
-        "import drivers\n"
-        "names = [m.name for m in pkgutil.walk_packages(drivers.__path__, 'drivers.')]\n"
+        "import rtctl_drivers\n"
+        "names = [m.name for m in pkgutil.walk_packages(rtctl_drivers.__path__, "
+        "'rtctl_drivers.')]\n"
         "for name in names:\n"
         "    importlib.import_module(name)\n"
         "rtctl = sorted(n for n in sys.modules if n == 'rtctl' or n.startswith('rtctl.'))\n"
@@ -33,7 +34,7 @@ def test_every_drivers_module_imports_without_rtctl():
                        timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
     imported = set(r.stdout.split())
-    assert imported == {f"drivers.{p.stem}" for p in DRIVERS if p.stem != "__init__"}
+    assert imported == {f"rtctl_drivers.{p.stem}" for p in DRIVERS if p.stem != "__init__"}
 
 
 def imports_of(paths: list[Path], forbidden: tuple[str, ...]) -> list[str]:
@@ -55,6 +56,19 @@ def imports_of(paths: list[Path], forbidden: tuple[str, ...]) -> list[str]:
 
 def test_no_drivers_module_names_rtctl_in_an_import():
     assert not imports_of(DRIVERS, ("rtctl",))
+
+
+def test_the_install_holds_every_package_of_the_tree_and_no_generic_top_level_name():
+    """pyproject lists the packages (drivers/ is mapped to rtctl_drivers, which `find`
+    cannot do): a package added to the tree must be added there too."""
+    import tomllib
+
+    tool = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    tree = {str(p.parent.relative_to(ROOT)).replace("/", ".")
+            for p in (ROOT / "rtctl").rglob("__init__.py")}
+    assert set(tool["packages"]) == tree | {"rtctl_drivers"}
+    assert tool["package-dir"] == {"rtctl_drivers": "drivers"}
+    assert {p.split(".")[0] for p in tool["packages"]} == {"rtctl", "rtctl_drivers"}
 
 
 # Who may not import whom: the offline design and the simulated rig know nothing of the

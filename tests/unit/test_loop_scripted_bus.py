@@ -25,15 +25,15 @@ import can
 import numpy as np
 import pytest
 
-from drivers import cia402, cia406
-from drivers.canopen_ids import SYNC_ID
-from drivers.rig import CanRig, RigIds
-from drivers.units import Units
 from rtctl.config import SupervisorParams
 from rtctl.runtime.loop import ControlLoop, stats_line
 from rtctl.runtime.supervisor import Cause, Mode, Request, Supervisor
 from rtctl.runtime.update import ActiveGains, Update
 from rtctl.telemetry.ring import Ring, RingWriter
+from rtctl_drivers import cia402, cia406
+from rtctl_drivers.canopen_ids import SYNC_ID
+from rtctl_drivers.rig import CanRig, RigIds
+from rtctl_drivers.units import Units
 
 RATE_HZ = 25.0
 T = 1.0 / RATE_HZ

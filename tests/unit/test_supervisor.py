@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from drivers import cia402
 from rtctl.config import SupervisorParams
 from rtctl.runtime.supervisor import Cause, Mode, Request, Slots, Supervisor
+from rtctl_drivers import cia402
 
 ENABLED_SW, READY_SW, FAULT_SW = 0x1237, 0x0231, 0x0218
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from drivers.sync_pairing import NONE, RESYNC_WINDOW_REPLIES, ReplyCount, SyncLog
+from rtctl_drivers.sync_pairing import NONE, RESYNC_WINDOW_REPLIES, ReplyCount, SyncLog
 
 LOG_SIZE, STALE = 32, 3
 

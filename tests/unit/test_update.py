@@ -9,11 +9,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drivers import cia402
-from drivers.rig import Reading
 from rtctl.config import PlantParams, SensorParams, SupervisorParams, driver_units
 from rtctl.runtime.supervisor import Cause, Mode, Request, Supervisor
 from rtctl.runtime.update import ActiveGains, Update
+from rtctl_drivers import cia402
+from rtctl_drivers.rig import Reading
 
 T = 1e-3
 UNITS = driver_units(SensorParams(), PlantParams())

@@ -19,12 +19,12 @@ from typing import Any
 import can
 import numpy as np
 
-from drivers.bus import CYCLE_FRAMES, bits_per_cycle
 from rtctl.config import RigConfig, configs_dir, load_config
 from rtctl.runtime.commands import CommandName
 from rtctl.runtime.daemon import Daemon
 from rtctl.sim.simulator import Simulator
 from rtctl.telemetry.ring import Ring, RingReader, RingWriter
+from rtctl_drivers.bus import CYCLE_FRAMES, bits_per_cycle
 
 PAPER_GAINS = configs_dir() / "gains" / "paper.json"
 SIM_CONFIG = configs_dir() / "sim.toml"

@@ -1,0 +1,32 @@
+"""`rtctl router`: the Zenoh router rigs and watchers meet at, as a router-mode session of
+the eclipse-zenoh Python package (zenohd is not on PyPI or in Debian). It routes, and
+holds nothing: rigs publish through it, watchers subscribe and query through it."""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+
+from rtctl.errors import ExitStatus
+from rtctl.telemetry import keyspace
+
+
+def run_router(listen: list[str]) -> int:
+    import zenoh
+
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        session = zenoh.open(zenoh.Config.from_json5(keyspace.router_config(listen)))
+    except zenoh.ZError as exc:
+        print(f"rtctl router: cannot listen on {', '.join(listen)}: {keyspace.reason(exc)}",
+              file=sys.stderr)
+        return ExitStatus.UNAVAILABLE
+    print(f"rtctl router: Zenoh router {session.info.zid()} listening on {', '.join(listen)}"
+          " (rigs connect with [telemetry] zenoh_config, watchers with rtctl watch "
+          "--connect); SIGINT or SIGTERM stops it", flush=True)
+    stop.wait()
+    session.close()
+    return ExitStatus.OK

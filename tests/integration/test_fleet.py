@@ -1,0 +1,203 @@
+"""A fleet on one host: three simulated rigs (lockstep `rtctl run --embedded-sim` daemons),
+each a Zenoh client of one router (`rtctl router`, a router-mode session of the Python
+package) on loopback, and `rtctl watch` with no --rig seeing them join, run and leave."""
+
+from __future__ import annotations
+
+import json
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from rtctl.errors import ExitStatus
+from rtctl.telemetry import keyspace
+
+from ..conftest import PAPER_GAINS, ROOT
+from ..zenoh_peer import free_port
+
+RIGS = ("rig-a", "rig-b", "rig-c")
+# Lockstep daemons start in seconds; three on two cores, with their telemetry processes.
+START_S = 90.0
+
+pytestmark = pytest.mark.slow
+
+
+class Lines:
+    """A process's stdout, line by line, from a thread: `wait_for` a line, or fail."""
+
+    def __init__(self, proc: subprocess.Popen, what: str) -> None:
+        self.proc, self.what, self.lines = proc, what, []
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip("\n"))
+
+    def wait_for(self, pattern: str, timeout: float) -> str:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            hit = next((ln for ln in list(self.lines) if re.search(pattern, ln)), None)
+            if hit is not None:
+                return hit
+            if self.proc.poll() is not None and not self.lines:
+                break
+            time.sleep(0.1)
+        raise AssertionError(f"{self.what}: no line matching {pattern!r} in {timeout:g} s "
+                             f"(exit {self.proc.poll()}); it printed:\n"
+                             + "\n".join(self.lines[-40:]))
+
+
+def cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "rtctl.apps.cli", *args]
+
+
+def start_rig(tmp: Path, name: str, router: str) -> subprocess.Popen:
+    text = (ROOT / "configs/sim.toml").read_text()
+    text = text.replace('name = "sim"', f'name = "{name}"').replace(
+        'zenoh_config = "zenoh-loopback.json5"',
+        f"zenoh_config = '{keyspace.client_config(router)}'\nrecord = false")
+    config = tmp / f"{name}.toml"
+    config.write_text(text)
+    return subprocess.Popen(cli("run", "--config", str(config), "--embedded-sim", "--lockstep",
+                                "--no-realtime", "--arm", "--gains", str(PAPER_GAINS),
+                                "--state-dir", str(tmp / name), "--socket",
+                                str(tmp / f"{name}.sock")),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+@pytest.fixture
+def procs():
+    started: list[subprocess.Popen] = []
+    yield started
+    for p in reversed(started):
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def start_router(procs: list[subprocess.Popen]) -> str:
+    """`rtctl router` on a free loopback port, listening; its endpoint."""
+    router = f"tcp/127.0.0.1:{free_port()}"
+    procs.append(r := subprocess.Popen(cli("router", "--listen", router),
+                                       stdout=subprocess.PIPE, text=True))
+    Lines(r, "rtctl router").wait_for("listening on", 30)
+    return router
+
+
+def router_and_watcher(procs: list[subprocess.Popen]
+                       ) -> tuple[str, subprocess.Popen, Lines]:
+    """A router, and `rtctl watch` of every rig through it, connected."""
+    router = start_router(procs)
+    procs.append(w := subprocess.Popen(cli("watch", "--connect", router, "--seconds", "600"),
+                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                       text=True))
+    watched = Lines(w, "rtctl watch")
+    watched.wait_for(rf"watching every rig via {router}", 30)
+    return router, w, watched
+
+
+def test_rtctl_watch_sees_three_rigs_through_one_router_and_one_leaving(tmp_path, procs):
+    # The watcher first: it must wait for rigs that are not up yet.
+    router, w, watched = router_and_watcher(procs)
+    rigs = {name: start_rig(tmp_path, name, router) for name in RIGS}
+    procs.extend(rigs.values())
+    for name in RIGS:
+        watched.wait_for(rf"^rig {name} is up$", START_S)
+        row = watched.wait_for(rf"^{name} +(IDLE|ARMED|RUNNING) .*x_c .* m .*cycles \d+", START_S)
+        assert "FAULT" not in row, row
+
+    # The queryables answer on concrete keys, with their encoding.
+    with zenoh.open(zenoh.Config.from_json5(keyspace.client_config(router))) as s:
+        replies = [r.ok for r in s.get("rtctl/**", timeout=10) if r.ok is not None]
+        got = {str(x.key_expr): x for x in replies}
+        for name in RIGS:
+            status = got[f"rtctl/{name}/status"]
+            assert str(status.encoding) == "application/json;rtctl.Status"
+            assert json.loads(status.payload.to_bytes())["rig"] == name
+            gains = json.loads(got[f"rtctl/{name}/gains"].payload.to_bytes())
+            assert gains["name"], gains
+            config = json.loads(got[f"rtctl/{name}/config"].payload.to_bytes())
+            assert f'name = "{name}"' in config["toml"]
+        assert not [k for k in got if "*" in k], got
+        live = sorted(str(x.ok.key_expr) for x in s.liveliness().get(keyspace.RIGS, timeout=10)
+                      if x.ok is not None)
+        assert live == [f"rtctl/{n}" for n in RIGS]
+
+    rigs["rig-b"].send_signal(signal.SIGTERM)
+    assert rigs["rig-b"].wait(timeout=60) == ExitStatus.OK, rigs["rig-b"].stderr.read()
+    watched.wait_for(r"^rig rig-b left$", 30)
+    watched.wait_for(r"^rig-b +GONE", 30)
+    # The other two go on.
+    seen = len(watched.lines)
+    for name in ("rig-a", "rig-c"):
+        end = time.monotonic() + 30
+        while not any(re.match(rf"{name} +(ARMED|RUNNING|IDLE) ", ln)
+                      for ln in watched.lines[seen:]):
+            assert time.monotonic() < end, f"no new row of {name} after rig-b left"
+            time.sleep(0.2)
+    w.send_signal(signal.SIGINT)
+    assert w.wait(timeout=30) == ExitStatus.OK, w.stderr.read()
+
+
+def test_rtctl_watch_waits_for_a_router_that_is_not_up_and_says_so(tmp_path):
+    router = f"tcp/127.0.0.1:{free_port()}"
+    r = subprocess.run(cli("watch", "--connect", router, "--seconds", "3"),
+                       capture_output=True, text=True, timeout=60)
+    assert f"waiting for the Zenoh router at {router}" in r.stdout, r.stdout
+    assert r.returncode == ExitStatus.FAILED, r.stderr
+    assert f"no status from every rig via {router}" in r.stderr
+    assert "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("endpoint", ["127.0.0.1:7447", "tcp", ""])
+def test_rtctl_watch_refuses_a_malformed_endpoint(endpoint):
+    r = subprocess.run(cli("watch", "--connect", endpoint, "--seconds", "1"),
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == ExitStatus.BAD_INPUT, (r.stdout, r.stderr)
+    assert f"--connect {endpoint!r}" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_second_router_on_a_taken_port_exits_unavailable(procs):
+    router = start_router(procs)
+    again = subprocess.run(cli("router", "--listen", router), capture_output=True, text=True,
+                           timeout=60)
+    assert again.returncode == ExitStatus.UNAVAILABLE, again.stderr
+    assert f"cannot listen on {router}" in again.stderr and "Traceback" not in again.stderr
+
+
+def test_what_other_clients_put_under_rtctl_does_not_stop_the_view(procs):
+    """Anyone on the router may publish under rtctl/: rtctl watch names what it ignores,
+    once per rig and kind, and goes on showing the rigs that are rtctl's."""
+    router, w, watched = router_and_watcher(procs)
+    good = {"t_s": 1.0, "rig": "ok", "mode": "IDLE", "cause": "NONE", "x_c_m": 0.0,
+            "theta_rad": 0.0, "torque_cmd_Nm": 0.0, "xPx": 0.5, "wake_error_p50_us": 3.0,
+            "wake_error_p99_us": 9.0, "cycles": 7, "dropped_records": 0}
+    with zenoh.open(zenoh.Config.from_json5(keyspace.client_config(router))) as s:
+        token = s.liveliness().declare_token("rtctl/evil")
+        watched.wait_for("^rig evil is up$", 30)
+        for payload in (b"\xff\xfe", b"[1, 2]", b'{"mode": 3}', json.dumps(
+                {**good, "cycles": "many"}).encode(), b"null"):
+            s.put("rtctl/evil/status", payload)
+            s.put("rtctl/evil/events", payload)
+        s.put("rtctl/ok/status", json.dumps(good).encode())
+        watched.wait_for(r"^ok +IDLE +x_c \+0\.0000 m .*cycles 7 dropped 0", 30)
+        token.undeclare()
+        watched.wait_for("^rig evil left$", 30)
+    w.send_signal(signal.SIGINT)
+    assert w.wait(timeout=30) == ExitStatus.OK
+    out, err = "\n".join(watched.lines), w.stderr.read()
+    assert "Traceback" not in out + err, out + err
+    refused = sorted(ln for ln in watched.lines if "messages that are not rtctl's" in ln)
+    assert [ln.split(" messages")[0] for ln in refused] == ["evil: ignoring event",
+                                                             "evil: ignoring status"], refused
+    assert not re.search(r"^evil +[A-Z]+ +x_c", out, re.M)
