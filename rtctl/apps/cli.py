@@ -498,7 +498,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "repeatable (default: every rig)")
     w.add_argument("--connect", default=ROUTER_ENDPOINT, metavar="tcp/HOST:PORT",
                    help=f"the Zenoh router (default {ROUTER_ENDPOINT}: `rtctl router` here)")
-    w.add_argument("--seconds", type=_positive("s"), help="stop after S seconds")
+    w.add_argument("--seconds", type=_positive("s"), metavar="S", help="stop after S seconds")
     w.set_defaults(func=cmd_watch)
     ro = sub.add_parser(
         "router", help="the Zenoh router that rigs and watchers meet at (one per host or lab)",

@@ -147,6 +147,7 @@ def test_rtctl_watch_sees_three_rigs_through_one_router_and_one_leaving(tmp_path
             time.sleep(0.2)
     w.send_signal(signal.SIGINT)
     assert w.wait(timeout=30) == ExitStatus.OK, w.stderr.read()
+    print("rtctl watch printed, last lines:\n" + "\n".join(watched.lines[-12:]))
 
 
 def test_rtctl_watch_waits_for_a_router_that_is_not_up_and_says_so(tmp_path):

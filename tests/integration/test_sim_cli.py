@@ -7,6 +7,8 @@ import subprocess
 import sys
 import time
 
+from rtctl.errors import ExitStatus
+
 from ..conftest import ROOT
 
 
@@ -43,7 +45,7 @@ def test_sim_exits_cleanly_on_sigterm():
 def test_sim_bad_fault_is_one_line():
     p = start("--fault", "explode@1")
     out, _ = p.communicate(timeout=30)
-    assert p.returncode == 2
+    assert p.returncode == ExitStatus.BAD_INPUT
     assert "unknown fault 'explode'" in out and "Traceback" not in out
 
 
@@ -59,5 +61,5 @@ def test_sim_takes_the_configs_slowdown_and_refuses_a_bad_one(tmp_path):
     assert "stopped at t=0.1" in out  # 0.1 s of plant time, 0.4 s of wall time
     p = start("--config", str(config), "--slowdown", "0.5")
     out, _ = p.communicate(timeout=30)
-    assert p.returncode == 2
+    assert p.returncode == ExitStatus.BAD_INPUT
     assert "[loop] slowdown must be >= 1" in out and "Traceback" not in out
