@@ -12,6 +12,7 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 from enum import StrEnum
+from fractions import Fraction
 
 import canopen
 
@@ -21,6 +22,7 @@ from rtctl_drivers.device import (
     Device,
     DeviceError,
     Heartbeats,
+    Identity,
     Setting,
     heartbeat_settings,
 )
@@ -129,6 +131,7 @@ class DriveSetup:
     rated_torque_mNm: int  # 0x6076 as expected, mN*m
     cart_counts_per_rev: int  # 0x608F:01 as expected
     heartbeats: Heartbeats
+    identity: Identity  # 0x1018 as expected
 
 
 def settings(setup: DriveSetup) -> list[Setting]:
@@ -148,13 +151,40 @@ def settings(setup: DriveSetup) -> list[Setting]:
 
 class Cia402Drive(Device):
     def __init__(self, network: canopen.Network, node_id: int,
-                 sdo_timeout_s: float = SDO_TIMEOUT_S) -> None:
-        super().__init__(network, node_id, EDS, "drive", sdo_timeout_s)
+                 sdo_timeout_s: float = SDO_TIMEOUT_S, eds: str = EDS) -> None:
+        """eds: the drive's EDS/DCF, a path or a name in EDS_DIR (the simulated drive's)."""
+        super().__init__(network, node_id, eds, "drive", sdo_timeout_s)
+
+    def check_scaling(self, counts_per_rev: int) -> None:
+        """The loop reads 0x6064 as encoder increments, counts_per_rev of them per turn of
+        the ballscrew ([sensors]); the drive's factor group, where its EDS has one, must say
+        the same: 1 increment per position unit, 1:1 gear, feed counts_per_rev per turn."""
+        od = self.node.object_dictionary
+        held, wanted, agree = [], [], True
+        for index, name, want, unit in (
+                (0x608F, "position encoder resolution", Fraction(counts_per_rev),
+                 "increments per motor revolution"),
+                (0x6091, "gear ratio", Fraction(1), "motor revolutions per shaft revolution"),
+                (0x6092, "feed constant", Fraction(counts_per_rev),
+                 "position units per shaft revolution")):
+            if index not in od:
+                continue
+            top, bottom = self.read(index, 1), self.read(index, 2)
+            held.append(f"0x{index:04X} {name} {top}/{bottom} {unit}")
+            wanted.append(f"0x{index:04X} {want} {unit}")
+            agree = agree and bottom != 0 and Fraction(top, bottom) == want
+        if not agree:
+            raise DeviceError(
+                f"{self.label} (node {self.id}) position scaling: the drive holds "
+                + "; ".join(held) + f". [sensors] cart_counts_per_rev = {counts_per_rev} "
+                "means 0x6064 counts encoder increments: " + "; ".join(wanted)
+                + ". Set the drive's factor group so, or the config to the drive")
 
     def configure(self, setup: DriveSetup) -> None:
         """All start-up SDO configuration; raises DeviceError naming what is wrong."""
         writes = settings(setup)
         self.check(writes)
+        self.check_identity(setup.identity)
         self.expect(0x1000, 0, lambda v: v & 0xFFFF == 402, "a CiA 402 drive (low word 402)")
         self.expect(0x6502, 0, lambda v: bool(v & (1 << (MODE_CST - 1))),
                     "bit 9 set: cyclic synchronous torque supported")
@@ -167,6 +197,7 @@ class Cia402Drive(Device):
         if cpr != counts_per_rev:
             raise DeviceError(f"{self.where(0x608F, 1)}: encoder resolution {cpr} counts/rev, "
                               f"[sensors] cart_counts_per_rev says {counts_per_rev}")
+        self.check_scaling(counts_per_rev)
         self.ensure(0x6060, 0, MODE_CST)
         self.ensure(0x6007, 0, 3)  # abort connection: quick stop
         self.ensure(0x605A, 0, 2)  # quick stop, then SWITCH ON DISABLED

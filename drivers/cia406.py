@@ -8,7 +8,14 @@ from dataclasses import dataclass
 import canopen
 
 from rtctl_drivers.canopen_ids import tpdo1_id
-from rtctl_drivers.device import SDO_TIMEOUT_S, Device, Heartbeats, Setting, heartbeat_settings
+from rtctl_drivers.device import (
+    SDO_TIMEOUT_S,
+    Device,
+    Heartbeats,
+    Identity,
+    Setting,
+    heartbeat_settings,
+)
 
 EDS = "cia406_encoder.eds"
 
@@ -23,6 +30,7 @@ class EncoderSetup:
 
     stick_counts_per_rev: int  # 0x6001
     heartbeats: Heartbeats
+    identity: Identity  # 0x1018 as expected
 
 
 def settings(setup: EncoderSetup) -> list[Setting]:
@@ -34,12 +42,14 @@ def settings(setup: EncoderSetup) -> list[Setting]:
 
 class Cia406Encoder(Device):
     def __init__(self, network: canopen.Network, node_id: int,
-                 sdo_timeout_s: float = SDO_TIMEOUT_S) -> None:
-        super().__init__(network, node_id, EDS, "stick encoder", sdo_timeout_s)
+                 sdo_timeout_s: float = SDO_TIMEOUT_S, eds: str = EDS) -> None:
+        """eds: the encoder's EDS/DCF, a path or a name in EDS_DIR (the simulated one's)."""
+        super().__init__(network, node_id, eds, "stick encoder", sdo_timeout_s)
 
     def configure(self, setup: EncoderSetup) -> None:
         writes = settings(setup)
         self.check(writes)
+        self.check_identity(setup.identity)
         self.expect(0x1000, 0, lambda v: v & 0xFFFF == 406, "a CiA 406 encoder (low word 406)")
         self.apply(writes)
         self.ensure_pdo(0x1800, 0x1A00, tpdo1_id(self.id), TPDO_MAP)

@@ -24,6 +24,27 @@ class DeviceError(DriverError):
 
 
 @dataclass(frozen=True)
+class Identity:
+    """The identity object 0x1018 as the config expects it; `revision` None: any."""
+
+    vendor_id: int
+    product_code: int
+    revision: int | None
+    key: str  # the config keys it comes from: "[bus] drive_vendor_id, ..."
+
+    def values(self) -> list[int]:
+        return [self.vendor_id, self.product_code,
+                *([] if self.revision is None else [self.revision])]
+
+
+IDENTITY_NAMES = ("vendor id", "product code", "revision")
+
+
+def identity_text(values: list[int]) -> str:
+    return ", ".join(f"{n} 0x{v:08X}" for n, v in zip(IDENTITY_NAMES, values, strict=False))
+
+
+@dataclass(frozen=True)
 class Setting:
     """One start-up SDO write that comes from the config: where it goes and which key it is.
 
@@ -106,7 +127,11 @@ class Device:
         self.eds = eds
         self.id = node_id
         self.sdo_timeout_s = sdo_timeout_s
-        self.node = canopen.RemoteNode(node_id, str(EDS_DIR / eds))
+        try:
+            self.node = canopen.RemoteNode(node_id, str(EDS_DIR / eds))
+        except (OSError, ValueError, KeyError) as exc:  # canopen's parse of a bad file
+            raise DeviceError(f"{label} (node {node_id}): cannot use its EDS/DCF "
+                              f"{EDS_DIR / eds}: {exc}") from None
         self.node.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
         network.add_node(self.node)
 
@@ -151,6 +176,15 @@ class Device:
         back = self.read(index, sub)
         if back != value:
             raise DeviceError(f"{self.where(index, sub)}: wrote {value} but reads back {back}")
+
+    def check_identity(self, expected: Identity) -> None:
+        """Refuse a device that is not the one the config (and its EDS) describe."""
+        got = [self.read(0x1018, sub) for sub in range(1, 1 + len(expected.values()))]
+        if got != expected.values():
+            raise DeviceError(f"{self.where(0x1018)} identity: the device says "
+                              f"{identity_text(got)}; {expected.key} expect "
+                              f"{identity_text(expected.values())}: is this the device the "
+                              "config and its EDS describe?")
 
     def expect(self, index: int, sub: int, check: Callable[[int], bool], what: str) -> int:
         value = self.read(index, sub)

@@ -21,7 +21,7 @@ from typing import Any, get_type_hints
 from rtctl.errors import RtctlError
 from rtctl_drivers import cia402, cia406
 from rtctl_drivers.bus import bits_per_cycle
-from rtctl_drivers.device import Heartbeats, out_of_range, value_range
+from rtctl_drivers.device import Heartbeats, Identity, out_of_range, value_range
 from rtctl_drivers.units import Units
 
 log = logging.getLogger("rtctl.config")
@@ -153,6 +153,44 @@ class BusParams:
             raise ConfigError("[bus] master_node_id, drive_node_id and encoder_node_id must "
                               "differ")
         _require_positive(self, "bus")
+
+
+@dataclass(frozen=True)
+class DeviceParams:
+    """One CANopen device as the rig has it: its EDS/DCF and the identity (0x1018) it must
+    report at start-up, or the daemon refuses it. The defaults are the simulated devices'
+    (the project's EDS files); a real rig gives its vendor's file and values."""
+
+    # "": the project's EDS (what the simulator serves); else a path, relative to this file.
+    eds: str = ""
+    vendor_id: int = 0
+    product_code: int = 0
+    revision: int = -1  # -1: any revision
+
+    def __post_init__(self) -> None:
+        for name in ("vendor_id", "product_code"):
+            if not 0 <= getattr(self, name) <= 0xFFFFFFFF:
+                raise ConfigError(f"{name} must be an UNSIGNED32 0..0xFFFFFFFF (0x1018), got "
+                                  f"{getattr(self, name)}")
+        if not -1 <= self.revision <= 0xFFFFFFFF:
+            raise ConfigError(f"revision must be -1 (any) or an UNSIGNED32 0..0xFFFFFFFF "
+                              f"(0x1018:03), got {self.revision}")
+
+
+@dataclass(frozen=True)
+class DriveParams(DeviceParams):
+    """[drive]: the servo drive (CiA 402)."""
+
+    product_code: int = 0x402
+    revision: int = 0x00010000
+
+
+@dataclass(frozen=True)
+class EncoderParams(DeviceParams):
+    """[encoder]: the stick's encoder (CiA 406)."""
+
+    product_code: int = 0x406
+    revision: int = 0x00010000
 
 
 @dataclass(frozen=True)
@@ -344,6 +382,8 @@ class RigConfig:
     control: ControlParams = field(default_factory=ControlParams)
     design: DesignParams = field(default_factory=DesignParams)
     bus: BusParams = field(default_factory=BusParams)
+    drive: DriveParams = field(default_factory=DriveParams)
+    encoder: EncoderParams = field(default_factory=EncoderParams)
     sensors: SensorParams = field(default_factory=SensorParams)
     sim: SimParams = field(default_factory=SimParams)
     supervisor: SupervisorParams = field(default_factory=SupervisorParams)
@@ -505,17 +545,31 @@ def heartbeats(bus: BusParams) -> Heartbeats:
                       master_node_id=bus.master_node_id)
 
 
+def identity(dev: DeviceParams, table: str) -> Identity:
+    return Identity(dev.vendor_id, dev.product_code, None if dev.revision < 0 else dev.revision,
+                    f"[{table}] vendor_id, product_code"
+                    + ("" if dev.revision < 0 else ", revision"))
+
+
+def device_eds(cfg: RigConfig, dev: DeviceParams, default: str) -> str:
+    """The EDS/DCF a device is read with: the project's, or [..] eds from the config's dir."""
+    if not dev.eds:
+        return default
+    return str(Path(cfg.source).parent / dev.eds if cfg.source else Path(dev.eds))
+
+
 def drive_setup(cfg: RigConfig) -> cia402.DriveSetup:
     return cia402.DriveSetup(rate_hz=cfg.control.rate_hz, rpdo_timeout_ms=cfg.bus.rpdo_timeout_ms,
                              torque_limit_Nm=cfg.control.torque_limit_Nm,
                              rated_torque_mNm=cfg.sensors.rated_torque_mNm,
                              cart_counts_per_rev=cfg.sensors.cart_counts_per_rev,
-                             heartbeats=heartbeats(cfg.bus))
+                             heartbeats=heartbeats(cfg.bus), identity=identity(cfg.drive, "drive"))
 
 
 def encoder_setup(cfg: RigConfig) -> cia406.EncoderSetup:
     return cia406.EncoderSetup(stick_counts_per_rev=cfg.sensors.stick_counts_per_rev,
-                               heartbeats=heartbeats(cfg.bus))
+                               heartbeats=heartbeats(cfg.bus),
+                               identity=identity(cfg.encoder, "encoder"))
 
 
 def driver_units(sensors: SensorParams, plant: PlantParams) -> Units:

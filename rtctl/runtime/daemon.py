@@ -25,7 +25,7 @@ from typing import Any
 import can
 import canopen
 
-from rtctl.config import RigConfig, drive_setup, driver_units, encoder_setup
+from rtctl.config import RigConfig, device_eds, drive_setup, driver_units, encoder_setup
 from rtctl.design import gains as gainfile
 from rtctl.design.certify import Certificate
 from rtctl.design.gains import GainFile
@@ -41,6 +41,7 @@ from rtctl.runtime.supervisor import DESCRIPTIONS, Cause, Mode, Supervisor
 from rtctl.runtime.update import ActiveGains, Update
 from rtctl.telemetry.process import TelemetryProcess
 from rtctl.telemetry.ring import Ring, RingWriter
+from rtctl_drivers import cia402, cia406
 from rtctl_drivers.bus import open_bus
 from rtctl_drivers.canopen_ids import (
     NMT_ID,
@@ -113,8 +114,10 @@ class Daemon:
         self._network.connect()
         # A slowed VM's simulated devices answer slowdown times later.
         sdo_s = SDO_TIMEOUT_S * self.cfg.loop.slowdown
-        drive = Cia402Drive(self._network, b.drive_node_id, sdo_s)
-        encoder = Cia406Encoder(self._network, b.encoder_node_id, sdo_s)
+        drive = Cia402Drive(self._network, b.drive_node_id, sdo_s,
+                            device_eds(self.cfg, self.cfg.drive, cia402.EDS))
+        encoder = Cia406Encoder(self._network, b.encoder_node_id, sdo_s,
+                                device_eds(self.cfg, self.cfg.encoder, cia406.EDS))
         self._network.send_message(NMT_ID, nmt_command(NMT_PRE_OPERATIONAL))
         c = self.cfg.control
         drive.configure(drive_setup(self.cfg))

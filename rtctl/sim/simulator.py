@@ -141,6 +141,8 @@ class Simulator:
         sn = self.cfg.sensors
         self.drive.od_node.object_dictionary[0x6076].default = sn.rated_torque_mNm
         self.drive.od_node.object_dictionary[0x608F][1].default = sn.cart_counts_per_rev
+        # Feed constant: one position unit (0x6064) per encoder increment.
+        self.drive.od_node.object_dictionary[0x6092][1].default = sn.cart_counts_per_rev
         self.encoder.od_node.object_dictionary[0x6001].default = sn.stick_counts_per_rev
 
     # -- time ------------------------------------------------------------------------------
