@@ -129,7 +129,7 @@ class DriveSetup:
     rpdo_timeout_ms: int  # 0x1400:05
     torque_limit_Nm: float  # 0x6072, N*m
     rated_torque_mNm: int  # 0x6076 as expected, mN*m
-    cart_counts_per_rev: int  # 0x608F:01 as expected
+    cart_counts_per_rev: int  # 0x608F and 0x6092, as ratios, as expected
     heartbeats: Heartbeats
     identity: Identity  # 0x1018 as expected
 
@@ -193,11 +193,7 @@ class Cia402Drive(Device):
         if abs(rated - rated_torque_Nm) > 1e-9:
             raise DeviceError(f"{self.where(0x6076)}: motor rated torque is {rated:g} N*m but "
                               f"[sensors] rated_torque_mNm says {rated_torque_Nm:g} N*m")
-        cpr, counts_per_rev = self.read(0x608F, 1), setup.cart_counts_per_rev
-        if cpr != counts_per_rev:
-            raise DeviceError(f"{self.where(0x608F, 1)}: encoder resolution {cpr} counts/rev, "
-                              f"[sensors] cart_counts_per_rev says {counts_per_rev}")
-        self.check_scaling(counts_per_rev)
+        self.check_scaling(setup.cart_counts_per_rev)
         self.ensure(0x6060, 0, MODE_CST)
         self.ensure(0x6007, 0, 3)  # abort connection: quick stop
         self.ensure(0x605A, 0, 2)  # quick stop, then SWITCH ON DISABLED

@@ -4,6 +4,7 @@ PDO map checks, and a watch on the device's heartbeat and EMCY.
 
 from __future__ import annotations
 
+import configparser
 import functools
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -16,6 +17,9 @@ from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 from rtctl_drivers.errors import DriverError
 
 EDS_DIR = Path(__file__).resolve().parent / "eds"
+# What canopen's import of an EDS/DCF raises for a file it cannot use.
+EDS_ERRORS = (OSError, ValueError, KeyError, SyntaxError, configparser.Error,
+              canopen.ObjectDictionaryError)
 SDO_TIMEOUT_S = 0.5
 
 
@@ -30,7 +34,7 @@ class Identity:
     vendor_id: int
     product_code: int
     revision: int | None
-    key: str  # the config keys it comes from: "[bus] drive_vendor_id, ..."
+    key: str  # the config keys it comes from: "[drive] vendor_id, product_code, revision"
 
     def values(self) -> list[int]:
         return [self.vendor_id, self.product_code,
@@ -129,7 +133,7 @@ class Device:
         self.sdo_timeout_s = sdo_timeout_s
         try:
             self.node = canopen.RemoteNode(node_id, str(EDS_DIR / eds))
-        except (OSError, ValueError, KeyError) as exc:  # canopen's parse of a bad file
+        except EDS_ERRORS as exc:
             raise DeviceError(f"{label} (node {node_id}): cannot use its EDS/DCF "
                               f"{EDS_DIR / eds}: {exc}") from None
         self.node.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
@@ -150,9 +154,15 @@ class Device:
         return obj[sub] if isinstance(obj, canopen.sdo.base.SdoRecord | canopen.sdo.base.SdoArray) \
             else obj
 
+    def _missing(self, index: int, sub: int) -> DeviceError:
+        return DeviceError(f"{self.where(index, sub)}: its EDS/DCF ({self.eds}) has no such "
+                           "object, which rtctl needs: is it this device's file?")
+
     def read(self, index: int, sub: int = 0) -> int:
         try:
             return self._var(index, sub).raw
+        except KeyError:
+            raise self._missing(index, sub) from None
         except SdoCommunicationError:
             raise DeviceError(f"{self.where(index, sub)}: no SDO answer within "
                               f"{self.sdo_timeout_s:g} s: is the device powered and on the bus?"
@@ -163,6 +173,8 @@ class Device:
     def write(self, index: int, sub: int, value: int) -> None:
         try:
             self._var(index, sub).raw = value
+        except KeyError:
+            raise self._missing(index, sub) from None
         except SdoCommunicationError:
             raise DeviceError(f"{self.where(index, sub)}: no SDO answer to a write of {value} "
                               f"within {self.sdo_timeout_s:g} s") from None

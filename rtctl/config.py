@@ -18,10 +18,12 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any, get_type_hints
 
+import canopen
+
 from rtctl.errors import RtctlError
 from rtctl_drivers import cia402, cia406
 from rtctl_drivers.bus import bits_per_cycle
-from rtctl_drivers.device import Heartbeats, Identity, out_of_range, value_range
+from rtctl_drivers.device import EDS_ERRORS, Heartbeats, Identity, out_of_range, value_range
 from rtctl_drivers.units import Units
 
 log = logging.getLogger("rtctl.config")
@@ -490,11 +492,13 @@ def load_config(path: str | Path | None = None) -> RigConfig:
     defaulted: list[str] = []
     cfg = _build(RigConfig, data, str(path), defaulted)
     problems = check_config(cfg)
+    cfg = dataclasses.replace(cfg, source=str(path.resolve()))
+    problems += [p for table in ("drive", "encoder") if (p := eds_problem(cfg, table))]
     if problems:
         raise ConfigError(f"{path}: " + "; ".join(problems))
     if defaulted:
         log.info("config %s: defaults used for %s", path, ", ".join(defaulted))
-    return dataclasses.replace(cfg, source=str(path.resolve()), defaulted=tuple(defaulted))
+    return dataclasses.replace(cfg, defaulted=tuple(defaulted))
 
 
 def check_config(cfg: RigConfig) -> list[str]:
@@ -549,6 +553,19 @@ def identity(dev: DeviceParams, table: str) -> Identity:
     return Identity(dev.vendor_id, dev.product_code, None if dev.revision < 0 else dev.revision,
                     f"[{table}] vendor_id, product_code"
                     + ("" if dev.revision < 0 else ", revision"))
+
+
+def eds_problem(cfg: RigConfig, table: str) -> str:
+    """Why [table] eds cannot be read as an EDS/DCF, or "" (the project's needs no check)."""
+    dev: DeviceParams = getattr(cfg, table)
+    if not dev.eds:
+        return ""
+    path = device_eds(cfg, dev, "")
+    try:
+        canopen.import_od(path)
+    except EDS_ERRORS as exc:
+        return f"[{table}] eds = {dev.eds!r}: cannot use {path} as an EDS/DCF: {exc}"
+    return ""
 
 
 def device_eds(cfg: RigConfig, dev: DeviceParams, default: str) -> str:

@@ -5,11 +5,12 @@ Every error a user can cause or fix derives from `RtctlError` (or, from the driv
 exits with its status. Anything else is a bug and keeps its traceback (status 70).
 """
 
-from enum import IntEnum
+from enum import IntEnum, unique
 
 from rtctl_drivers.errors import DriverError
 
 
+@unique
 class ExitStatus(IntEnum):
     """What `rtctl` exits with; `rtctl --help` and the README list them."""
 

@@ -364,8 +364,8 @@ class ControlLoop:
         return self.submit(name, timeout, **args).wait(timeout)
 
     def submit(self, name: str, timeout: float = 2.0, **args: Any) -> Command:
-        """Queue a command, taken at the next cycle boundary (before the first cycle, if the
-        loop has not started: what makes a lockstep run the same every time); `.wait` it."""
+        """Queue a command, taken at the next cycle boundary (in the first cycle, if the loop
+        has not started: what makes a lockstep run the same every time); `.wait` it."""
         cmd = Command(name, args, deadline_s=time.monotonic() + timeout)
         self.commands.put(cmd)
         return cmd

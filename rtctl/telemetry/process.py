@@ -125,9 +125,10 @@ class Telemetry:
         for topic in keyspace.TOPICS:
             self._pubs[topic] = self.session.declare_publisher(
                 f"{base}/{topic}", encoding=keyspace.encoding(topic))
-        self._declared = [self.session.liveliness().declare_token(base)] + [
-            self.session.declare_queryable(f"{base}/{name}", self._answer(name))
-            for name in keyspace.QUERYABLES]
+        # The token last: whoever sees the rig appear can query it at once.
+        self._declared = [self.session.declare_queryable(f"{base}/{name}", self._answer(name))
+                          for name in keyspace.QUERYABLES]
+        self._declared.append(self.session.liveliness().declare_token(base))
         if said:
             log.info("event=zenoh: Zenoh reached: publishing as %s", base)
 
@@ -138,7 +139,8 @@ class Telemetry:
         def reply(query) -> None:
             payload = self._replies[name]
             if payload is None:
-                query.reply_err(schema.encode({"error": f"{key}: none yet"}))
+                query.reply_err(schema.encode({"error": f"{key}: none yet"}),
+                                encoding=keyspace.encoding(name))
             else:
                 query.reply(key, payload, encoding=keyspace.encoding(name))
         return reply

@@ -19,7 +19,13 @@ def run_router(listen: list[str]) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
-        session = zenoh.open(zenoh.Config.from_json5(keyspace.router_config(listen)))
+        config = zenoh.Config.from_json5(keyspace.router_config(listen))
+    except zenoh.ZError as exc:
+        print(f"rtctl router: --listen {', '.join(listen)}: {keyspace.reason(exc)}",
+              file=sys.stderr)
+        return ExitStatus.BAD_INPUT
+    try:
+        session = zenoh.open(config)
     except zenoh.ZError as exc:
         print(f"rtctl router: cannot listen on {', '.join(listen)}: {keyspace.reason(exc)}",
               file=sys.stderr)

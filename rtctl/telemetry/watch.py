@@ -8,6 +8,7 @@ a row per rig whose status changed, each second. Events, joins and leaves are li
 
 from __future__ import annotations
 
+import shutil
 import sys
 import threading
 import time
@@ -33,6 +34,10 @@ class RigRow:
     up: bool = True
     since: float = field(default_factory=time.monotonic)  # of the last join or leave
     changed: bool = True
+
+
+def printable(text: str) -> str:
+    return "".join(c if c.isprintable() else "?" for c in text)
 
 
 def row_text(name: str, r: RigRow) -> str:
@@ -67,7 +72,7 @@ class Fleet:
     def liveliness(self, sample) -> None:
         import zenoh
 
-        name = keyspace.rig_of(sample.key_expr)
+        name = printable(keyspace.rig_of(sample.key_expr))
         if not self._follows(name):
             return
         up = sample.kind == zenoh.SampleKind.PUT
@@ -78,7 +83,7 @@ class Fleet:
                 self.pending.append(f"rig {name} {'is up' if up else 'left'}")
 
     def status(self, sample) -> None:
-        name = keyspace.rig_of(sample.key_expr)
+        name = printable(keyspace.rig_of(sample.key_expr))
         if not self._follows(name):
             return
         s = self._message(name, "status", sample, STATUS_FIELDS)
@@ -90,7 +95,7 @@ class Fleet:
             self.statuses += 1
 
     def event(self, sample) -> None:
-        name = keyspace.rig_of(sample.key_expr)
+        name = printable(keyspace.rig_of(sample.key_expr))
         if not self._follows(name):
             return
         e = self._message(name, "event", sample, EVENT_FIELDS)
@@ -106,16 +111,20 @@ class Fleet:
             msg = keyspace.decode(sample)
             wrong = [k for k, t in fields.items() if not isinstance(msg.get(k), t)
                      or isinstance(msg.get(k), bool)] if isinstance(msg, dict) else ["{...}"]
-        except ValueError as exc:
-            wrong = [f"not JSON ({exc})"]
-        if not wrong:
-            return msg
+        except (ValueError, RecursionError) as exc:  # not UTF-8 JSON, or nested past Python
+            wrong = [f"not JSON ({type(exc).__name__})"]
+        if not wrong:  # strings printable: no escape sequences from another client
+            return {k: printable(v) if isinstance(v, str) else v for k, v in msg.items()}
         with self._lock:
             if (name, what) not in self._refused:
                 self._refused.add((name, what))
                 self.pending.append(f"{name}: ignoring {what} messages that are not rtctl's "
                                     f"(said once): {', '.join(wrong)} missing or wrong")
         return None
+
+    def note(self, line: str) -> None:
+        with self._lock:
+            self.pending.append(line)
 
     def draw(self, tty: bool) -> str:
         """What to write now: new lines, then the rows (all of them redrawn over the last
@@ -129,6 +138,8 @@ class Fleet:
                 self.rows[n].changed = False
         if not tty:
             return "".join(line + "\n" for line in [*lines, *rows])
+        width = shutil.get_terminal_size().columns
+        rows = [row[:width - 1] for row in rows]
         # Up to the first row drawn last time, clear to the end, write anew.
         erase = f"\x1b[{self._drawn}F\x1b[J" if self._drawn else ""
         self._drawn = len(rows)
@@ -148,7 +159,7 @@ def watch(rigs: list[str] | None, connect: str, seconds: float | None = None) ->
     tty = sys.stdout.isatty()
     period = TTY_PERIOD_S if tty else PIPE_PERIOD_S
     end = None if seconds is None else time.monotonic() + seconds
-    session, declared, waiting_said = None, [], False
+    session, declared, waiting_said, router_up = None, [], False, True
     try:
         while end is None or time.monotonic() < end:
             if session is None:
@@ -167,13 +178,20 @@ def watch(rigs: list[str] | None, connect: str, seconds: float | None = None) ->
                     session.declare_subscriber(f"{keyspace.RIGS}/status", fleet.status),
                     session.declare_subscriber(f"{keyspace.RIGS}/events", fleet.event)]
                 print(f"watching {what} via {connect} (Ctrl-C to stop)", flush=True)
+            # Reached: its router (or, with --connect to a rig's peer, that peer) is linked.
+            reached = bool(list(session.info.routers_zid()) or list(session.info.peers_zid()))
+            if reached != router_up:
+                router_up = reached
+                fleet.note(f"the router at {connect} is " + (
+                    "reached" if reached else "lost: rigs shown as left may be running on"))
             sys.stdout.write(fleet.draw(tty))
             sys.stdout.flush()
             time.sleep(period)
-        sys.stdout.write(fleet.draw(tty))
     except KeyboardInterrupt:
         pass
     finally:
+        sys.stdout.write(fleet.draw(tty))  # what came since the last drawing
+        sys.stdout.flush()
         for d in declared:
             d.undeclare()
         if session is not None:

@@ -168,6 +168,13 @@ def test_rtctl_watch_refuses_a_malformed_endpoint(endpoint):
     assert f"--connect {endpoint!r}" in r.stderr and "Traceback" not in r.stderr
 
 
+def test_a_router_with_a_malformed_listen_endpoint_is_bad_input():
+    r = subprocess.run(cli("router", "--listen", "7447"), capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == ExitStatus.BAD_INPUT, r.stderr
+    assert "rtctl router: --listen 7447: Endpoints must be of the form" in r.stderr
+
+
 def test_a_second_router_on_a_taken_port_exits_unavailable(procs):
     router = start_router(procs)
     again = subprocess.run(cli("router", "--listen", router), capture_output=True, text=True,
@@ -187,10 +194,13 @@ def test_what_other_clients_put_under_rtctl_does_not_stop_the_view(procs):
         token = s.liveliness().declare_token("rtctl/evil")
         watched.wait_for("^rig evil is up$", 30)
         for payload in (b"\xff\xfe", b"[1, 2]", b'{"mode": 3}', json.dumps(
-                {**good, "cycles": "many"}).encode(), b"null"):
+                {**good, "cycles": "many"}).encode(), b"null", b"[" * 100_000):
             s.put("rtctl/evil/status", payload)
             s.put("rtctl/evil/events", payload)
         s.put("rtctl/ok/status", json.dumps(good).encode())
+        s.put("rtctl/ok/events", json.dumps({"t_s": 2.0, "kind": "mode",
+                                             "text": "\x1b[2Jcleared"}).encode())
+        watched.wait_for(r"^ok: event t=2\.000 s mode: \?\[2Jcleared$", 30)
         watched.wait_for(r"^ok +IDLE +x_c \+0\.0000 m .*cycles 7 dropped 0", 30)
         token.undeclare()
         watched.wait_for("^rig evil left$", 30)
@@ -202,3 +212,4 @@ def test_what_other_clients_put_under_rtctl_does_not_stop_the_view(procs):
     assert [ln.split(" messages")[0] for ln in refused] == ["evil: ignoring event",
                                                              "evil: ignoring status"], refused
     assert not re.search(r"^evil +[A-Z]+ +x_c", out, re.M)
+    assert "\x1b" not in out  # no escape sequence from another client reaches the terminal

@@ -72,4 +72,5 @@ def test_a_drive_whose_feed_constant_is_not_the_configs_is_refused_saying_what_i
 
 def test_an_equivalent_factor_group_is_taken(channel, tmp_path):
     assert start(channel, tmp_path, drive_od=[(0x6092, 1, 20000), (0x6092, 2, 2),
-                                              (0x6091, 1, 3), (0x6091, 2, 3)]) == ""
+                                              (0x6091, 1, 3), (0x6091, 2, 3),
+                                              (0x608F, 1, 20000), (0x608F, 2, 2)]) == ""

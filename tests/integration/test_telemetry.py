@@ -150,14 +150,17 @@ def test_rtctl_watch_shows_a_live_run(rig_factory, tmp_path):
     port = free_port()
     rig = telemetry_rig(rig_factory, tmp_path, port)
     watcher = subprocess.Popen([sys.executable, "-m", "rtctl.apps.cli", "watch", "--connect",
-                                f"tcp/127.0.0.1:{port}", "--seconds", "4"],
+                                f"tcp/127.0.0.1:{port}", "--seconds", "120"],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(1.5)
+    first = watcher.stdout.readline()  # subscribed: the ARMED -> RUNNING event is heard
+    assert first.startswith(f"watching every rig via tcp/127.0.0.1:{port}"), first
+    time.sleep(0.5)  # the subscription reaches the rig's peer
     assert rig.request("arm")["ok"]
     rig.run(2000)
+    time.sleep(1.0)  # the last status (10 Hz of wall time) reaches the watcher
+    watcher.send_signal(signal.SIGINT)
     out, err = watcher.communicate(timeout=60)
     assert watcher.returncode == 0, err
-    assert f"watching every rig via tcp/127.0.0.1:{port}" in out
     assert "rig sim is up" in out
     assert re.search(r"^sim +RUNNING .*x_c .*x'Px", out, re.M), out
     assert re.search(r"^sim: event t=.* mode ARMED -> RUNNING", out, re.M), out

@@ -21,7 +21,6 @@ def test_help_lists_every_status_once():
     assert r.returncode == ExitStatus.OK
     table = r.stdout.split("exit status:\n")[1].splitlines()
     assert [int(line.split()[0]) for line in table] == [int(s) for s in ExitStatus]
-    assert len(set(ExitStatus)) == len(ExitStatus)  # no two outcomes share a number
 
 
 def test_a_usage_error_is_argparse_s_2():
