@@ -129,7 +129,6 @@ class DriveSetup:
     rpdo_timeout_ms: int  # 0x1400:05
     torque_limit_Nm: float  # 0x6072, N*m
     rated_torque_mNm: int  # 0x6076 as expected, mN*m
-    cart_counts_per_rev: int  # 0x608F and 0x6092, as ratios, as expected
     heartbeats: Heartbeats
     identity: Identity  # 0x1018 as expected
 
@@ -149,39 +148,66 @@ def settings(setup: DriveSetup) -> list[Setting]:
     ]
 
 
+SCALING_OBJECTS = ((0x608F, "position encoder resolution", "increments per motor revolution"),
+                   (0x6091, "gear ratio", "motor revolutions per shaft revolution"),
+                   (0x6092, "feed constant", "position units per shaft revolution"))
+
+
+@dataclass(frozen=True)
+class Scaling:
+    """The drive's factor group as ratios (numerator / denominator); None: not in its EDS.
+    0x6064 counts position units, `feed` of them per turn of the ballscrew (the shaft)."""
+
+    encoder_resolution: Fraction | None  # 0x608F
+    gear_ratio: Fraction | None  # 0x6091
+    feed: Fraction | None  # 0x6092
+
+    def ratios(self) -> tuple[Fraction | None, ...]:
+        return (self.encoder_resolution, self.gear_ratio, self.feed)
+
+    def describe(self, where: Scaling | None = None) -> str:
+        """"0x6092 feed constant 5000/1 position units per shaft revolution; ..." for the
+        objects present (in `where`, if given)."""
+        shown = where or self
+        return "; ".join(
+            f"0x{index:04X} {name} {value.numerator}/{value.denominator} {unit}"
+            for (index, name, unit), value, present in zip(SCALING_OBJECTS, self.ratios(),
+                                                            shown.ratios(), strict=True)
+            if value is not None and present is not None)
+
+
 class Cia402Drive(Device):
     def __init__(self, network: canopen.Network, node_id: int,
                  sdo_timeout_s: float = SDO_TIMEOUT_S, eds: str = EDS) -> None:
         """eds: the drive's EDS/DCF, a path or a name in EDS_DIR (the simulated drive's)."""
         super().__init__(network, node_id, eds, "drive", sdo_timeout_s)
 
-    def check_scaling(self, counts_per_rev: int) -> None:
+    def scaling(self) -> Scaling:
+        """The drive's factor group, each object where its EDS has one."""
+        od = self.node.object_dictionary
+        return Scaling(*(Fraction(self.read(i, 1), self.read(i, 2) or 1) if i in od else None
+                         for i in (0x608F, 0x6091, 0x6092)))
+
+    def check_scaling(self, counts_per_rev: int) -> Scaling:
         """The loop reads 0x6064 as encoder increments, counts_per_rev of them per turn of
         the ballscrew ([sensors]); the drive's factor group, where its EDS has one, must say
         the same: 1 increment per position unit, 1:1 gear, feed counts_per_rev per turn."""
-        od = self.node.object_dictionary
-        held, wanted, agree = [], [], True
-        for index, name, want, unit in (
-                (0x608F, "position encoder resolution", Fraction(counts_per_rev),
-                 "increments per motor revolution"),
-                (0x6091, "gear ratio", Fraction(1), "motor revolutions per shaft revolution"),
-                (0x6092, "feed constant", Fraction(counts_per_rev),
-                 "position units per shaft revolution")):
-            if index not in od:
-                continue
-            top, bottom = self.read(index, 1), self.read(index, 2)
-            held.append(f"0x{index:04X} {name} {top}/{bottom} {unit}")
-            wanted.append(f"0x{index:04X} {want} {unit}")
-            agree = agree and bottom != 0 and Fraction(top, bottom) == want
-        if not agree:
+        held = self.scaling()
+        wanted = Scaling(Fraction(counts_per_rev), Fraction(1), Fraction(counts_per_rev))
+        if any(h is not None and h != w for h, w in zip(held.ratios(), wanted.ratios(),
+                                                        strict=True)):
             raise DeviceError(
                 f"{self.label} (node {self.id}) position scaling: the drive holds "
-                + "; ".join(held) + f". [sensors] cart_counts_per_rev = {counts_per_rev} "
-                "means 0x6064 counts encoder increments: " + "; ".join(wanted)
-                + ". Set the drive's factor group so, or the config to the drive")
+                + held.describe() + f". [sensors] cart_counts_per_rev = {counts_per_rev} "
+                "means 0x6064 counts encoder increments: " + wanted.describe(held)
+                + ". Set the drive's factor group so, the config to the drive, or run "
+                "`rtctl commission`, which takes the drive's feed constant")
+        return held
 
     def configure(self, setup: DriveSetup) -> None:
-        """All start-up SDO configuration; raises DeviceError naming what is wrong."""
+        """All start-up SDO configuration; raises DeviceError naming what is wrong. The
+        position scaling is the caller's to check (`check_scaling`, or a commissioning
+        record's)."""
         writes = settings(setup)
         self.check(writes)
         self.check_identity(setup.identity)
@@ -193,7 +219,6 @@ class Cia402Drive(Device):
         if abs(rated - rated_torque_Nm) > 1e-9:
             raise DeviceError(f"{self.where(0x6076)}: motor rated torque is {rated:g} N*m but "
                               f"[sensors] rated_torque_mNm says {rated_torque_Nm:g} N*m")
-        self.check_scaling(setup.cart_counts_per_rev)
         self.ensure(0x6060, 0, MODE_CST)
         self.ensure(0x6007, 0, 3)  # abort connection: quick stop
         self.ensure(0x605A, 0, 2)  # quick stop, then SWITCH ON DISABLED

@@ -189,6 +189,12 @@ class Device:
         if back != value:
             raise DeviceError(f"{self.where(index, sub)}: wrote {value} but reads back {back}")
 
+    def identity(self) -> list[int]:
+        """0x1018 as the device reports it: vendor id, product code, revision and, where its
+        EDS has one, serial number."""
+        subs = 4 if 4 in self.node.object_dictionary[0x1018] else 3
+        return [self.read(0x1018, sub) for sub in range(1, subs + 1)]
+
     def check_identity(self, expected: Identity) -> None:
         """Refuse a device that is not the one the config (and its EDS) describe."""
         got = [self.read(0x1018, sub) for sub in range(1, 1 + len(expected.values()))]

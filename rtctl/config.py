@@ -218,6 +218,37 @@ class SensorParams:
 
 
 @dataclass(frozen=True)
+class CommissioningParams:
+    """`rtctl commission` (DESIGN.md §11): how it moves the rig, and whether the daemon needs
+    its record to arm."""
+
+    # A real rig's daemon arms only with a commissioning record of the devices on its bus;
+    # the simulator's config waives it ([sensors] are then taken as they are).
+    required: bool = True
+    # The drive's torque limit 0x6072 during commissioning: what a stalled cart pushes the
+    # end stop with, and all the torque a crashed `rtctl commission` can leave on.
+    torque_limit_Nm: float = 0.3
+    homing_speed_mps: float = 0.03
+    breakaway_ramp_Nm_per_s: float = 0.05
+    # The cart has broken away once it moved this far from where the ramp began.
+    breakaway_move_m: float = 0.0002
+    # The stick held upright: read this long; steady if it spans at most this many counts.
+    stick_hold_s: float = 2.0
+    stick_steady_counts: int = 10
+    # The tilt that shows the stick's sign: at least this far from the zero.
+    stick_tilt_rad: float = 0.05
+
+    def __post_init__(self) -> None:
+        _require_positive(self, "commissioning")
+        if self.torque_limit_Nm > 1.0:
+            raise ConfigError(f"[commissioning] torque_limit_Nm = {self.torque_limit_Nm:g} N*m: "
+                              "homing pushes an end stop with it; at most 1 N*m")
+        if self.homing_speed_mps > 0.1:
+            raise ConfigError(f"[commissioning] homing_speed_mps = {self.homing_speed_mps:g} "
+                              "m/s: the cart meets the end stops at it; at most 0.1 m/s")
+
+
+@dataclass(frozen=True)
 class SupervisorParams:
     """Thresholds of the interlocks of DESIGN.md §5."""
 
@@ -363,6 +394,15 @@ class SimParams:
     hold_until_enabled: bool = True
     # A disabled servo drive shorts its motor (dynamic brake): -b * motor speed, N*m/(rad/s).
     dynamic_brake_Nm_per_radps: float = 0.002
+    # A rig other than [sensors] says, for `rtctl commission` to find out: the stick encoder
+    # counting the other way, both zeros elsewhere, Coulomb friction at the motor, and a
+    # drive whose 0x6064 counts position units of its feed constant 0x6092 (0: encoder
+    # increments, [sensors] cart_counts_per_rev per turn).
+    stick_sign_flipped: bool = False
+    stick_zero_offset_counts: int = 0
+    cart_zero_offset_m: float = 0.0
+    coulomb_friction_Nm: float = 0.0
+    feed_constant_counts_per_rev: int = 0
 
     def __post_init__(self) -> None:
         if self.rk4_substeps < 1:
@@ -374,6 +414,12 @@ class SimParams:
             raise ConfigError(f"[sim] actuator_band must be one of {ACTUATOR_BANDS}")
         if self.platform_scale < 0 or self.encoder_noise_counts < 0:
             raise ConfigError("[sim] platform_scale and encoder_noise_counts must be >= 0")
+        if self.coulomb_friction_Nm < 0 or self.feed_constant_counts_per_rev < 0:
+            raise ConfigError("[sim] coulomb_friction_Nm and feed_constant_counts_per_rev must "
+                              "be >= 0")
+        if abs(self.cart_zero_offset_m) >= 0.1:
+            raise ConfigError(f"[sim] cart_zero_offset_m = {self.cart_zero_offset_m:g} m: "
+                              "within +/-0.1 m, or the track's centre is off the track")
 
 
 @dataclass(frozen=True)
@@ -387,6 +433,7 @@ class RigConfig:
     drive: DriveParams = field(default_factory=DriveParams)
     encoder: EncoderParams = field(default_factory=EncoderParams)
     sensors: SensorParams = field(default_factory=SensorParams)
+    commissioning: CommissioningParams = field(default_factory=CommissioningParams)
     sim: SimParams = field(default_factory=SimParams)
     supervisor: SupervisorParams = field(default_factory=SupervisorParams)
     loop: LoopParams = field(default_factory=LoopParams)
@@ -405,7 +452,8 @@ _UNITS = sorted({"_m": "m", "_s": "s", "_ms": "ms", "_us": "us", "_hz": "Hz", "_
                  "_mNm": "mN*m", "_kg": "kg", "_mps2": "m/s^2", "_mps": "m/s", "_rad": "rad",
                  "_radps": "rad/s", "_mb": "MiB", "_kb": "KiB", "_m_per_rev": "m/rev",
                  "_counts": "counts", "_counts_per_rev": "counts/rev",
-                 "_Nm_per_radps": "N*m/(rad/s)"}.items(), key=lambda kv: -len(kv[0]))
+                 "_Nm_per_radps": "N*m/(rad/s)",
+                 "_Nm_per_s": "N*m/s"}.items(), key=lambda kv: -len(kv[0]))
 
 
 def _with_unit(table: str, key: str, value: Any) -> str:
@@ -579,7 +627,6 @@ def drive_setup(cfg: RigConfig) -> cia402.DriveSetup:
     return cia402.DriveSetup(rate_hz=cfg.control.rate_hz, rpdo_timeout_ms=cfg.bus.rpdo_timeout_ms,
                              torque_limit_Nm=cfg.control.torque_limit_Nm,
                              rated_torque_mNm=cfg.sensors.rated_torque_mNm,
-                             cart_counts_per_rev=cfg.sensors.cart_counts_per_rev,
                              heartbeats=heartbeats(cfg.bus), identity=identity(cfg.drive, "drive"))
 
 

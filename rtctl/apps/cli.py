@@ -247,6 +247,8 @@ def format_status(r: dict) -> str:
     ]
     if r.get("realtime"):
         lines.append(f"realtime: {r['realtime']}")
+    if r.get("commissioning"):
+        lines.append(f"commissioning: {r['commissioning']}")
     return "\n".join(lines)
 
 
@@ -310,6 +312,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     from rtctl.runtime.service import run_daemon
 
     return run_daemon(args)
+
+
+def cmd_commission(args: argparse.Namespace) -> int:
+    from rtctl.apps.commission import run
+
+    return run(args)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -485,6 +493,34 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run the simulated rig in this process on a virtual bus (no rig, no "
                         "vcan): for trying the daemon and for tests")
     r.set_defaults(func=cmd_run)
+
+    co = sub.add_parser(
+        "commission", help="the first day on a rig: cart homing, breakaway torque, stick zero",
+        description="With the daemon stopped, moves the rig itself (the drive's torque limit "
+                    "at [commissioning] torque_limit_Nm, 0.3 N*m) and measures: the sign of "
+                    "torque against the cart's counts, both end stops, the centre and the "
+                    "usable travel (home); the torque at which the cart breaks away each way "
+                    "(breakaway); the stick's upright zero, its noise held still, and its sign "
+                    "tilted toward +x (stick, which asks for a person at the rig). Each step "
+                    "writes a new version of the commissioning record in <state_dir>/"
+                    "commissioning, which the daemon takes in place of [sensors]' zeros and "
+                    "signs; without one, a config with [commissioning] required = true cannot "
+                    "arm. `show` prints the current record.")
+    co.add_argument("step", nargs="?", default="all", choices=["all", "home", "breakaway",
+                                                               "stick", "show"],
+                    help="one step, or all three in order (default), or show the record")
+    _add_config(co)
+    co.add_argument("--socket", type=Path, default=None, metavar="PATH",
+                    help="the daemon's control socket: if a daemon answers there, commissioning "
+                         "refuses to start (default: [paths] control_socket)")
+    co.add_argument("--state-dir", type=Path, metavar="DIR", help="default: [paths] state_dir")
+    co.add_argument("--yes", action="store_true",
+                    help="do not wait for a confirmation that the track is clear (the stick "
+                         "step still asks for a person)")
+    co.add_argument("--embedded-sim", action="store_true",
+                    help="against the simulated rig in this process, in lockstep ([sim] says "
+                         "how it is wrong); its hand holds and tilts the stick")
+    co.set_defaults(func=cmd_commission)
 
     w = sub.add_parser(
         "watch", help="live view of every rig (or some) over Zenoh: one row per rig",

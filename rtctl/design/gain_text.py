@@ -6,12 +6,11 @@ install`, which only hands the text to the daemon, starts as light as `rtctl sta
 
 from __future__ import annotations
 
-import os
-import stat
 from pathlib import Path
 from typing import BinaryIO
 
 from rtctl.errors import RtctlError
+from rtctl.files import read_bounded
 
 MAX_FILE_BYTES = 1 << 16  # 64 KiB: a K.json with its design record is about 10 kB
 
@@ -26,27 +25,10 @@ class GainFileError(RtctlError, ValueError):
 
 
 def read_text(path: str | Path) -> str:
-    """A gain file's text, bounded: only a regular file, refused over MAX_FILE_BYTES before it
-    is read, and never more than MAX_FILE_BYTES + 1 bytes read (a file that grows, /dev/zero)."""
+    """A gain file's text, bounded (`read_bounded`)."""
     source = str(path)
-    try:
-        # O_NONBLOCK: opening a FIFO with no writer must not hang; stat below refuses it.
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
-    except OSError as exc:
-        raise GainFileError(source, "file", f"cannot read: {exc.strerror}") from None
-    try:
-        mode, size = (st := os.fstat(fd)).st_mode, st.st_size
-        if not stat.S_ISREG(mode):
-            raise GainFileError(source, "file", f"not a regular file: {_file_kind(mode)}")
-        if size > MAX_FILE_BYTES:
-            raise GainFileError(source, "file", f"{size} bytes, over the limit of "
-                                f"{MAX_FILE_BYTES} bytes for a gain file (a few kB)")
-        with os.fdopen(os.dup(fd), "rb") as f:
-            data = f.read(MAX_FILE_BYTES + 1)
-    except OSError as exc:
-        raise GainFileError(source, "file", f"cannot read: {exc.strerror}") from None
-    finally:
-        os.close(fd)
+    data = read_bounded(path, MAX_FILE_BYTES, "a gain file (a few kB)",
+                        lambda text: GainFileError(source, "file", text))
     return decode(data, source)
 
 
@@ -68,10 +50,3 @@ def decode(data: bytes, source: str) -> str:
     except UnicodeDecodeError as exc:
         raise GainFileError(source, "file", f"not UTF-8 text: byte 0x{data[exc.start]:02x} at "
                             f"offset {exc.start}") from None
-
-
-def _file_kind(mode: int) -> str:
-    kinds = ((stat.S_ISDIR, "a directory"), (stat.S_ISCHR, "a character device"),
-             (stat.S_ISBLK, "a block device"), (stat.S_ISFIFO, "a FIFO"),
-             (stat.S_ISSOCK, "a socket"))
-    return next((text for test, text in kinds if test(mode)), f"mode {mode:o}")

@@ -17,10 +17,8 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import re
 import sys
-import tempfile
 from dataclasses import dataclass, field
 from decimal import Decimal
 from pathlib import Path
@@ -33,6 +31,7 @@ from rtctl.design.certify import Certificate
 from rtctl.design.estimator_model import EstimatorSpec, ObserverGain
 from rtctl.design.gain_text import MAX_FILE_BYTES, GainFileError, read_text
 from rtctl.design.plant import INPUT_NAMES, INPUT_UNITS, STATE_NAMES, STATE_UNITS
+from rtctl.files import write_atomically
 
 SCHEMA = "rtctl.gains/1"
 TOP_LEVEL_KEYS = {
@@ -138,24 +137,8 @@ def dumps(gain: GainFile) -> str:
 
 def save(gain: GainFile, path: str | Path) -> str:
     """Write atomically (temp file, fsync, rename); returns the content hash."""
-    path = Path(path)
     text = dumps(gain)
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent or ".")
-    except OSError as exc:
-        raise GainFileError(str(path), "file", f"cannot write: {exc.strerror}") from None
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except OSError as exc:
-        Path(tmp).unlink(missing_ok=True)
-        raise GainFileError(str(path), "file", f"cannot write: {exc.strerror}") from None
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_atomically(path, text, lambda why: GainFileError(str(path), "file", why))
     return json.loads(text)["sha256"]
 
 

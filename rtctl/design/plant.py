@@ -23,6 +23,9 @@ STATE_NAMES = ("x_c", "xdot_c", "theta", "thetadot")
 STATE_UNITS = ("m", "m/s", "rad", "rad/s")
 INPUT_NAMES = ("tau",)
 INPUT_UNITS = ("N*m",)
+# Slower than this a cart under Coulomb friction may be at rest: above the speed one
+# integration step of the friction alone changes (2.3 m/s^2 x 0.25 ms for 0.05 N*m).
+STICK_MPS = 1e-3
 DISTURBANCE_NAMES = ("actuator_band", "xddot_p")
 DISTURBANCE_UNITS = ("N*m", "m/s^2")
 
@@ -105,9 +108,11 @@ def polytope(plant: PlantParams, platform: PlatformMotion) -> Polytope:
 
 def nonlinear_derivative(
     plant: PlantParams, x: Sequence[float], tau_Nm: float, xdd_p_mps2: float,
-    zdd_p_mps2: float,
+    zdd_p_mps2: float, friction_N: float = 0.0,
 ) -> tuple[float, float, float, float]:
-    """ẋ of eqs. (21)–(22): the frictionless cart–stick dynamics, torque and platform in.
+    """ẋ of eqs. (21)–(22): the cart–stick dynamics, torque and platform in; `friction_N`,
+    Coulomb friction at the cart (Karnopp: a cart slower than STICK_MPS stays put while the
+    friction can hold it; ẍ_c is then exactly 0).
 
     Plain floats in and out: the simulator calls this 40 times per loop period.
     """
@@ -121,6 +126,15 @@ def nonlinear_derivative(
     a21, a22 = 0.75 * ms * c, ms * ls
     r1 = f + (mc + ms) * xdd_p_mps2 + ms * ls * s * th_dot**2
     r2 = 0.75 * ms * ((g - zdd_p_mps2) * s + xdd_p_mps2 * c)
+    if friction_N:
+        if abs(xc_dot) < STICK_MPS:
+            th_dd_held = r2 / a22  # the stick on a cart that does not move
+            hold_N = r1 - a12 * th_dd_held  # what friction must take to keep it so
+            if abs(hold_N) <= friction_N:
+                return (xc_dot, 0.0, th_dot, th_dd_held)
+            r1 -= math.copysign(friction_N, hold_N)
+        else:
+            r1 -= math.copysign(friction_N, xc_dot)
     det = a11 * a22 - a12 * a21
     xc_dd = (r1 * a22 - a12 * r2) / det
     th_dd = (a11 * r2 - a21 * r1) / det

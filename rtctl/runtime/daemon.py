@@ -23,9 +23,8 @@ from pathlib import Path
 from typing import Any
 
 import can
-import canopen
 
-from rtctl.config import RigConfig, device_eds, drive_setup, driver_units, encoder_setup
+from rtctl.config import RigConfig, driver_units
 from rtctl.design import gains as gainfile
 from rtctl.design.certify import Certificate
 from rtctl.design.gains import GainFile
@@ -33,7 +32,9 @@ from rtctl.design.plant import polytope
 from rtctl.design.workflow import check_shape, estimator_for, format_judgement, judge
 from rtctl.errors import ExitStatus, RtctlError
 from rtctl.runtime.commands import LOOP_COMMANDS, CommandName
+from rtctl.runtime.commissioning import CommissioningStore, Record
 from rtctl.runtime.control import ControlServer
+from rtctl.runtime.devices import Devices
 from rtctl.runtime.gain_store import GainStore, StoredGain
 from rtctl.runtime.loop import ControlLoop
 from rtctl.runtime.realtime import RealtimeState, enter_realtime, freeze_heap, ordinary
@@ -41,23 +42,10 @@ from rtctl.runtime.supervisor import DESCRIPTIONS, Cause, Mode, Supervisor
 from rtctl.runtime.update import ActiveGains, Update
 from rtctl.telemetry.process import TelemetryProcess
 from rtctl.telemetry.ring import Ring, RingWriter
-from rtctl_drivers import cia402, cia406
 from rtctl_drivers.bus import open_bus
-from rtctl_drivers.canopen_ids import (
-    NMT_ID,
-    NMT_PRE_OPERATIONAL,
-    NMT_START,
-    SYNC_ID,
-    emcy_id,
-    heartbeat_id,
-    nmt_command,
-    sdo_tx_id,
-    tpdo1_id,
-)
-from rtctl_drivers.cia402 import Cia402Drive
-from rtctl_drivers.cia406 import Cia406Encoder
-from rtctl_drivers.device import SDO_TIMEOUT_S, DeviceWatch
-from rtctl_drivers.rig import CanRig, RigIds
+from rtctl_drivers.canopen_ids import SYNC_ID
+from rtctl_drivers.device import DeviceWatch
+from rtctl_drivers.units import Units
 
 log = logging.getLogger("rtctl")
 VERIFY_TIMEOUT_S = 120.0
@@ -84,6 +72,10 @@ class Daemon:
         self.state_dir = Path(state_dir or cfg.paths.state_dir)
         self.socket_path = Path(control_socket or cfg.paths.control_socket)
         self.store = GainStore(self.state_dir / "gains")
+        self.commissioning = CommissioningStore(self.state_dir / "commissioning")
+        self.commissioning_status = ""
+        self.arm_refusal = ""  # why arm is refused whatever the supervisor's mode, or ""
+        self.devices: Devices | None = None
         self.model = polytope(cfg.plant, cfg.platform)
         self.rate = cfg.control.rate_hz
         self.gains_file = gains_file
@@ -96,8 +88,6 @@ class Daemon:
         self.events: list[str] = []
         self._install_lock = threading.Lock()
         self._verifier: subprocess.Popen[str] | None = None
-        self._network: canopen.Network | None = None
-        self._loop_bus: can.BusABC | None = None
 
     # -- start-up --------------------------------------------------------------------------
     def start(self) -> None:
@@ -106,34 +96,10 @@ class Daemon:
         # touched.
         self.server = ControlServer(self.socket_path, self.handle).bind()
         stored = self._initial_gains()
-        b = self.cfg.bus
-        nodes = (b.drive_node_id, b.encoder_node_id)
-        self._network = canopen.Network(open_bus(b.interface, b.channel, [
-            *map(sdo_tx_id, nodes), *map(heartbeat_id, nodes), *map(emcy_id, nodes)]))
-        self._network.NOTIFIER_CYCLE = 0.1
-        self._network.connect()
-        # A slowed VM's simulated devices answer slowdown times later.
-        sdo_s = SDO_TIMEOUT_S * self.cfg.loop.slowdown
-        drive = Cia402Drive(self._network, b.drive_node_id, sdo_s,
-                            device_eds(self.cfg, self.cfg.drive, cia402.EDS))
-        encoder = Cia406Encoder(self._network, b.encoder_node_id, sdo_s,
-                                device_eds(self.cfg, self.cfg.encoder, cia406.EDS))
-        self._network.send_message(NMT_ID, nmt_command(NMT_PRE_OPERATIONAL))
-        c = self.cfg.control
-        drive.configure(drive_setup(self.cfg))
-        encoder.configure(encoder_setup(self.cfg))
-        tpdos = [tpdo1_id(b.drive_node_id), tpdo1_id(b.encoder_node_id)]
-        if self.cfg.loop.sync_source == "bcm":
-            if b.interface != "socketcan":
-                raise RtctlError("[loop] sync_source = 'bcm' needs the socketcan interface")
-            tpdos.append(SYNC_ID)
-        self._loop_bus = open_bus(b.interface, b.channel, tpdos)
+        self.devices = devices = Devices(self.cfg)
+        rig = devices.rig(self._units(devices))
+        b, c = self.cfg.bus, self.cfg.control
         period, slowdown = 1.0 / self.rate, self.cfg.loop.slowdown
-        rig = CanRig(self._loop_bus, RigIds(b.drive_node_id, b.encoder_node_id, b.master_node_id),
-                     driver_units(self.cfg.sensors, self.cfg.plant),
-                     max_lag=self.cfg.supervisor.stale_cycles,
-                     plant_now=lambda: time.monotonic() / slowdown,
-                     bcm=self.cfg.loop.sync_source == "bcm")
         update = Update(
             units=rig.units, period_s=period, gains=self._active(stored),
             supervisor=Supervisor(self.cfg.supervisor, period, c.torque_limit_Nm))
@@ -141,10 +107,11 @@ class Daemon:
             rig=rig, update=update, ring=RingWriter(self.ring), rate_hz=self.rate,
             heartbeat_ms=b.heartbeat_ms, read_budget_fraction=self.cfg.loop.read_budget_fraction,
             spin_us=self.cfg.loop.spin_us, lockstep=self.lockstep, slowdown=slowdown)
-        self.loop.watches = [DeviceWatch(drive.node, self.loop.now),
-                             DeviceWatch(encoder.node, self.loop.now)]
+        self.loop.sup.arm_refusal = self.arm_refusal
+        self.loop.watches = [DeviceWatch(devices.drive.node, self.loop.now),
+                             DeviceWatch(devices.encoder.node, self.loop.now)]
         self.loop.on_mode_change = self._on_mode_change
-        self._network.send_message(NMT_ID, nmt_command(NMT_START))
+        devices.start()
         if self.cfg.loop.sync_source == "bcm":
             self._bcm = open_bus(b.interface, b.channel, [])
             self._bcm.send_periodic(can.Message(arbitration_id=SYNC_ID, data=b"",
@@ -152,10 +119,55 @@ class Daemon:
                                     period * self.cfg.loop.slowdown)
         self.telemetry = self._start_telemetry()
         self.server.serve()
+        if self.arm_refusal:
+            self._event(f"arm refused until commissioned: {self.arm_refusal}",
+                        level=logging.WARNING, fields="event=commissioning state=missing")
         self._event(f"ready: drive node {b.drive_node_id} and encoder node "
                     f"{b.encoder_node_id} configured on {b.interface} {b.channel}; gains "
                     f"{self.loop.gains.id} at {self.rate:g} Hz; control socket "
                     f"{self.socket_path}")
+
+    def _units(self, devices: Devices) -> Units:
+        """Counts to SI: the commissioning record's when it is this rig's; else [sensors],
+        and then a config that requires a record cannot arm (`arm_refusal`)."""
+        cfg = self.cfg
+        try:
+            current = self.commissioning.current()
+        except RtctlError as exc:  # a damaged record is not this rig's: said, not fatal
+            current, problems = None, [str(exc)]
+        else:
+            problems = ["there is none"] if current is None else current[1].problems(
+                devices.seen, cfg)
+        if not problems:
+            version, record = current
+            self.commissioning_status = f"version {version}: {record.summary()}"
+            self._event(f"commissioning record {self.commissioning_status}",
+                        fields=f"event=commissioning state=used version={version}")
+            self._check_deadzone(record)
+            return record.units(cfg)
+        where = (f"commissioning record version {current[0]}" if current is not None
+                 else "commissioning record")
+        why = f"{where} in {self.commissioning.root}: " + "; ".join(problems)
+        if cfg.commissioning.required:
+            self.arm_refusal = (f"no commissioning record for the devices on the bus ({why}): "
+                                f"run `rtctl commission"
+                                + (f" --config {self.config_path}" if self.config_path else "")
+                                + "` with the daemon stopped")
+            self.commissioning_status = f"missing: {why}"
+        else:  # the loop will act on [sensors]: the drive's scaling must be theirs
+            devices.drive.check_scaling(cfg.sensors.cart_counts_per_rev)
+            self.commissioning_status = (f"not used ({why}); [sensors] as configured "
+                                         "([commissioning] required = false)")
+        return driver_units(cfg.sensors, cfg.plant)
+
+    def _check_deadzone(self, record: Record) -> None:
+        b = record.breakaway
+        if b is not None and b.deadzone_Nm > self.cfg.plant.deadzone_Nm:
+            self._event(f"the rig's breakaway torque {b.deadzone_Nm:.4f} N*m (commissioning) "
+                        f"exceeds [plant] deadzone_Nm = {self.cfg.plant.deadzone_Nm:g} N*m, the "
+                        "band the gains were certified for: set it in the config and design "
+                        "for it (`rtctl gains synth`)", level=logging.WARNING,
+                        fields="event=commissioning state=deadzone")
 
     def _start_telemetry(self) -> TelemetryProcess | None:
         t = self.cfg.telemetry
@@ -248,10 +260,8 @@ class Daemon:
             self.server.stop()
         if self.telemetry is not None:
             self.telemetry.stop()  # it reads the ring to the end before the ring goes
-        if self._network is not None:
-            self._network.disconnect()
-        if self._loop_bus is not None:
-            self._loop_bus.shutdown()
+        if self.devices is not None:
+            self.devices.close()
         if getattr(self, "_bcm", None) is not None:
             self._bcm.shutdown()
         self.ring.close()
@@ -288,6 +298,7 @@ class Daemon:
                 # a client that polls the mode once a second.
                 reply["loop"] = self.loop.stats.summary(request.get("percentiles", False))
                 reply["realtime"] = self.rt.summary()
+                reply["commissioning"] = self.commissioning_status
             return reply
         if cmd == "gains_list":
             cur = self.store.current()

@@ -117,6 +117,8 @@ class Supervisor:
         self.torque_limit_Nm = torque_limit_Nm
         self.mode = Mode.IDLE
         self.cause = Cause.NONE
+        # Set by the daemon at start-up: why this rig may not arm at all (not commissioned).
+        self.arm_refusal = ""
         self.target = cia402.DISABLED
         self.torque_Nm = 0.0
         self.saturated_cycles = 0
@@ -129,6 +131,8 @@ class Supervisor:
     # -- commands, at a cycle boundary -----------------------------------------------------
     def request(self, req: Request, s: Slots) -> tuple[bool, str]:
         if req == Request.ARM:
+            if self.arm_refusal:
+                return False, self.arm_refusal
             if self.mode != Mode.IDLE:
                 return False, f"cannot arm in {self.mode.name}: arm works from IDLE"
             self.mode = Mode.ARMED

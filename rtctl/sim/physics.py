@@ -14,9 +14,11 @@ from pathlib import Path
 import numpy as np
 
 from rtctl.config import ConfigError, PlantParams, PlatformMotion
-from rtctl.design.plant import nonlinear_derivative
+from rtctl.design.plant import STICK_MPS, force_per_torque, nonlinear_derivative
 
 FALLEN_RAD = math.pi / 2  # the stick lies on the cart
+# Met faster than this, an end stop is a crash; slower (homing), the cart just stops there.
+END_STOP_CRASH_MPS = 0.1
 State = tuple[float, float, float, float]
 
 
@@ -121,7 +123,10 @@ class Physics:
     x: np.ndarray
     t_s: float = 0.0
     substeps: int = 10
+    # Coulomb friction at the motor (N*m), which a breakaway torque must overcome.
+    friction_Nm: float = 0.0
     crashed: bool = False  # the cart hit an end stop
+    at_end_stop: bool = False  # the cart rests against one
     fallen: bool = False  # the stick fell over
     events: list[tuple[float, str]] = field(default_factory=list)
 
@@ -133,12 +138,13 @@ class Physics:
         for _ in range(self.substeps):
             x = self._rk4(x, t, h, tau)
             t += h
-            x = self._constrain(x, t)
+            x = self._constrain(x, t, tau)
         self.x, self.t_s = np.array(x), t
 
     def _f(self, x: State, t: float, tau: float) -> State:
         xdd, zdd = self.profile.accel(t)
-        d = nonlinear_derivative(self.plant, x, tau, xdd, zdd)
+        d = nonlinear_derivative(self.plant, x, tau, xdd, zdd,
+                                 self.friction_Nm * force_per_torque(self.plant))
         return (d[0], d[1], 0.0, 0.0) if self.fallen else d
 
     def _rk4(self, x: State, t: float, h: float, tau: float) -> State:
@@ -152,14 +158,22 @@ class Physics:
         return tuple(x[i] + (h / 6.0) * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i])
                      for i in range(4))
 
-    def _constrain(self, x: State, t: float) -> State:
+    def _constrain(self, x: State, t: float, tau: float) -> State:
         end = self.plant.track_half_length_m
         if abs(x[0]) >= end:
-            if not self.crashed:
+            if abs(x[1]) > END_STOP_CRASH_MPS and not self.crashed:
                 self.events.append((t, f"crash: cart hit the end stop at x_c = {x[0]:+.4f} m "
                                        f"({x[1]:+.3f} m/s)"))
-            self.crashed = True
+                self.crashed = True
+            elif not self.at_end_stop:
+                self.events.append((t, f"the cart met the end stop at x_c = {x[0]:+.4f} m "
+                                       f"({x[1]:+.3f} m/s)"))
+            self.at_end_stop = True
             x = (math.copysign(end, x[0]), 0.0, x[2], x[3])  # inelastic stop
+        else:
+            self.at_end_stop = False
+        if self.friction_Nm and abs(x[1]) < STICK_MPS and self._f(x, t, tau)[1] == 0.0:
+            x = (x[0], 0.0, x[2], x[3])  # come to rest: friction holds it
         if abs(x[2]) >= FALLEN_RAD and not self.fallen:
             self.fallen = True
             self.events.append((t, f"fallen: the stick fell over (theta = {x[2]:+.3f} rad)"))

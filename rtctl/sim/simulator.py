@@ -102,6 +102,7 @@ class Simulator:
             band=ActuatorBand(s.actuator_band, cfg.plant.deadzone_Nm),
             x=np.array(tuple(x0) if x0 is not None else s.x0, float),
             substeps=s.rk4_substeps,
+            friction_Nm=s.coulomb_friction_Nm,
         )
         self.scenario = sorted(scenario, key=lambda st: st.at_s)
         self.events: list[tuple[float, str]] = []
@@ -141,8 +142,9 @@ class Simulator:
         sn = self.cfg.sensors
         self.drive.od_node.object_dictionary[0x6076].default = sn.rated_torque_mNm
         self.drive.od_node.object_dictionary[0x608F][1].default = sn.cart_counts_per_rev
-        # Feed constant: one position unit (0x6064) per encoder increment.
-        self.drive.od_node.object_dictionary[0x6092][1].default = sn.cart_counts_per_rev
+        # Feed constant: by default one position unit (0x6064) per encoder increment.
+        feed = self.cfg.sim.feed_constant_counts_per_rev or sn.cart_counts_per_rev
+        self.drive.od_node.object_dictionary[0x6092][1].default = feed
         self.encoder.od_node.object_dictionary[0x6001].default = sn.stick_counts_per_rev
 
     # -- time ------------------------------------------------------------------------------
@@ -170,16 +172,30 @@ class Simulator:
         done = (self.now() - ch.ramp_start) / (ch.ramp_end - ch.ramp_start)
         return round(ch.ramp_counts * min(1.0, max(0.0, done)))
 
+    # The rig as built: [sensors] as the config has them, but for [sim]'s errors in them.
     def _cart_counts(self) -> int:
-        sn, p = self.cfg.sensors, self.cfg.plant
-        turns = self.physics.x[0] / p.ballscrew_pitch_m_per_rev
-        exact = sn.cart_sign * turns * self.drive.get(0x608F, 1) + sn.cart_zero_counts
-        return self._reading("drive", exact)
+        """0x6064: the ballscrew's turns in position units of the drive's feed constant."""
+        sn, p, s = self.cfg.sensors, self.cfg.plant, self.cfg.sim
+        turns = (self.physics.x[0] - s.cart_zero_offset_m) / p.ballscrew_pitch_m_per_rev
+        feed = self.drive.get(0x6092, 1) / self.drive.get(0x6092, 2)
+        return self._reading("drive", sn.cart_sign * turns * feed + sn.cart_zero_counts)
 
     def _stick_counts(self, counts_per_rev: int) -> int:
-        sn = self.cfg.sensors
-        exact = sn.stick_sign * self.physics.x[2] / (2 * math.pi) * counts_per_rev
-        return self._reading("encoder", exact + sn.stick_zero_counts)
+        sn, s = self.cfg.sensors, self.cfg.sim
+        sign = -sn.stick_sign if s.stick_sign_flipped else sn.stick_sign
+        exact = sign * self.physics.x[2] / (2 * math.pi) * counts_per_rev
+        return self._reading("encoder", exact + sn.stick_zero_counts + s.stick_zero_offset_counts)
+
+    def true_zero_counts(self) -> tuple[int, int]:
+        """What commissioning should find: 0x6064 with the cart at the track's centre, and
+        0x6004 with the stick upright (noise and faults aside)."""
+        with self.lock:
+            x, self.physics.x = self.physics.x, np.zeros(4)
+            noise, self.encoder_noise_counts = self.encoder_noise_counts, 0.0
+            try:
+                return self._cart_counts(), self._stick_counts(self.encoder.get(0x6001))
+            finally:
+                self.physics.x, self.encoder_noise_counts = x, noise
 
     # -- lifecycle -------------------------------------------------------------------------
     def start(self) -> Simulator:
@@ -378,6 +394,16 @@ class Simulator:
             ph.x[2:] = (theta_rad, 0.0)
         ph.fallen = ph.crashed = False
         self.held = True
+
+    def hold_stick(self, theta_rad: float) -> None:
+        """The lab's hand on the stick alone: held at theta_rad wherever the cart stands,
+        still, until the drive is next enabled (what `rtctl commission` asks an operator)."""
+        with self.lock:
+            ph = self.physics
+            ph.x = np.array([ph.x[0], 0.0, theta_rad, 0.0])
+            ph.fallen = False
+            self.held = True
+            self._event(f"stick held at {theta_rad:+.3f} rad")
 
     def _end(self, what: str) -> None:
         self._event(f"end {what}")

@@ -102,6 +102,36 @@ def test_cart_hitting_the_end_stop_is_a_crash_event():
     assert any("crash" in text for _, text in p.events)
 
 
+def test_an_end_stop_met_slowly_stops_the_cart_without_a_crash():
+    p = physics([0.149, 0.03, 0.0, 0.0])
+    for _ in range(100):
+        p.step(1e-3, 0.05)  # pressing on
+    assert not p.crashed and p.at_end_stop and p.x[0] == pytest.approx(0.15)
+    assert [text for _, text in p.events if "met the end stop" in text]
+
+
+def held_cart(tau_Nm: float, friction_Nm: float, seconds: float = 0.5) -> Physics:
+    """From rest, upright, on a still platform: nothing but the torque moves the cart."""
+    p = physics([0.0, 0.0, 0.0, 0.0], band="deadzone", substeps=4)
+    p.friction_Nm = friction_Nm
+    for _ in range(round(seconds / 1e-3)):
+        p.step(1e-3, tau_Nm)
+    return p
+
+
+def test_coulomb_friction_holds_the_cart_until_the_torque_exceeds_deadzone_plus_friction():
+    delta = PlantParams().deadzone_Nm
+    assert held_cart(delta + 0.049, 0.05).x[0] == 0.0  # stuck: not a creep
+    moving = held_cart(delta + 0.051, 0.05)
+    assert moving.x[0] > 0 and moving.x[1] > 0
+    # Once moving, it slows at the friction's rate and comes to rest, exactly.
+    p = physics([0.0, 0.05, 0.0, 0.0], substeps=4)
+    p.friction_Nm = 0.05
+    for _ in range(200):
+        p.step(1e-3, 0.0)
+    assert p.x[1] == 0.0 and 0 < p.x[0] < 0.002
+
+
 def test_a_falling_stick_is_reported():
     p = physics([0.0, 0.0, 0.05, 0.0])
     for _ in range(2000):

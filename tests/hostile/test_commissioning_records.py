@@ -1,0 +1,156 @@
+"""Hostile commissioning records: each refused with a RecordError that names the file and
+the field; hypothesis over mutations of a sealed record; and a daemon whose current record
+is damaged starts, refuses to arm, and names the file."""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import os
+from fractions import Fraction
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from rtctl.runtime import commissioning
+from rtctl.runtime.commissioning import (
+    Breakaway,
+    Cart,
+    CommissioningStore,
+    DeviceId,
+    Record,
+    RecordError,
+    Stick,
+)
+from rtctl_drivers.cia402 import Scaling
+
+RECORD = Record(
+    date="2026-12-16T23:00:00+00:00", rig="sim",
+    drive=DeviceId(1, (0, 0x402, 0x10000, 1)), encoder=DeviceId(2, (0, 0x406, 0x10000, 1)),
+    scaling=Scaling(Fraction(10000), Fraction(1), Fraction(5000)),
+    cart=Cart(1, -5000, 4e-6, 0.3, (-42500, 32500)),
+    stick=Stick(-1, 1234, 10000, 0.0, 0), breakaway=Breakaway(0.0777, 0.0764))
+DOC = json.loads(RECORD.dumps())
+
+
+def sealed(doc: dict) -> str:
+    """The document with its hash made right: what is refused is then the content."""
+    doc = {k: v for k, v in doc.items() if k != "sha256"}
+    body = json.dumps(doc, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return json.dumps({**doc, "sha256": hashlib.sha256(body.encode()).hexdigest()})
+
+
+def refusal(text: str) -> str:
+    with pytest.raises(RecordError) as err:
+        commissioning.parse(text, "rec.json")
+    assert str(err.value).startswith("rec.json: "), err.value
+    return str(err.value)
+
+
+def test_a_record_reads_back_as_written():
+    assert commissioning.parse(RECORD.dumps(), "rec.json") == RECORD
+
+
+@pytest.mark.parametrize("text, says", [
+    ("", "not valid JSON"),
+    ("[" * 10_000, "not valid JSON"),
+    ('{"schema": NaN}', "NaN is not a number a record holds"),
+    ("[]", "document: must be a JSON object"),
+    (" " * (1 << 15), "over 16384 bytes"),
+], ids=["empty", "deep", "nan", "array", "huge"])
+def test_text_that_is_no_record_is_refused(text, says):
+    assert says in refusal(text)
+
+
+@pytest.mark.parametrize("path, value, says", [
+    (("schema",), "rtctl.gains/1", "schema: 'rtctl.gains/1', not 'rtctl.commissioning/1'"),
+    (("cart", "sign"), 0, "cart.sign: must be +1 or -1, not 0"),
+    (("cart", "sign"), True, "cart.sign: must be +1 or -1, not True"),
+    (("stick", "zero_counts"), 1.5, "stick.zero_counts: must be an integer"),
+    (("cart", "m_per_count"), -1.0, "cart.m_per_count: must be a finite number in [0, 1e6)"),
+    (("cart", "end_stops_counts"), [1], "cart.end_stops_counts: must be [counts, counts]"),
+    (("devices", "drive", "identity"), [1, 2], "devices.drive.identity: must be 3 or 4"),
+    (("devices", "drive", "node_id"), 128, "devices.drive.node_id: must be an integer in 1..127"),
+    (("drive_scaling", "feed"), [5000, 0], "drive_scaling.feed: must be an integer in 1.."),
+    (("breakaway",), {"positive_Nm": 1.0}, "breakaway: keys ['positive_Nm']; a record has"),
+    (("rig",), "x" * 101, "rig: must be a string of at most 100 characters"),
+])
+def test_a_bad_field_is_refused_by_name(path, value, says):
+    doc = copy.deepcopy(DOC)
+    node = doc
+    for key in path[:-1]:
+        node = node[key]
+    node[path[-1]] = value
+    assert says in refusal(sealed(doc))
+
+
+def test_a_record_edited_by_hand_is_refused_by_its_hash():
+    doc = copy.deepcopy(DOC)
+    doc["cart"]["zero_counts"] = 0
+    assert "sha256: does not match the content (edited by hand?)" in refusal(json.dumps(doc))
+
+
+def test_a_fifo_or_a_device_is_refused_without_hanging(tmp_path):
+    fifo = tmp_path / "rec.json"
+    os.mkfifo(fifo)
+    with pytest.raises(RecordError, match="not a regular file: a FIFO"):
+        commissioning.load(fifo)
+    with pytest.raises(RecordError, match="not a regular file: a character device"):
+        commissioning.load("/dev/zero")
+
+
+def leaves(doc, path=()):
+    if isinstance(doc, dict):
+        for k, v in doc.items():
+            yield from leaves(v, (*path, k))
+    elif isinstance(doc, list):
+        for i, v in enumerate(doc):
+            yield from leaves(v, (*path, i))
+    else:
+        yield path
+
+
+LEAVES = [p for p in leaves(DOC) if p != ("sha256",)]
+JSON_VALUES = st.recursive(
+    st.none() | st.booleans() | st.integers(-(1 << 70), 1 << 70)
+    | st.floats(allow_nan=False) | st.text(max_size=20),
+    lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=5), inner,
+                                                                  max_size=3),
+    max_leaves=5)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.tuples(st.sampled_from(LEAVES), JSON_VALUES), min_size=1, max_size=3))
+def test_a_mutated_record_reads_as_a_record_or_is_refused_by_field(mutations):
+    doc = copy.deepcopy(DOC)
+    for path, value in mutations:
+        node = doc
+        for key in path[:-1]:
+            node = node[key]
+        node[path[-1]] = value
+    try:
+        text = sealed(doc)
+    except (ValueError, OverflowError):  # inf: not JSON the record can hold
+        return
+    try:
+        record = commissioning.parse(text, "rec.json")
+    except RecordError as exc:
+        assert str(exc).startswith("rec.json: ")
+        return
+    assert isinstance(record, Record)
+    assert record.cart is None or record.cart.sign in (-1, 1)
+
+
+def test_a_damaged_current_record_leaves_the_daemon_up_and_arm_refused(rig_factory, tmp_path):
+    store = CommissioningStore(tmp_path / "state" / "commissioning")
+    version = store.add(RECORD)
+    path = store.path_of(version)
+    path.write_text(path.read_text().replace('"zero_counts": -5000', '"zero_counts": 0'))
+    rig = rig_factory(commissioning={"required": True})
+    reply = rig.request("arm")
+    assert not reply["ok"]
+    assert f"{path}: sha256: does not match the content" in reply["error"]
+    assert "run `rtctl commission" in reply["error"]
+    assert path.read_text().count('"zero_counts": 0') == 1  # the store is as it was

@@ -1,0 +1,186 @@
+"""`rtctl commission` against a simulated rig that is wrong the way a real one is: the stick
+encoder counting the other way, both zeros off (the cart's by 20 mm), Coulomb friction of
+0.05 N*m, and a drive whose 0x6064 counts its own feed constant. It must find each value;
+the daemon then balances the paper's scenario with them, and without them refuses to arm."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import shutil
+import socket
+
+import can
+import numpy as np
+import pytest
+
+from rtctl.apps.cli import main
+from rtctl.apps.commission import Ask, CommissionError, commission
+from rtctl.config import load_config
+from rtctl.runtime.commissioning import CommissioningStore
+from rtctl.runtime.daemon import Daemon
+from rtctl.runtime.devices import Devices
+from rtctl.runtime.supervisor import Mode
+from rtctl.sim.simulator import Simulator
+
+from ..conftest import PAPER_GAINS, ROOT
+from .rig import sim_config
+
+WRONG_CONFIG = ROOT / "configs" / "sim-wrong.toml"
+WRONG = {k: getattr(load_config(WRONG_CONFIG).sim, k) for k in (
+    "stick_sign_flipped", "stick_zero_offset_counts", "cart_zero_offset_m",
+    "coulomb_friction_Nm", "feed_constant_counts_per_rev")}
+
+
+@pytest.fixture(scope="module")
+def commissioned(tmp_path_factory):
+    """`rtctl commission` run once on the wrong rig: its state dir and what it printed."""
+    state = tmp_path_factory.mktemp("commission") / "state"
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        status = main(["commission", "--config", str(WRONG_CONFIG), "--state-dir", str(state),
+                       "--embedded-sim"])
+    print(out.getvalue())
+    assert status == 0, out.getvalue()
+    return state, out.getvalue()
+
+
+def truth(channel):
+    """What the wrong rig really is: 0x6064 at the track's centre, 0x6004 upright."""
+    sim = Simulator(sim_config(channel, sim=WRONG), can.Bus(interface="virtual",
+                                                           channel=channel), lockstep=True)
+    return sim.true_zero_counts()
+
+
+def test_commission_finds_the_zeros_within_a_count_and_both_signs(commissioned, channel):
+    state, said = commissioned
+    _, record = CommissioningStore(state / "commissioning").current()
+    cart_zero, stick_zero = truth(channel)
+    assert abs(record.cart.zero_counts - cart_zero) <= 1, (record.cart, cart_zero)
+    assert abs(record.stick.zero_counts - stick_zero) <= 1, (record.stick, stick_zero)
+    assert cart_zero == -5000 and stick_zero == 1234  # 20 mm at 4 um per count; the offset
+    assert record.stick.sign == -1 and record.cart.sign == +1
+    assert record.cart.m_per_count == pytest.approx(0.02 / 5000)  # pitch / feed constant
+    assert record.cart.travel_m == pytest.approx(0.30, abs=1e-3)
+    assert record.missing() == []
+    assert "wrote commissioning record version 1" in said
+    assert "[sensors] stick_sign = +1, but the record's is -1" in said
+
+
+def test_commission_measures_the_breakaway_within_20_percent_both_ways(commissioned):
+    state, said = commissioned
+    _, record = CommissioningStore(state / "commissioning").current()
+    true_Nm = 0.0228 + 0.05  # the deadzone of [plant] and the Coulomb friction
+    for measured in (record.breakaway.positive_Nm, record.breakaway.negative_Nm):
+        assert abs(measured - true_Nm) <= 0.2 * true_Nm, (record.breakaway, true_Nm)
+    assert f"set `deadzone_Nm = {record.breakaway.deadzone_Nm:.4f}` in [plant]" in said
+
+
+def test_after_commissioning_the_paper_scenario_balances(commissioned, rig_factory, tmp_path):
+    shutil.copytree(commissioned[0], tmp_path / "state", symlinks=True)
+    rig = rig_factory(sim=WRONG, commissioning={"required": True})
+    assert "version 1" in rig.daemon.commissioning_status
+    reply = rig.request("arm")
+    assert reply["ok"], reply
+    records = rig.run(20_000)
+    released = rig.truth()[rig.truth()[:, 0] > 0]
+    assert not rig.sim.crashed and not rig.sim.fallen, rig.sim.events
+    assert np.max(np.abs(released[:, 1])) < 0.13  # inside the soft limit, in true metres
+    assert (records["mode"][-15_000:] == Mode.RUNNING).all()
+    # The loop's x_c is the true one: the record's zero and scaling, not [sensors]'.
+    assert abs(records["x_c_m"][-1] - released[-1, 1]) < 1e-4
+
+
+def test_without_commissioning_arm_is_refused_saying_what_to_run(rig_factory):
+    rig = rig_factory(sim=WRONG, commissioning={"required": True})
+    reply = rig.request("arm")
+    assert not reply["ok"]
+    assert "no commissioning record for the devices on the bus" in reply["error"]
+    assert "there is none" in reply["error"] and "run `rtctl commission" in reply["error"]
+    assert rig.loop.sup.mode == Mode.IDLE
+
+
+def test_a_record_of_another_drive_is_not_taken(commissioned, channel, tmp_path):
+    """The same model with another serial number: the record is not this rig's."""
+    shutil.copytree(commissioned[0], tmp_path / "state", symlinks=True)
+    cfg = sim_config(channel, sim=WRONG, commissioning={"required": True})
+    sim = Simulator(cfg, can.Bus(interface="virtual", channel=channel), lockstep=True)
+    sim.drive.od_node.object_dictionary[0x1018][4].default = 0x2A
+    sim.start()
+    daemon = Daemon(cfg, gains_file=PAPER_GAINS, lockstep=True, state_dir=tmp_path / "state",
+                    control_socket=tmp_path / "c.sock", realtime=False)
+    try:
+        daemon.start()
+        refusal = daemon.arm_refusal
+    finally:
+        daemon.close()
+        sim.stop()
+    assert "serial number 0x00000001; the bus has node 1" in refusal, refusal
+    assert "serial number 0x0000002A" in refusal
+
+
+class Hand:
+    """An operator who holds the stick as told, with the encoder's noise on."""
+
+    def __init__(self, sim):
+        self.sim = sim
+
+    def ask(self, what, text):
+        if what == Ask.HOLD_UPRIGHT:
+            self.sim.hold_stick(0.0)
+        elif what == Ask.TILT_POSITIVE:
+            self.sim.hold_stick(0.01)  # less than [commissioning] stick_tilt_rad
+
+
+def run_steps(channel, steps, commissioning_cfg=None, **sim):
+    """`commission` through its API on a simulated rig; its outcome."""
+    cfg = sim_config(channel, sim={**WRONG, **sim})
+    rig_sim = Simulator(cfg, can.Bus(interface="virtual", channel=channel), lockstep=True)
+    rig_sim.start()
+    cfg = commissioning_cfg(cfg) if commissioning_cfg else cfg
+    devices = Devices(cfg, torque_limit_Nm=cfg.commissioning.torque_limit_Nm)
+    try:
+        return commission(cfg, devices, Hand(rig_sim), None, steps, lockstep=True,
+                          say=lambda _t: None)
+    finally:
+        devices.close()
+        rig_sim.stop()
+
+
+def test_a_stick_that_is_not_held_still_is_refused_with_the_span(channel):
+    outcome = run_steps(channel, ("stick",), encoder_noise_counts=5.0)
+    assert isinstance(outcome.failure, CommissionError) and outcome.done == []
+    assert "held upright, more than [commissioning] stick_steady_counts = 10" in str(
+        outcome.failure)
+    assert outcome.record.stick is None
+
+
+def test_a_tilt_too_small_to_tell_the_sign_is_refused(channel):
+    outcome = run_steps(channel, ("stick",))
+    assert "tilt it at least [commissioning] stick_tilt_rad = 0.05 rad" in str(outcome.failure)
+
+
+def test_a_config_whose_track_exceeds_the_travel_is_refused(channel):
+    def longer_track(cfg):
+        return dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant,
+                                                                  track_half_length_m=0.16))
+    outcome = run_steps(channel, ("home",), longer_track)
+    assert "the usable travel between the end stops is 0.3000 m, less than the config's track" \
+        in str(outcome.failure), outcome.failure
+    assert outcome.record.cart is None
+
+
+def test_commission_refuses_while_the_daemon_answers(tmp_path, capsys):
+    path = tmp_path / "control.sock"
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    listener.bind(str(path))
+    listener.listen()
+    try:
+        status = main(["commission", "home", "--config", str(ROOT / "configs/sim.toml"),
+                       "--socket", str(path), "--state-dir", str(tmp_path / "state")])
+    finally:
+        listener.close()
+    assert status == 1
+    assert f"the daemon answers at {path}: stop it first" in capsys.readouterr().err
+    assert not (tmp_path / "state").exists()
