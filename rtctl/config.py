@@ -67,11 +67,53 @@ class PlantParams:
     gravity_mps2: float = 9.8
     track_half_length_m: float = 0.15
     deadzone_Nm: float = 0.0228
+    # Friction at the cart, beyond the paper: `rtctl identify` measures both. Coulomb
+    # friction widens the actuator band (as torque, with the deadzone); viscous damps A.
+    coulomb_friction_N: float = 0.0
+    viscous_friction_N_per_mps: float = 0.0
 
     def __post_init__(self) -> None:
-        _require_positive(self, "plant")
+        _require_positive(self, "plant", may_be_zero=FRICTIONS)
         if not self.ballscrew_efficiency <= 1.0:
             raise ConfigError("[plant] ballscrew_efficiency must be in (0, 1]")
+
+
+FRICTIONS = ("coulomb_friction_N", "viscous_friction_N_per_mps")
+# The [plant] keys whose uncertainty a design can take over, as [low, high] intervals: all
+# that shape A, B_u or the actuator band (pitch, gravity and track are known exactly).
+INTERVAL_KEYS = ("cart_mass_kg", "stick_mass_kg", "stick_half_length_m",
+                 "ballscrew_efficiency", "deadzone_Nm", *FRICTIONS)
+
+
+@dataclass(frozen=True)
+class PlantIntervals:
+    """[plant_intervals]: what the rig's parameters may be, [low, high] in the units of the
+    [plant] key of the same name (`rtctl identify` writes its 95 % intervals here). The
+    design's polytope takes every corner; a key left out is known exactly."""
+
+    cart_mass_kg: tuple[float, ...] = ()
+    stick_mass_kg: tuple[float, ...] = ()
+    stick_half_length_m: tuple[float, ...] = ()
+    ballscrew_efficiency: tuple[float, ...] = ()
+    deadzone_Nm: tuple[float, ...] = ()
+    coulomb_friction_N: tuple[float, ...] = ()
+    viscous_friction_N_per_mps: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        for name in INTERVAL_KEYS:
+            iv = getattr(self, name)
+            if iv and not (len(iv) == 2 and iv[0] <= iv[1]):
+                raise ConfigError(f"[plant_intervals] {name} must be [low, high] with low <= "
+                                  f"high, got {list(iv)}")
+            if iv and (iv[0] < 0 or (iv[0] == 0 and name not in FRICTIONS)):
+                raise ConfigError(f"[plant_intervals] {name} = {list(iv)}: must be above 0"
+                                  + (" (or 0, for a friction)" if name in FRICTIONS else ""))
+        if self.ballscrew_efficiency and self.ballscrew_efficiency[1] > 1.0:
+            raise ConfigError("[plant_intervals] ballscrew_efficiency must lie in (0, 1]")
+
+    def given(self) -> dict[str, tuple[float, float]]:
+        """The intervals the file gives, by [plant] key."""
+        return {n: (iv[0], iv[1]) for n in INTERVAL_KEYS if (iv := getattr(self, n))}
 
 
 @dataclass(frozen=True)
@@ -403,8 +445,20 @@ class SimParams:
     cart_zero_offset_m: float = 0.0
     coulomb_friction_Nm: float = 0.0
     feed_constant_counts_per_rev: int = 0
+    # A plant other than [plant] says, for `rtctl identify` to find out: its masses and
+    # deadzone times these, and viscous friction at the cart.
+    cart_mass_scale: float = 1.0
+    stick_mass_scale: float = 1.0
+    deadzone_scale: float = 1.0
+    viscous_friction_N_per_mps: float = 0.0
 
     def __post_init__(self) -> None:
+        for name in ("cart_mass_scale", "stick_mass_scale", "deadzone_scale"):
+            if not 0.1 <= getattr(self, name) <= 10:
+                raise ConfigError(f"[sim] {name} must be in 0.1..10, got {getattr(self, name)}")
+        if not 0 <= self.viscous_friction_N_per_mps <= 1000:
+            raise ConfigError("[sim] viscous_friction_N_per_mps must be in 0..1000 N/(m/s), got "
+                              f"{self.viscous_friction_N_per_mps:g}")
         if self.rk4_substeps < 1:
             raise ConfigError("[sim] rk4_substeps must be >= 1")
         if len(self.x0) != 4:
@@ -426,6 +480,7 @@ class SimParams:
 class RigConfig:
     rig: RigInfo = field(default_factory=RigInfo)
     plant: PlantParams = field(default_factory=PlantParams)
+    plant_intervals: PlantIntervals = field(default_factory=PlantIntervals)
     platform: PlatformMotion = field(default_factory=PlatformMotion)
     control: ControlParams = field(default_factory=ControlParams)
     design: DesignParams = field(default_factory=DesignParams)
@@ -453,7 +508,8 @@ _UNITS = sorted({"_m": "m", "_s": "s", "_ms": "ms", "_us": "us", "_hz": "Hz", "_
                  "_radps": "rad/s", "_mb": "MiB", "_kb": "KiB", "_m_per_rev": "m/rev",
                  "_counts": "counts", "_counts_per_rev": "counts/rev",
                  "_Nm_per_radps": "N*m/(rad/s)",
-                 "_Nm_per_s": "N*m/s"}.items(), key=lambda kv: -len(kv[0]))
+                 "_Nm_per_s": "N*m/s", "_N": "N", "_N_per_mps": "N/(m/s)"}.items(),
+               key=lambda kv: -len(kv[0]))
 
 
 def _with_unit(table: str, key: str, value: Any) -> str:
@@ -462,12 +518,16 @@ def _with_unit(table: str, key: str, value: Any) -> str:
     return f"[{table}] {key} = {shown}" + (f" {unit}" if unit else "")
 
 
-def _require_positive(obj: Any, table: str) -> None:
+def _require_positive(obj: Any, table: str, may_be_zero: tuple[str, ...] = ()) -> None:
     for f in dataclasses.fields(obj):
         value = getattr(obj, f.name)
         if isinstance(value, bool) or not isinstance(value, int | float):
             continue
-        if not (math.isfinite(value) and value > 0):
+        if f.name in may_be_zero:
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"[{table}] {f.name} must be a finite number >= 0, got "
+                                  f"{value}")
+        elif not (math.isfinite(value) and value > 0):
             raise ConfigError(f"[{table}] {f.name} must be a finite number > 0, got {value}")
 
 
@@ -558,6 +618,12 @@ def check_config(cfg: RigConfig) -> list[str]:
         problems.append(f"[supervisor] hard_track_m = {sup.hard_track_m:g} m is beyond the end "
                         f"of the track, [plant] track_half_length_m = "
                         f"{plant.track_half_length_m:g} m (soft < hard <= track half-length)")
+    for name, (low, high) in cfg.plant_intervals.given().items():
+        value = getattr(plant, name)
+        if not low <= value <= high:
+            problems.append(f"[plant] {name} = {value:g} lies outside [plant_intervals] {name} "
+                            f"= [{low:g}, {high:g}]: the interval must hold the value designed "
+                            "for")
     # Beyond horizontal the stick lies on the cart: the model and the limit mean nothing.
     if sup.stick_angle_rad >= math.pi / 2:
         problems.append(f"[supervisor] stick_angle_rad = {sup.stick_angle_rad:g} rad must be "

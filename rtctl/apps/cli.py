@@ -83,9 +83,10 @@ def _add_config(p: argparse.ArgumentParser) -> None:
 
 def cmd_gains_synth(args: argparse.Namespace) -> int:
     from rtctl.design import gains
-    from rtctl.design.plant import polytope
+    from rtctl.design.plant import rig_polytope
     from rtctl.design.workflow import (
         checks_record,
+        describe_polytope,
         design_estimator,
         design_record,
         encoder_counts,
@@ -95,7 +96,7 @@ def cmd_gains_synth(args: argparse.Namespace) -> int:
     )
 
     cfg = load_config(args.config)
-    model = polytope(cfg.plant, cfg.platform)
+    model = rig_polytope(cfg)
     synth = load_synth()
     weights = args.weights or [cfg.design.weight_tau_inv, cfg.design.weight_Y]
     opts = synth.SynthOptions(
@@ -103,6 +104,7 @@ def cmd_gains_synth(args: argparse.Namespace) -> int:
         weight_tau_inv=weights[0], weight_Y=weights[1], track=not args.no_track,
         torque_limit_Nm=args.torque_limit, margin=cfg.design.lmi_margin, solver=args.solver,
     )
+    print(describe_polytope(cfg, model))
     if args.free_disturbance:
         d = synth.synthesize_free_disturbance(model, opts)
         w = ", ".join(f"[{lo:.4g}, {hi:.4g}]" for lo, hi in zip(d.w_lower, d.w_upper, strict=True))
@@ -145,11 +147,11 @@ def cmd_gains_verify(args: argparse.Namespace) -> int:
 
     from rtctl.design import gains
     from rtctl.design.gain_text import read_stream
-    from rtctl.design.plant import polytope
+    from rtctl.design.plant import rig_polytope
     from rtctl.design.workflow import encoder_counts, estimator_for, format_judgement, judge
 
     cfg = load_config(args.config)
-    model = polytope(cfg.plant, cfg.platform)
+    model = rig_polytope(cfg)
     source = str(args.file)
     gain = (gains.parse(read_stream(sys.stdin.buffer), "<stdin>") if source == "-"
             else gains.load(args.file))
@@ -174,11 +176,11 @@ def cmd_gains_verify(args: argparse.Namespace) -> int:
 
 def cmd_gains_estimator(args: argparse.Namespace) -> int:
     from rtctl.design import gains
-    from rtctl.design.plant import polytope
+    from rtctl.design.plant import rig_polytope
     from rtctl.design.workflow import format_judgement, with_estimator
 
     cfg = load_config(args.config)
-    model = polytope(cfg.plant, cfg.platform)
+    model = rig_polytope(cfg)
     new, j = with_estimator(cfg, model, gains.load(args.file), args.estimator, args.name)
     print(f"estimator: {new.estimator.describe()}")
     print(format_judgement(j))
@@ -269,12 +271,12 @@ def cmd_gains_install(args: argparse.Namespace) -> int:
 def install_offline(args: argparse.Namespace) -> int:
     """Provisioning a stopped rig: verify here, write the store directly."""
     from rtctl.design import gains
-    from rtctl.design.plant import polytope
+    from rtctl.design.plant import rig_polytope
     from rtctl.design.workflow import estimator_for, format_judgement, judge
     from rtctl.runtime.gain_store import GainStore
 
     cfg = load_config(args.config)
-    model = polytope(cfg.plant, cfg.platform)
+    model = rig_polytope(cfg)
     gain = gains.load(args.file)
     j = judge(model, gain, cfg.control.rate_hz, cfg.control.torque_limit_Nm,
               cfg.design.check_tol, with_margin=False, est=estimator_for(gain, cfg))
@@ -312,6 +314,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     from rtctl.runtime.service import run_daemon
 
     return run_daemon(args)
+
+
+def cmd_identify(args: argparse.Namespace) -> int:
+    from rtctl.apps.identify import run
+
+    return run(args)
 
 
 def cmd_commission(args: argparse.Namespace) -> int:
@@ -521,6 +529,49 @@ def build_parser() -> argparse.ArgumentParser:
                     help="against the simulated rig in this process, in lockstep ([sim] says "
                          "how it is wrong); its hand holds and tilts the stick")
     co.set_defaults(func=cmd_commission)
+
+    idf = sub.add_parser(
+        "identify", help="the rig's masses, length, deadzone and friction from recordings",
+        description="Fits eqs. (21)-(22) to the recorded encoder positions and the drive's "
+                    "torque 0x6077 (the RUNNING stretches of each RUN.mcap, the platform "
+                    "still): cart mass, stick mass and half-length, deadzone, Coulomb and "
+                    "viscous friction, and the torque's delay. Torque and motion give the "
+                    "masses only relative to the ballscrew's force per torque, so [plant] "
+                    "ballscrew_efficiency is held unless --cart-mass-kg gives a weighed cart. "
+                    "Prints each estimate with its +/-3 sigma interval and the fit's "
+                    "residuals, writes a config with the estimates in [plant] and the "
+                    "intervals in [plant_intervals] (which `rtctl gains synth --config` "
+                    "designs over), and a PNG of the measured state against the model's. "
+                    "Recordings too short, or without excitation, are refused with what is "
+                    "missing. --excite asks the running daemon for a PRBS torque bounded by "
+                    "what its gains' certificate leaves; --round-trip does record, identify, "
+                    "synth, verify and balance on the embedded simulator.")
+    idf.add_argument("recordings", nargs="*", type=Path, metavar="RUN.mcap",
+                     help="recordings of balancing runs (rtctl run records every run)")
+    _add_config(idf)
+    idf.add_argument("-o", "--output", type=Path, metavar="F.toml",
+                     help="the config to write (default: identified.toml)")
+    idf.add_argument("--plot", type=Path, metavar="F.png",
+                     help="the plot to write (default: the output's name, .png)")
+    idf.add_argument("--no-plot", action="store_true", help="write no plot")
+    idf.add_argument("--cart-mass-kg", type=_positive("kg"), metavar="KG",
+                     help="the cart as weighed: the efficiency is then fitted instead")
+    idf.add_argument("--excite", action="store_true",
+                     help="ask the running daemon (--socket) for a PRBS torque while it "
+                          "balances, for --seconds, and say where it is recorded")
+    idf.add_argument("--amplitude-Nm", type=_positive("N*m"), metavar="NM",
+                     help="with --excite: the PRBS amplitude (default: 0.8 of what the "
+                          "running gains allow; more is refused)")
+    idf.add_argument("--seconds", type=_positive("s"), metavar="S",
+                     help="with --excite or --round-trip: how long to excite (default 60 s)")
+    _add_socket(idf)
+    idf.add_argument("--round-trip", action="store_true",
+                     help="on the embedded simulator: record, identify, synth, verify, "
+                          "balance (--config: configs/sim-identify.toml)")
+    idf.add_argument("--out-dir", type=Path, metavar="DIR",
+                     help="with --round-trip: where its files go (default: "
+                          "./identify-round-trip)")
+    idf.set_defaults(func=cmd_identify)
 
     w = sub.add_parser(
         "watch", help="live view of every rig (or some) over Zenoh: one row per rig",

@@ -50,6 +50,9 @@ class Summary:
     fallen: bool
     final_mode: str
     loop: dict
+    tau_inv: float = 0.0  # the gains' ultimate bound
+    recording: str = ""  # the MCAP file, if recorded
+    excitation: dict | None = None  # the loop's excitation status at the end, if one ran
 
     @property
     def balanced(self) -> bool:
@@ -73,6 +76,10 @@ class Summary:
             f"crossed into the next cycle {lp['replies_crossed']}, discarded "
             f"{lp['replies_discarded']}",
         ]
+        if self.excitation:
+            e = self.excitation
+            out.append(f"excitation: +/-{e['amplitude_Nm']:.4f} N*m PRBS, {e['done_cycles']} of "
+                       f"{e['cycles']} cycles, {e['ended'] or 'still running'}")
         for name in ("wake_error_us", "sync_to_tpdo_us", "compute_us", "send_us"):
             p = lp.get(name) or {}
             if p:
@@ -108,7 +115,7 @@ def summarize(sim: Simulator, loop: ControlLoop, daemon_events: list[str],
         torque_rms_Nm=float(np.sqrt(np.mean(torque**2))),
         faults=[e for e in daemon_events if "-> FAULT" in e],
         crashed=sim.crashed, fallen=sim.fallen, final_mode=loop.sup.mode.name,
-        loop=loop.stats.summary(),
+        loop=loop.stats.summary(), tau_inv=tau_inv,
     )
 
 
@@ -124,14 +131,18 @@ def run_demo(seconds: float, gains: Path | None, realtime: bool, quiet: bool = F
 
 def balance(seconds: float, gains: Path | None, lockstep: bool = True, quiet: bool = False,
             encoder_noise_counts: float = 0.0, record: bool = True,
-            silent: bool = False) -> Summary:
+            silent: bool = False, config: Path = SIM_CONFIG, record_dir: Path | None = None,
+            excite: dict | None = None, sim_changes: dict | None = None) -> Summary:
     """One run of the paper's scenario on the embedded simulator: a live status line unless
-    `quiet`, a summary unless `silent`; recorded to ./recordings if `record`."""
-    cfg = load_config(SIM_CONFIG)
+    `quiet`, a summary unless `silent`; recorded to `record_dir` (./recordings) if `record`;
+    `excite`: an excitation request (the control socket's "excite") from the first cycle;
+    `sim_changes`: [sim] keys other than the config's."""
+    cfg = load_config(config)
     channel = f"rtctl-demo-{os.getpid()}-{threading.get_ident()}"
     cfg = dataclasses.replace(
         cfg, bus=dataclasses.replace(cfg.bus, interface="virtual", channel=channel),
-        sim=dataclasses.replace(cfg.sim, encoder_noise_counts=encoder_noise_counts))
+        sim=dataclasses.replace(cfg.sim, encoder_noise_counts=encoder_noise_counts,
+                                **(sim_changes or {})))
     rate = cfg.control.rate_hz
     cycles = round(seconds * rate)
     # Real time: the simulator's own thread only keeps the devices' timers (10 ms); the
@@ -141,8 +152,8 @@ def balance(seconds: float, gains: Path | None, lockstep: bool = True, quiet: bo
     work = Path(tempfile.mkdtemp(prefix="rtctl-demo-"))
     # The recording outlives the demo: in the current directory's recordings/.
     cfg = dataclasses.replace(cfg, telemetry=dataclasses.replace(
-        cfg.telemetry, record_dir=str(Path.cwd() / "recordings"), record=record))
-    daemon = Daemon(cfg, config_path=SIM_CONFIG, gains_file=gains or DEMO_GAINS,
+        cfg.telemetry, record_dir=str(record_dir or Path.cwd() / "recordings"), record=record))
+    daemon = Daemon(cfg, config_path=config, gains_file=gains or DEMO_GAINS,
                     lockstep=lockstep, state_dir=work / "state",
                     control_socket=work / "control.sock", realtime=True,
                     telemetry_log_level="WARNING")
@@ -162,6 +173,9 @@ def balance(seconds: float, gains: Path | None, lockstep: bool = True, quiet: bo
         # Armed at the first cycle, not whenever this thread gets there: in lockstep the
         # release, and so the whole run, is then the same every time.
         arm = loop.submit(CommandName.ARM, timeout=10)
+        if excite is not None:
+            loop.submit(CommandName.START_EXCITATION, timeout=10,
+                        excitation=daemon.excitation(excite))
         runner = threading.Thread(target=daemon.run, args=(stop, cycles + 400), daemon=True)
         runner.start()
         say("arm: " + arm.wait(10).get("message", "refused"))
@@ -181,10 +195,13 @@ def balance(seconds: float, gains: Path | None, lockstep: bool = True, quiet: bo
             print()
         got = records.read()
         summary = summarize(sim, loop, daemon.events, got[got["mode"] == int(Mode.RUNNING)])
+        if loop.update.excitation is not None:
+            summary.excitation = loop.update.excitation.status()
         say("\n".join(summary.lines(loop.gains.tau_inv)))
         say(f"realtime: {daemon.rt.summary()}")
         if daemon.telemetry is not None and daemon.telemetry.recording:
-            say(f"recording: {daemon.telemetry.recording} (rtctl plot / rtctl record info)")
+            summary.recording = str(daemon.telemetry.recording)
+            say(f"recording: {summary.recording} (rtctl plot / rtctl record info)")
         ok = summary.balanced and summary.seconds >= 0.95 * seconds
         say("BALANCED" if ok else "NOT BALANCED")
         return summary

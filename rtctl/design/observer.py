@@ -24,8 +24,8 @@ def nominal_model(model: Polytope, rate_hz: float) -> tuple[np.ndarray, np.ndarr
     """(Ad, Bd, Bwd) of the polytope's centre at a loop rate: torque and disturbance in."""
     A = model.A.mean(axis=0)
     T = 1.0 / rate_hz
-    Ad, Bd = discretize(A, model.Bu[0], T)
-    _, Bwd = discretize(A, model.Bw[0], T)
+    Ad, Bd = discretize(A, model.Bu.mean(axis=0), T)
+    _, Bwd = discretize(A, model.Bw.mean(axis=0), T)
     return Ad, Bd, Bwd
 
 

@@ -11,13 +11,15 @@ the derivation's result and reproduces (30), so that is what is built here.
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from rtctl.config import PlantParams, PlatformMotion
+from rtctl.config import PlantIntervals, PlantParams, PlatformMotion, RigConfig
 
 STATE_NAMES = ("x_c", "xdot_c", "theta", "thetadot")
 STATE_UNITS = ("m", "m/s", "rad", "rad/s")
@@ -71,14 +73,18 @@ def force_per_torque(plant: PlantParams) -> float:
 
 
 def state_matrix(plant: PlantParams, zdd_p_mps2: float) -> np.ndarray:
-    """A of eq. (25) for one value of the platform's vertical acceleration."""
+    """A of eq. (25) for one value of the platform's vertical acceleration, with the cart's
+    viscous friction (0 in the paper) entering like a force against ẋ_c."""
     ms, mc, ls = plant.stick_mass_kg, plant.cart_mass_kg, plant.stick_half_length_m
     g_eff = plant.gravity_mps2 - zdd_p_mps2
     den = ms + 4 * mc
+    b = plant.viscous_friction_N_per_mps
     A = np.zeros((4, 4))
     A[0, 1] = 1.0
     A[2, 3] = 1.0
+    A[1, 1] = -4 * b / den
     A[1, 2] = -3 * ms * g_eff / den
+    A[3, 1] = 3 * b / (den * ls)
     A[3, 2] = 3 * (ms + mc) * g_eff / (den * ls)
     return A
 
@@ -95,15 +101,46 @@ def disturbance_matrix(plant: PlantParams) -> np.ndarray:
     return np.hstack([input_matrix(plant), np.array([[0.0], [1.0], [0.0], [0.0]])])
 
 
-def polytope(plant: PlantParams, platform: PlatformMotion) -> Polytope:
-    """The q = 2 vertex polytope of eq. (30) and the disturbance bounds of eq. (29)."""
+def actuator_band_Nm(plant: PlantParams) -> float:
+    """The actuator band's half-width δ: the deadzone, and Coulomb friction as torque."""
+    return plant.deadzone_Nm + plant.coulomb_friction_N / force_per_torque(plant)
+
+
+def corner_plants(plant: PlantParams, intervals: PlantIntervals | None = None
+                  ) -> list[PlantParams]:
+    """`plant` at every corner of the intervals that shape A and B_u (just `plant` without
+    any); the actuator band's intervals widen w instead (see `polytope`)."""
+    given = {n: iv for n, iv in (intervals.given() if intervals else {}).items()
+             if n not in BAND_KEYS}
+    return [dataclasses.replace(plant, **dict(zip(given, corner, strict=True)))
+            for corner in itertools.product(*given.values())]
+
+
+BAND_KEYS = ("deadzone_Nm", "coulomb_friction_N")
+
+
+def polytope(plant: PlantParams, platform: PlatformMotion,
+             intervals: PlantIntervals | None = None) -> Polytope:
+    """The polytope of eq. (30) and the disturbance bounds of eq. (29): q = 2 vertices (the
+    extremes of z̈_p) at each corner of the parameter intervals, and the actuator band at its
+    widest over them."""
     zb = platform.z_accel_bound_mps2
-    zdd = (-zb, zb)
-    A = np.stack([state_matrix(plant, z) for z in zdd])
-    Bu = np.stack([input_matrix(plant)] * len(zdd))
-    Bw = np.stack([disturbance_matrix(plant)] * len(zdd))
-    w_upper = np.array([plant.deadzone_Nm, platform.x_accel_bound_mps2])
-    return Polytope(A, Bu, Bw, w_upper, -w_upper, zdd, plant.track_half_length_m)
+    plants = corner_plants(plant, intervals)
+    vertices = [(p, z) for p in plants for z in (-zb, zb)]
+    A = np.stack([state_matrix(p, z) for p, z in vertices])
+    Bu = np.stack([input_matrix(p) for p, _ in vertices])
+    Bw = np.stack([disturbance_matrix(p) for p, _ in vertices])
+    widest = {n: iv[1] for n, iv in (intervals.given() if intervals else {}).items()
+              if n in BAND_KEYS}
+    band_Nm = max(actuator_band_Nm(dataclasses.replace(p, **widest)) for p in plants)
+    w_upper = np.array([band_Nm, platform.x_accel_bound_mps2])
+    return Polytope(A, Bu, Bw, w_upper, -w_upper, tuple(z for _, z in vertices),
+                    plant.track_half_length_m)
+
+
+def rig_polytope(cfg: RigConfig) -> Polytope:
+    """The config's polytope: [plant] and [platform], over [plant_intervals] where given."""
+    return polytope(cfg.plant, cfg.platform, cfg.plant_intervals)
 
 
 def nonlinear_derivative(
@@ -124,7 +161,8 @@ def nonlinear_derivative(
     # [[m_c + m_s, m_s l_s cos θ], [3/4 m_s cos θ, m_s l_s]] [ẍ_c, θ̈]ᵀ = rhs
     a11, a12 = mc + ms, ms * ls * c
     a21, a22 = 0.75 * ms * c, ms * ls
-    r1 = f + (mc + ms) * xdd_p_mps2 + ms * ls * s * th_dot**2
+    r1 = (f + (mc + ms) * xdd_p_mps2 + ms * ls * s * th_dot**2
+          - plant.viscous_friction_N_per_mps * xc_dot)
     r2 = 0.75 * ms * ((g - zdd_p_mps2) * s + xdd_p_mps2 * c)
     if friction_N:
         if abs(xc_dot) < STICK_MPS:
@@ -139,3 +177,36 @@ def nonlinear_derivative(
     xc_dd = (r1 * a22 - a12 * r2) / det
     th_dd = (a11 * r2 - a21 * r1) / det
     return (xc_dot, xc_dd, th_dot, th_dd)
+
+
+def deadzone(tau_Nm: np.ndarray, delta_Nm: float) -> np.ndarray:
+    """Figure 1's deadzone on an array of torques: 0 within ±δ, else τ ∓ δ."""
+    return np.sign(tau_Nm) * np.maximum(np.abs(tau_Nm) - delta_Nm, 0.0)
+
+
+def accelerations(plant: PlantParams, theta_rad: np.ndarray, thetadot_radps: np.ndarray,
+                  force_N: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """ẍ_c, θ̈ of eqs. (21)–(22) on arrays, the platform still, `force_N` at the cart (the
+    ballscrew's, less friction): what `rtctl identify` fits to a recording."""
+    ms, mc, ls, g = (plant.stick_mass_kg, plant.cart_mass_kg, plant.stick_half_length_m,
+                     plant.gravity_mps2)
+    s, c = np.sin(theta_rad), np.cos(theta_rad)
+    r1 = force_N + ms * ls * s * thetadot_radps**2
+    r2 = 0.75 * ms * g * s
+    a11, a12, a21, a22 = mc + ms, ms * ls * c, 0.75 * ms * c, ms * ls
+    det = a11 * a22 - a12 * a21
+    return (r1 * a22 - a12 * r2) / det, (a11 * r2 - a21 * r1) / det
+
+
+def rk4_step(f: Callable[[Sequence[float], float], Sequence[float]], x: Sequence[float],
+             t: float, h: float) -> tuple[float, ...]:
+    """One classical Runge–Kutta step of ẋ = f(x, t) from (x, t) over h; plain floats."""
+    def at(k: Sequence[float], a: float) -> tuple[float, ...]:
+        return tuple(xi + a * ki for xi, ki in zip(x, k, strict=True))
+
+    k1 = f(x, t)
+    k2 = f(at(k1, 0.5 * h), t + 0.5 * h)
+    k3 = f(at(k2, 0.5 * h), t + 0.5 * h)
+    k4 = f(at(k3, h), t + h)
+    return tuple(x[i] + (h / 6.0) * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i])
+                 for i in range(len(x)))

@@ -17,7 +17,7 @@ from rtctl.design import certify
 from rtctl.design.estimator_model import EstimatorSpec
 from rtctl.design.gains import GainFile
 from rtctl.design.observer import design_observer, redesign_at, sensor_sigma
-from rtctl.design.plant import Polytope
+from rtctl.design.plant import BAND_KEYS, Polytope
 from rtctl.errors import RtctlError, UnavailableError
 
 
@@ -135,6 +135,7 @@ def design_record(cfg: RigConfig, model: Polytope, problem: str, opts: object,
     return {
         "problem": problem,
         "plant": dataclasses.asdict(cfg.plant),
+        "plant_intervals": {n: list(iv) for n, iv in cfg.plant_intervals.given().items()},
         "platform": dataclasses.asdict(cfg.platform),
         "zdd_vertices_mps2": list(model.zdd_vertices_mps2),
         "A": model.A.tolist(),
@@ -144,6 +145,17 @@ def design_record(cfg: RigConfig, model: Polytope, problem: str, opts: object,
         "w_lower": [float(x) for x in w_lower],
         "options": dataclasses.asdict(opts),
     }
+
+
+def describe_polytope(cfg: RigConfig, model: Polytope) -> str:
+    """"polytope: 32 vertices (the 2 extremes of zdd_p at 16 corners of ...)"."""
+    given = cfg.plant_intervals.given()
+    shaping = [f"{n} [{lo:g}, {hi:g}]" for n, (lo, hi) in given.items() if n not in BAND_KEYS]
+    band = f"; actuator band +/-{model.w_upper[0]:.4g} N*m"
+    if not shaping:
+        return f"polytope: {model.q} vertices (the extremes of zdd_p, eq. 30){band}"
+    return (f"polytope: {model.q} vertices (the 2 extremes of zdd_p at {model.q // 2} corners "
+            f"of [plant_intervals] " + ", ".join(shaping) + ")" + band)
 
 
 def checks_record(j: Judgement) -> dict:

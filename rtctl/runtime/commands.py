@@ -13,11 +13,14 @@ class CommandName(StrEnum):
     GAINS_INSTALL = "gains_install"
     GAINS_LIST = "gains_list"
     GAINS_ROLLBACK = "gains_rollback"
+    EXCITE = "excite"  # `rtctl identify --excite`: a PRBS torque while balancing
     SWAP_GAINS = "swap_gains"  # the daemon's to the loop, after a verified install
+    START_EXCITATION = "start_excitation"  # the daemon's to the loop, once it is bounded
 
 
 # What a client may send on the control socket.
-SOCKET_COMMANDS = tuple(c for c in CommandName if c != CommandName.SWAP_GAINS)
+SOCKET_COMMANDS = tuple(c for c in CommandName
+                        if c not in (CommandName.SWAP_GAINS, CommandName.START_EXCITATION))
 # Carried out by the loop at a cycle boundary; the others by the daemon.
 LOOP_COMMANDS = frozenset({CommandName.STATUS, CommandName.ARM, CommandName.STOP,
                            CommandName.RESET})

@@ -23,18 +23,32 @@ from pathlib import Path
 from typing import Any
 
 import can
+import numpy as np
 
 from rtctl.config import RigConfig, driver_units
 from rtctl.design import gains as gainfile
 from rtctl.design.certify import Certificate
 from rtctl.design.gains import GainFile
-from rtctl.design.plant import polytope
-from rtctl.design.workflow import check_shape, estimator_for, format_judgement, judge
+from rtctl.design.plant import rig_polytope
+from rtctl.design.workflow import (
+    check_shape,
+    encoder_counts,
+    estimator_for,
+    format_judgement,
+    judge,
+)
 from rtctl.errors import ExitStatus, RtctlError
 from rtctl.runtime.commands import LOOP_COMMANDS, CommandName
 from rtctl.runtime.commissioning import CommissioningStore, Record
 from rtctl.runtime.control import ControlServer
 from rtctl.runtime.devices import Devices
+from rtctl.runtime.excitation import (
+    BIT_S,
+    DEFAULT_FRACTION,
+    Excitation,
+    ExcitationError,
+    allowance_Nm,
+)
 from rtctl.runtime.gain_store import GainStore, StoredGain
 from rtctl.runtime.loop import ControlLoop
 from rtctl.runtime.realtime import RealtimeState, enter_realtime, freeze_heap, ordinary
@@ -76,8 +90,9 @@ class Daemon:
         self.commissioning_status = ""
         self.arm_refusal = ""  # why arm is refused whatever the supervisor's mode, or ""
         self.devices: Devices | None = None
-        self.model = polytope(cfg.plant, cfg.platform)
+        self.model = rig_polytope(cfg)
         self.rate = cfg.control.rate_hz
+        self._allowance: tuple[str, float] = ("", 0.0)  # (gains id, N*m) for excitations
         self.gains_file = gains_file
         self.telemetry_log_level = telemetry_log_level
         self.ring = Ring.create(ring_capacity)
@@ -300,6 +315,8 @@ class Daemon:
                 reply["realtime"] = self.rt.summary()
                 reply["commissioning"] = self.commissioning_status
             return reply
+        if cmd == CommandName.EXCITE:
+            return self._excite(request, deadline)
         if cmd == "gains_list":
             cur = self.store.current()
             return {"ok": True, "current": cur.version if cur else None,
@@ -320,6 +337,64 @@ class Daemon:
             return self._install(self.store.load(version).gain, deadline, version=version)
         finally:
             self._install_lock.release()
+
+    def excitation_allowance_Nm(self) -> float:
+        """What the running gain leaves for an excitation (excitation.py), once per gain."""
+        assert self.loop is not None
+        g = self.loop.gains
+        if self._allowance[0] != g.id:
+            m_count, rad_count = encoder_counts(self.cfg)
+            self._allowance = (g.id, allowance_Nm(
+                self.model, np.reshape(g.K, (1, -1)), self.rate, g.estimator,
+                (0.5 * m_count, 0.5 * rad_count), self.cfg.supervisor.soft_track_m))
+        return self._allowance[1]
+
+    def excitation(self, request: dict[str, Any]) -> Excitation:
+        """{"seconds": S, "amplitude_Nm": A (default 0.8 of what the gain allows),
+        "delay_s": D, "seed": N} → the bounded excitation; ExcitationError names what is
+        wrong or too much."""
+        assert self.loop is not None
+        seconds = _number(request, "seconds", 1.0, 600.0)
+        delay_s = _number(request, "delay_s", 0.0, 60.0, default=0.0)
+        seed = request.get("seed", 0)
+        if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
+            raise ExcitationError("\"seed\" must be an integer 0..2^32-1")
+        limit = self.excitation_allowance_Nm()
+        if limit <= 0:
+            raise ExcitationError(
+                f"gains {self.loop.gains.id} leave no room for an excitation: their sampled "
+                "loop's disturbance margin against [supervisor] soft_track_m is used up by the "
+                "design's disturbance bounds")
+        amplitude = _number(request, "amplitude_Nm", 1e-6, 10.0, default=DEFAULT_FRACTION * limit)
+        if amplitude > limit:
+            raise ExcitationError(
+                f"+/-{amplitude:.4g} N*m is more than gains {self.loop.gains.id} allow: "
+                f"+/-{limit:.4g} N*m keeps |x_c| within [supervisor] soft_track_m = "
+                f"{self.cfg.supervisor.soft_track_m:g} m on top of the design's disturbance "
+                "bounds (the sampled loop's disturbance margin)")
+        return Excitation(amplitude, round(seconds * self.rate), round(delay_s * self.rate), seed,
+                          max(1, round(BIT_S * self.rate)))
+
+    def _excite(self, request: dict[str, Any], deadline: float) -> dict[str, Any]:
+        """The control socket's "excite": a PRBS torque while balancing (`excitation`)."""
+        assert self.loop is not None
+        try:
+            e = self.excitation(request)
+        except ExcitationError as exc:
+            return {"ok": False, "error": f"excite: {exc}; nothing started",
+                    "allowance_Nm": self._allowance[1]}
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return {"ok": False, "error": "excite: the request's deadline passed while the "
+                                          "allowance was computed; nothing started"}
+        reply = self.loop.request(CommandName.START_EXCITATION, timeout=left, excitation=e)
+        if reply.get("ok"):
+            reply["allowance_Nm"] = self._allowance[1]
+            if self.telemetry is not None and self.telemetry.recording:
+                reply["recording"] = str(self.telemetry.recording)
+            self._event(f"excitation: {reply['message']} (allowed +/-{self._allowance[1]:.4f} "
+                        "N*m)")
+        return reply
 
     def _install(self, gain: GainFile, deadline: float, version: int | None = None
                  ) -> dict[str, Any]:
@@ -393,3 +468,14 @@ class Daemon:
                                     f"{err.strip()[-500:]}") from None
         verdict["seconds"] = time.monotonic() - t0
         return verdict
+
+
+def _number(request: dict[str, Any], key: str, low: float, high: float,
+            default: float | None = None) -> float:
+    """request[key] as a number in [low, high], or `default` when it is absent."""
+    value = request.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not (
+            low <= value <= high):
+        raise ExcitationError(f"\"{key}\" must be a number in {low:g}..{high:g}"
+                              + ("" if default is None else " or left out"))
+    return float(value)

@@ -29,6 +29,7 @@ import numpy as np
 
 from rtctl.runtime.commands import MODE_COMMANDS, CommandName
 from rtctl.runtime.estimator import Estimator, Observer
+from rtctl.runtime.excitation import Excitation
 from rtctl.runtime.supervisor import DESCRIPTIONS, Cause, Mode, Request
 from rtctl.runtime.update import ActiveGains, Update
 from rtctl.telemetry.ring import (
@@ -308,10 +309,11 @@ class ControlLoop:
         if torque_cmd != s.u and self.sup.mode == Mode.RUNNING:
             flags |= FLAG_SATURATED
         x = self.estimator.x
-        self.ring.write(self.now() if self.lockstep else t_sync, x[0], x[1], x[2], x[3], s.u,
-                        torque_cmd, r.torque_actual_Nm, s.xPx, wake_us, tpdo_us,
-                        compute_us, send_us, r.statusword, cw, int(self.sup.mode),
-                        int(self.sup.cause), flags, self.gains.version)
+        self.ring.write(self.now() if self.lockstep else t_sync, x[0], x[1], x[2], x[3],
+                        r.cart_m, r.stick_rad, s.u, s.excitation_Nm, torque_cmd,
+                        r.torque_actual_Nm, s.xPx, wake_us, tpdo_us, compute_us, send_us,
+                        r.statusword, cw, int(self.sup.mode), int(self.sup.cause), flags,
+                        self.gains.version)
 
     # -- commands --------------------------------------------------------------------------
     def _take_commands(self) -> None:
@@ -335,9 +337,25 @@ class ControlLoop:
             # Taken after this cycle's RPDO: the next cycle is the first with the new gains.
             return {"ok": True, "message": f"gains {before.id} -> {self.gains.id} from cycle "
                                            f"{self.k + 1}", "cycle": self.k + 1}
+        if cmd.name == CommandName.START_EXCITATION:
+            return self._start_excitation(cmd.args["excitation"])
         if cmd.name == CommandName.STATUS:
             return {"ok": True, **self.status()}
         return {"ok": False, "error": f"unknown command {cmd.name!r}"}
+
+    def _start_excitation(self, e: Excitation) -> dict[str, Any]:
+        mode, running = self.sup.mode, self.update.excitation
+        if mode not in (Mode.ARMED, Mode.RUNNING):
+            return {"ok": False, "error": f"excite: the loop is {mode.name}; arm it first (an "
+                                          "excitation is added while balancing)"}
+        if running is not None and running.active:
+            return {"ok": False, "error": "excite: an excitation is already running "
+                                          f"({running.status()['done_cycles']} of "
+                                          f"{running.cycles} cycles); nothing changed"}
+        self.update.excitation = e
+        return {"ok": True, "message": f"excitation +/-{e.amplitude_Nm:.4f} N*m PRBS for "
+                                       f"{e.cycles} cycles from cycle {self.k + 1 + e.delay_cycles}"
+                                       + (" (once RUNNING)" if mode == Mode.ARMED else "")}
 
     def status(self) -> dict[str, Any]:
         """The loop's side of `rtctl status`: plain values only. The percentiles of the
@@ -355,6 +373,7 @@ class ControlLoop:
             "drive_state": cia402.power_state(self.rig.reading.statusword),
             "saturated_cycles": self.sup.saturated_cycles,
             "left_set_events": self.sup.left_set_events,
+            "excitation": self.update.excitation.status() if self.update.excitation else None,
         }
 
     def request(self, name: str, timeout: float = 2.0, **args: Any) -> dict[str, Any]:

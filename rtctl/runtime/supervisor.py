@@ -86,7 +86,8 @@ class Slots:
     xc_dot: float = 0.0
     theta: float = 0.0
     xPx: float = 0.0
-    u: float = 0.0  # K x̂, N·m
+    u: float = 0.0  # K x̂ plus the excitation, N·m
+    excitation_Nm: float = 0.0  # the excitation's share of u
     statusword: int = 0
     drive_missing: int = 0  # consecutive cycles without the drive's TPDO
     encoder_missing: int = 0

@@ -1,8 +1,9 @@
 """The cycle's decision from its readings, with no I/O (DESIGN.md §3, step 4).
 
-estimate → control law → supervisor: the interlocks' motion inputs, x̂, u = K x̂ (zero
-without both fresh replies), x'Px, the supervisor's update, and the controlword toward its
-target. Plain floats throughout; the unit tests drive it with Readings, no bus.
+estimate → control law → supervisor: the interlocks' motion inputs, x̂, x'Px, u = K x̂
+(plus an identification's excitation; zero without both fresh replies), the supervisor's
+update, and the controlword toward its target. Plain floats throughout; the unit tests
+drive it with Readings, no bus.
 """
 
 from __future__ import annotations
@@ -13,7 +14,8 @@ import numpy as np
 
 from rtctl.design.estimator_model import PAPER_ESTIMATOR, EstimatorSpec
 from rtctl.runtime.estimator import Estimator, Observer, make_estimator
-from rtctl.runtime.supervisor import Slots, Supervisor
+from rtctl.runtime.excitation import Excitation
+from rtctl.runtime.supervisor import Mode, Slots, Supervisor
 from rtctl_drivers import cia402
 from rtctl_drivers.rig import Reading
 from rtctl_drivers.units import Units
@@ -59,6 +61,7 @@ class Update:
         self.estimator: Estimator | Observer = make_estimator(gains.estimator, period_s)
         self.sup = supervisor
         self.slots = Slots()
+        self.excitation: Excitation | None = None  # `rtctl identify --excite`'s PRBS
         self._primed = False  # both devices have answered at least once
         # Each device's last reply: position (m or rad), plant time (s).
         self._last_cart: tuple[float, float] | None = None
@@ -92,17 +95,19 @@ class Update:
                                   r.stick_rad if r.got_encoder else None, r.cart_t, r.stick_t,
                                   self.sup.torque_Nm)
         K, P = self.gains.K, self.gains.P
-        u = K[0] * x[0] + K[1] * x[1] + K[2] * x[2] + K[3] * x[3]
-        if not (r.got_drive and r.got_encoder):
-            # No whole fresh state, no torque: a half state or a held torque does worse
-            # (DESIGN.md §3 has the runs); past stale_cycles the supervisor stops the drive.
-            u = 0.0
         xPx = 0.0
         for i in range(4):
             row = 4 * i
             xPx += x[i] * (P[row] * x[0] + P[row + 1] * x[1] + P[row + 2] * x[2]
                            + P[row + 3] * x[3])
-        s.xc, s.xc_dot, s.theta, s.xPx, s.u = x[0], x[1], x[2], xPx, u
+        e = (self.excitation.torque(self.sup.mode == Mode.RUNNING, xPx)
+             if self.excitation is not None else 0.0)
+        u = K[0] * x[0] + K[1] * x[1] + K[2] * x[2] + K[3] * x[3] + e
+        if not (r.got_drive and r.got_encoder):
+            # No whole fresh state, no torque: a half state or a held torque does worse
+            # (DESIGN.md §3 has the runs); past stale_cycles the supervisor stops the drive.
+            u = e = 0.0
+        s.xc, s.xc_dot, s.theta, s.xPx, s.u, s.excitation_Nm = x[0], x[1], x[2], xPx, u, e
         s.statusword = r.statusword
         s.heartbeat_age_s = heartbeat_age_s
         s.emcy_count = emcy_count

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from rtctl.config import ConfigError, PlantParams, PlatformMotion
-from rtctl.design.plant import STICK_MPS, force_per_torque, nonlinear_derivative
+from rtctl.design.plant import STICK_MPS, force_per_torque, nonlinear_derivative, rk4_step
 
 FALLEN_RAD = math.pi / 2  # the stick lies on the cart
 # Met faster than this, an end stop is a crash; slower (homing), the cart just stops there.
@@ -130,6 +130,11 @@ class Physics:
     fallen: bool = False  # the stick fell over
     events: list[tuple[float, str]] = field(default_factory=list)
 
+    @property
+    def friction_N(self) -> float:
+        """Coulomb friction at the cart: the motor's, through the ballscrew, and the cart's."""
+        return self.friction_Nm * force_per_torque(self.plant) + self.plant.coulomb_friction_N
+
     def step(self, dt_s: float, tau_Nm: float) -> None:
         """Advance by dt_s with the drive's torque held at tau_Nm (through the band)."""
         tau = self.band(tau_Nm)
@@ -143,20 +148,11 @@ class Physics:
 
     def _f(self, x: State, t: float, tau: float) -> State:
         xdd, zdd = self.profile.accel(t)
-        d = nonlinear_derivative(self.plant, x, tau, xdd, zdd,
-                                 self.friction_Nm * force_per_torque(self.plant))
+        d = nonlinear_derivative(self.plant, x, tau, xdd, zdd, self.friction_N)
         return (d[0], d[1], 0.0, 0.0) if self.fallen else d
 
     def _rk4(self, x: State, t: float, h: float, tau: float) -> State:
-        def at(k: State, a: float) -> State:
-            return (x[0] + a * k[0], x[1] + a * k[1], x[2] + a * k[2], x[3] + a * k[3])
-
-        k1 = self._f(x, t, tau)
-        k2 = self._f(at(k1, 0.5 * h), t + 0.5 * h, tau)
-        k3 = self._f(at(k2, 0.5 * h), t + 0.5 * h, tau)
-        k4 = self._f(at(k3, h), t + h, tau)
-        return tuple(x[i] + (h / 6.0) * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i])
-                     for i in range(4))
+        return rk4_step(lambda s, ts: self._f(s, ts, tau), x, t, h)
 
     def _constrain(self, x: State, t: float, tau: float) -> State:
         end = self.plant.track_half_length_m
@@ -172,7 +168,7 @@ class Physics:
             x = (math.copysign(end, x[0]), 0.0, x[2], x[3])  # inelastic stop
         else:
             self.at_end_stop = False
-        if self.friction_Nm and abs(x[1]) < STICK_MPS and self._f(x, t, tau)[1] == 0.0:
+        if self.friction_N and abs(x[1]) < STICK_MPS and self._f(x, t, tau)[1] == 0.0:
             x = (x[0], 0.0, x[2], x[3])  # come to rest: friction holds it
         if abs(x[2]) >= FALLEN_RAD and not self.fallen:
             self.fallen = True

@@ -25,7 +25,7 @@ import can
 import canopen
 import numpy as np
 
-from rtctl.config import RigConfig
+from rtctl.config import PlantParams, RigConfig
 from rtctl.sim.drive import SimDrive
 from rtctl.sim.encoder import SimEncoder
 from rtctl.sim.faults import Fault, Step
@@ -76,6 +76,16 @@ class _Channel:
     delay_until: float = math.inf
 
 
+def true_plant(cfg: RigConfig) -> PlantParams:
+    """The plant the simulator runs: [plant], unless [sim] makes it other than it says."""
+    p, s = cfg.plant, cfg.sim
+    return dataclasses.replace(
+        p, cart_mass_kg=p.cart_mass_kg * s.cart_mass_scale,
+        stick_mass_kg=p.stick_mass_kg * s.stick_mass_scale,
+        deadzone_Nm=p.deadzone_Nm * s.deadzone_scale,
+        viscous_friction_N_per_mps=s.viscous_friction_N_per_mps or p.viscous_friction_N_per_mps)
+
+
 class Simulator:
     """The rig without hardware: the paper's nonlinear cart and stick (`Physics`) behind a
     simulated CiA 402 drive and CiA 406 encoder on a python-can bus.
@@ -96,10 +106,11 @@ class Simulator:
         self.lock = threading.RLock()
         self.rng = np.random.default_rng(cfg.sim.seed)
         s = cfg.sim
+        plant = true_plant(cfg)
         self.physics = Physics(
-            plant=cfg.plant,
+            plant=plant,
             profile=platform_profile(s.platform_profile, cfg.platform, s.platform_scale),
-            band=ActuatorBand(s.actuator_band, cfg.plant.deadzone_Nm),
+            band=ActuatorBand(s.actuator_band, plant.deadzone_Nm),
             x=np.array(tuple(x0) if x0 is not None else s.x0, float),
             substeps=s.rk4_substeps,
             friction_Nm=s.coulomb_friction_Nm,

@@ -13,6 +13,7 @@ import contextlib
 import io
 import json
 import os
+import struct
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -220,5 +221,6 @@ def read_recording(path: str | Path) -> Iterator[tuple[str, int, dict[str, Any]]
                         decode(message.data), preserving_proto_field_name=True)
                 else:
                     yield channel.topic, message.log_time, json.loads(message.data)
-        except (McapError, EOFError, ValueError, OSError):
+        # struct.error: a record header cut short (the file ends mid-record).
+        except (McapError, EOFError, ValueError, OSError, struct.error):
             return

@@ -26,7 +26,12 @@ FIELDS = (
     ("xdot_c_mps", "d", np.float64),
     ("theta_rad", "d", np.float64),
     ("thetadot_radps", "d", np.float64),
-    ("u_Nm", "d", np.float64),  # K x̂
+    # The encoders as read (held when a reply is missing; /timing says which): what
+    # `rtctl identify` fits, where x̂ above is the estimator's.
+    ("x_c_measured_m", "d", np.float64),
+    ("theta_measured_rad", "d", np.float64),
+    ("u_Nm", "d", np.float64),  # K x̂, plus the excitation
+    ("excitation_Nm", "d", np.float64),  # `rtctl identify --excite`'s share of u
     ("torque_cmd_Nm", "d", np.float64),  # what went out, after the supervisor and the clamp
     ("torque_actual_Nm", "d", np.float64),  # 0x6077 as the drive reports it
     ("xPx", "d", np.float64),

@@ -33,9 +33,11 @@ def _object(title: str, props: dict[str, Any]) -> dict[str, Any]:
 SCHEMAS: dict[str, dict[str, Any]] = {
     "rtctl.State": _object("rtctl.State", {
         "seq": INT, "t_s": NUM, "x_c_m": NUM, "xdot_c_mps": NUM, "theta_rad": NUM,
-        "thetadot_radps": NUM, "xPx": NUM, "mode": STR, "cause": STR}),
+        "thetadot_radps": NUM, "x_c_measured_m": NUM, "theta_measured_rad": NUM, "xPx": NUM,
+        "mode": STR, "cause": STR}),
     "rtctl.Command": _object("rtctl.Command", {
-        "seq": INT, "t_s": NUM, "u_Nm": NUM, "torque_cmd_Nm": NUM, "torque_actual_Nm": NUM,
+        "seq": INT, "t_s": NUM, "u_Nm": NUM, "excitation_Nm": NUM, "torque_cmd_Nm": NUM,
+        "torque_actual_Nm": NUM,
         "controlword": INT, "statusword": INT, "saturated": {"type": "boolean"}}),
     "rtctl.Timing": _object("rtctl.Timing", {
         "seq": INT, "t_s": NUM, "wake_error_us": NUM, "sync_to_tpdo_us": NUM,
@@ -69,12 +71,15 @@ def cause_name(v: int) -> str:
 def state(r: np.void) -> dict[str, Any]:
     return {"seq": int(r["seq"]), "t_s": float(r["t_s"]), "x_c_m": float(r["x_c_m"]),
             "xdot_c_mps": float(r["xdot_c_mps"]), "theta_rad": float(r["theta_rad"]),
-            "thetadot_radps": float(r["thetadot_radps"]), "xPx": float(r["xPx"]),
+            "thetadot_radps": float(r["thetadot_radps"]),
+            "x_c_measured_m": float(r["x_c_measured_m"]),
+            "theta_measured_rad": float(r["theta_measured_rad"]), "xPx": float(r["xPx"]),
             "mode": mode_name(r["mode"]), "cause": cause_name(r["cause"])}
 
 
 def command(r: np.void) -> dict[str, Any]:
     return {"seq": int(r["seq"]), "t_s": float(r["t_s"]), "u_Nm": float(r["u_Nm"]),
+            "excitation_Nm": float(r["excitation_Nm"]),
             "torque_cmd_Nm": float(r["torque_cmd_Nm"]),
             "torque_actual_Nm": float(r["torque_actual_Nm"]),
             "controlword": int(r["controlword"]), "statusword": int(r["statusword"]),

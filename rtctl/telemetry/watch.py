@@ -34,6 +34,8 @@ class RigRow:
     up: bool = True
     since: float = field(default_factory=time.monotonic)  # of the last join or leave
     changed: bool = True
+    # Its liveliness token heard: a status can arrive before it, and the join is still said.
+    heard: bool = False
 
 
 def printable(text: str) -> str:
@@ -78,8 +80,8 @@ class Fleet:
         up = sample.kind == zenoh.SampleKind.PUT
         with self._lock:
             row = self.rows.setdefault(name, RigRow(up=not up))
-            if row.up != up:
-                row.up, row.since, row.changed = up, time.monotonic(), True
+            if row.up != up or not row.heard:
+                row.up, row.since, row.changed, row.heard = up, time.monotonic(), True, True
                 self.pending.append(f"rig {name} {'is up' if up else 'left'}")
 
     def status(self, sample) -> None:

@@ -230,3 +230,23 @@ def test_an_eds_that_is_missing_or_not_an_eds_is_refused_when_the_config_loads(t
         text = refused(write(tmp_path, drive={"eds": eds}))
         assert f"[drive] eds = {eds!r}: cannot use {tmp_path}/{eds} as an EDS/DCF" in text
         assert words in text, text
+
+
+@pytest.mark.parametrize(("intervals", "words"), [
+    ({"cart_mass_kg": [6.0, 5.0]}, "[plant_intervals] cart_mass_kg must be [low, high] with low"),
+    ({"cart_mass_kg": [5.0, 6.0, 7.0]}, "cart_mass_kg must be [low, high]"),
+    ({"stick_mass_kg": [0.0, 0.5]}, "stick_mass_kg = [0.0, 0.5]: must be above 0"),
+    ({"coulomb_friction_N": [-1.0, 1.0]}, "(or 0, for a friction)"),
+    ({"ballscrew_efficiency": [0.8, 1.2]}, "ballscrew_efficiency must lie in (0, 1]"),
+    ({"cart_mass_kg": [6.0, 7.0]}, "[plant] cart_mass_kg = 5.73 lies outside [plant_intervals]"),
+    ({"gravity_mps2": [9.7, 9.9]}, "unknown key(s) ['gravity_mps2']"),
+    ({"cart_mass_kg": "5..6"}, "cart_mass_kg must be a list of finite numbers"),
+], ids=["reversed", "three", "zero mass", "negative friction", "efficiency over 1",
+        "value outside", "not an interval key", "a string"])
+def test_bad_plant_intervals_are_refused_naming_the_key(tmp_path, intervals, words):
+    assert words in refused(write(tmp_path, plant_intervals=intervals))
+
+
+def test_negative_friction_in_plant_is_refused(tmp_path):
+    text = refused(write(tmp_path, plant={"viscous_friction_N_per_mps": -2.0}))
+    assert "[plant] viscous_friction_N_per_mps must be a finite number >= 0" in text

@@ -126,7 +126,7 @@ class Feed:
     def cycles(self, n: int) -> None:
         for _ in range(n):
             self.k += 1
-            noise = self.rng.normal(size=8)
+            noise = self.rng.normal(size=11)  # t_s aside, the doubles up to xPx
             self.writer.write(self.k * 1e-3, *noise, 10.0, 50.0, 8.0, 20.0, 0x27, 0x0F, 3, 0,
                               0, 0)
         self.tele.step()

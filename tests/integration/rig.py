@@ -80,10 +80,10 @@ class Rig:
         self.records.append(self.reader.read())
         return np.concatenate(self.records)
 
-    def request(self, name: str) -> dict:
+    def request(self, name: str, **args) -> dict:
         """A command between cycles (the loop is not running in another thread)."""
         from rtctl.runtime.loop import Command
-        cmd = Command(name)
+        cmd = Command(name, args)
         self.loop.commands.put(cmd)
         self.loop._take_commands()
         return cmd.reply

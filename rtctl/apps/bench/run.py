@@ -207,9 +207,9 @@ def telemetry_section(seconds: float, loop_off: dict[str, Any]) -> dict[str, Any
 
 def synthesis_section() -> dict[str, Any]:
     from rtctl.design import certify, synth
-    from rtctl.design.plant import polytope
+    from rtctl.design.plant import rig_polytope
     cfg = load_config()
-    model = polytope(cfg.plant, cfg.platform)
+    model = rig_polytope(cfg)
     out = {}
     for solver in ("CLARABEL", "SCS"):
         opts = synth.SynthOptions(solver=solver)

@@ -1,0 +1,279 @@
+"""`rtctl identify`: recordings → the rig's parameters → a config to design for it.
+
+RUN.mcap files in, their RUNNING stretches fitted (rtctl/design/identify.py), the estimates
+with their intervals printed, a config written ([plant] the estimates, [plant_intervals]
+the intervals) and a PNG of the measured state against the model's prediction. `--excite`
+asks a running daemon for a bounded PRBS torque to record; `--round-trip` does it all on
+the embedded simulator: record → identify → synth → verify → balance.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import math
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tomli_w
+
+from rtctl.config import INTERVAL_KEYS, RigConfig, load_config
+from rtctl.design.identify import (
+    PREDICTION_S,
+    Identification,
+    IdentificationError,
+    Segment,
+    identify,
+    predict,
+)
+from rtctl.design.workflow import encoder_counts
+from rtctl.errors import ExitStatus, RtctlError, UnavailableError
+from rtctl.telemetry.recorder import read_recording
+
+MIN_SEGMENT_S = 1.0  # shorter RUNNING stretches are dropped: the filter's ends eat them
+# Keys that hold a path relative to their config file: absolute in the written config.
+PATH_KEYS = (("telemetry", "zenoh_config"), ("drive", "eds"), ("encoder", "eds"))
+NOT_COPIED = ("plant", "plant_intervals", "sim")  # [sim] is the simulator's, not the rig's
+POLYTOPE_LMI_MARGIN = 1e-5  # [design] lmi_margin of the written config, at least
+
+
+class RecordingError(RtctlError):
+    """A file that is not a usable rtctl recording; the message names it and why."""
+
+
+def load_segments(paths: list[Path], rate_hz: float) -> list[Segment]:
+    """The RUNNING stretches of each recording with both replies fresh, as Segments."""
+    segments = []
+    for path in paths:
+        if not path.is_file():
+            raise RecordingError(f"{path}: no such file (a recording, RUN.mcap)")
+        try:
+            with open(path, "rb") as f:
+                magic = f.read(8)
+        except OSError as exc:
+            raise RecordingError(f"{path}: cannot read: {exc.strerror}") from None
+        if magic != b"\x89MCAP0\r\n":
+            raise RecordingError(f"{path}: not an MCAP file (its first bytes are not MCAP's "
+                                 "magic)")
+        segments += _segments_of(path, rate_hz)
+    return segments
+
+
+def _segments_of(path: Path, rate_hz: float) -> list[Segment]:
+    state: dict[int, dict[str, Any]] = {}
+    command: dict[int, dict[str, Any]] = {}
+    stale: set[int] = set()
+    for topic, _, msg in read_recording(path):
+        if topic == "/state":
+            state[msg["seq"]] = msg
+        elif topic == "/command":
+            command[msg["seq"]] = msg
+        elif topic == "/timing" and (msg.get("drive_tpdo_missing")
+                                     or msg.get("encoder_tpdo_missing")):
+            stale.add(msg["seq"])
+    if not state or not command:
+        raise RecordingError(f"{path}: no /state and /command messages: not an rtctl "
+                             "recording, or an empty one")
+    if "x_c_measured_m" not in next(iter(state.values())):
+        raise RecordingError(f"{path}: its /state carries no measured positions "
+                             "(x_c_measured_m): recorded by an rtctl older than `rtctl "
+                             "identify`; record a new run")
+    usable = sorted(k for k, m in state.items()
+                    if m.get("mode") == "RUNNING" and k in command and k not in stale)
+    out = []
+    for run in np.split(np.array(usable, dtype=np.int64),
+                        np.nonzero(np.diff(usable) != 1)[0] + 1) if usable else []:
+        if len(run) < MIN_SEGMENT_S * rate_hz:
+            continue
+        s = [state[k] for k in run]
+        c = [command[k] for k in run]
+        out.append(Segment(
+            source=str(path),
+            x_c_m=np.array([m["x_c_measured_m"] for m in s], float),
+            theta_rad=np.array([m["theta_measured_rad"] for m in s], float),
+            torque_cmd_Nm=np.array([m["torque_cmd_Nm"] for m in c], float),
+            torque_actual_Nm=np.array([m["torque_actual_Nm"] for m in c], float)))
+    return out
+
+
+def write_config(ident: Identification, base: RigConfig, out: Path) -> None:
+    """A config with the estimates in [plant] and their intervals in [plant_intervals]; the
+    other tables, [sim] aside, are the base config's (so that `rtctl gains synth --config
+    out` designs for this rig), with their paths made absolute."""
+    base_path = Path(base.source)
+    try:
+        tables = tomllib.loads(base_path.read_text()) if base.source else {}
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise RecordingError(f"{base_path}: cannot copy its tables: {exc}") from None
+    doc: dict[str, Any] = {"plant": {}, "plant_intervals": {}}
+    for name, value in dataclasses.asdict(ident.plant).items():
+        doc["plant"][name] = _round(value)
+    for name in INTERVAL_KEYS:
+        e = ident.estimates.get(name)
+        if e is not None and not e.held:
+            # Rounded outward, so that the rounded estimate still lies within.
+            doc["plant_intervals"][name] = [_round(e.low, -1), _round(e.high, +1)]
+    for table, value in tables.items():
+        if table not in NOT_COPIED:
+            doc[table] = value
+    # Many near-alike corners: the solver's strict margin must stand above its accuracy
+    # (~5e-7 here), or a certificate misses (10) at one of them by that much.
+    design = doc.setdefault("design", {})
+    design["lmi_margin"] = max(float(design.get("lmi_margin", 0.0)), POLYTOPE_LMI_MARGIN)
+    for table, key in PATH_KEYS:
+        value = doc.get(table, {}).get(key)
+        if isinstance(value, str) and value and not Path(value).is_absolute():
+            doc[table][key] = str((base_path.parent / value).resolve())
+    when = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    header = [f"# rtctl identify, {when}: {ident.seconds:.1f} s of balancing in",
+              *(f"#   {s}" for s in ident.sources),
+              "# [plant]: the estimates; [plant_intervals]: what the data cannot rule out "
+              "(+/-3 sigma).",
+              f"# The other tables are {base_path.name}'s ([sim] left out). Design for this "
+              "rig with",
+              f"#   rtctl gains synth --config {out.name} -o K.json",
+              "# or copy [plant] and [plant_intervals] into the rig's config.", ""]
+    try:
+        out.write_text("\n".join(header) + tomli_w.dumps(doc))
+    except OSError as exc:
+        raise RecordingError(f"{out}: cannot write the config: {exc.strerror}") from None
+    load_config(out)  # what was written reads back as a config, or this is a bug
+
+
+def _round(value: Any, direction: int = 0) -> Any:
+    """Six significant digits (outward when direction is -1 or +1); non-floats as they are."""
+    if not isinstance(value, float) or value == 0.0:
+        return value
+    digits = 5 - math.floor(math.log10(abs(value)))
+    scale = 10.0**digits
+    if direction < 0:
+        return math.floor(value * scale) / scale
+    if direction > 0:
+        return math.ceil(value * scale) / scale
+    return round(value, digits)
+
+
+def plot(segments: list[Segment], ident: Identification, rate_hz: float, out: Path) -> Path:
+    """The longest stretch: measured x_c and θ against the model's predictions over PREDICTION_S."""
+    try:
+        import matplotlib
+    except ImportError:
+        raise UnavailableError("the plot needs matplotlib: pip install 'rtctl[plot]'") from None
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    seg = max(segments, key=lambda s: s.cycles)
+    xc_p, th_p = predict(seg, ident, rate_hz)
+    n = len(xc_p)
+    t = np.arange(n) / rate_hz
+    first = max(-ident.lag_cycles, 0)
+    fig, ax = plt.subplots(3, 1, figsize=(11, 9), sharex=True)
+    ax[0].plot(t, seg.x_c_m[first:first + n] * 1e3, lw=0.8, label="measured")
+    ax[0].plot(t, xc_p * 1e3, lw=0.8, ls="--", label=f"predicted over {PREDICTION_S:g} s")
+    ax[0].set_ylabel("cart position x_c (mm)")
+    ax[1].plot(t, seg.theta_rad[first:first + n] * 1e3, lw=0.8, label="measured")
+    ax[1].plot(t, th_p * 1e3, lw=0.8, ls="--", label=f"predicted over {PREDICTION_S:g} s")
+    ax[1].set_ylabel("stick angle theta (mrad)")
+    ax[2].plot(t, seg.torque_actual_Nm[first:first + n], lw=0.5, label="torque 0x6077")
+    ax[2].axhline(ident.plant.deadzone_Nm, color="r", ls="--", lw=0.8, label="deadzone")
+    ax[2].axhline(-ident.plant.deadzone_Nm, color="r", ls="--", lw=0.8)
+    ax[2].set_ylabel("motor torque (N*m)")
+    ax[2].set_xlabel("time in the stretch (s)")
+    for a in ax:
+        a.grid(alpha=0.3)
+        a.legend(loc="upper right", fontsize=7)
+    e = ident.estimates
+    fig.suptitle(f"{Path(seg.source).name}: identified m_c {e['cart_mass_kg'].value:.4g} kg, "
+                 f"m_s {e['stick_mass_kg'].value:.4g} kg, l_s "
+                 f"{e['stick_half_length_m'].value:.4g} m, deadzone "
+                 f"{e['deadzone_Nm'].value:.4g} N*m")
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def prediction_rms(segments: list[Segment], ident: Identification, rate_hz: float
+                   ) -> tuple[float, float]:
+    """RMS of measured minus predicted x_c (m) and θ (rad) over all stretches."""
+    err = [[], []]
+    for seg in segments:
+        xc_p, th_p = predict(seg, ident, rate_hz)
+        first = max(-ident.lag_cycles, 0)
+        err[0].append(seg.x_c_m[first:first + len(xc_p)] - xc_p)
+        err[1].append(seg.theta_rad[first:first + len(th_p)] - th_p)
+    return tuple(float(np.sqrt(np.mean(np.concatenate(e) ** 2))) for e in err)
+
+
+def identify_files(paths: list[Path], cfg: RigConfig, out: Path, png: Path | None,
+                   cart_mass_kg: float | None = None) -> Identification:
+    """The whole of `rtctl identify RUN.mcap ...`: printed, written, plotted."""
+    rate = cfg.control.rate_hz
+    segments = load_segments(paths, rate)
+    ident = identify(segments, cfg.plant, rate, encoder_counts(cfg)[1], cart_mass_kg)
+    ident.prediction_rms = prediction_rms(segments, ident, rate)
+    print("\n".join(ident.lines()))
+    write_config(ident, cfg, out)
+    print(f"wrote {out}: [plant] and [plant_intervals] (design: rtctl gains synth --config "
+          f"{out} -o K.json)")
+    if png is not None:
+        print(f"wrote {plot(segments, ident, rate, png)}: measured against predicted")
+    return ident
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = load_config(args.config)
+    if args.round_trip:
+        from rtctl.apps.round_trip import round_trip
+
+        return round_trip(args.config, args.out_dir or Path("identify-round-trip"),
+                          args.seconds or 60.0)
+    if args.excite:
+        return excite(args, cfg)
+    if not args.recordings:
+        raise RecordingError("give the recordings to identify from (RUN.mcap ...), or "
+                             "--excite to record one, or --round-trip")
+    out = args.output or Path("identified.toml")
+    png = None if args.no_plot else (args.plot or out.with_suffix(".png"))
+    try:
+        identify_files(args.recordings, cfg, out, png, args.cart_mass_kg)
+    except IdentificationError as exc:
+        print(f"rtctl identify: {exc}; nothing written")
+        return ExitStatus.FAILED
+    return ExitStatus.OK
+
+
+def excite(args: argparse.Namespace, cfg: RigConfig) -> int:
+    """Ask the running daemon for a PRBS torque, follow it to its end, say where it is."""
+    from rtctl.runtime.control import call
+
+    socket = args.socket or Path(cfg.paths.control_socket)
+    seconds = args.seconds or 60.0
+    request: dict[str, Any] = {"cmd": "excite", "seconds": seconds, "delay_s": 0.0}
+    if args.amplitude_Nm is not None:
+        request["amplitude_Nm"] = args.amplitude_Nm
+    reply = call(socket, request, timeout=120.0)
+    if not reply.get("ok"):
+        print(f"rtctl identify --excite: {reply.get('error')}")
+        return ExitStatus.FAILED
+    print(f"{reply['message']} (the running gains allow +/-{reply['allowance_Nm']:.4f} N*m)")
+    status = call(socket, {"cmd": "status"}, timeout=10.0)
+    # Plant seconds, slowed on a slow host: the excitation ends by then, or something is wrong.
+    give_up = time.monotonic() + (seconds + 10.0) * float(status.get("slowdown", 1.0)) + 30.0
+    while not (e := status.get("excitation") or {}).get("ended"):
+        if time.monotonic() > give_up:
+            print(f"rtctl identify --excite: the excitation has not ended {seconds:g} s after "
+                  f"it was started ({e.get('done_cycles')} of {e.get('cycles')} cycles done); "
+                  "`rtctl status` shows where it stands")
+            return ExitStatus.FAILED
+        time.sleep(1.0)
+        status = call(socket, {"cmd": "status"}, timeout=10.0)
+    print(f"excitation ended: {e['ended']} ({e['done_cycles']} of {e['cycles']} cycles); "
+          f"mode {status.get('mode')}")
+    where = reply.get("recording", "the daemon's recording ([telemetry] record_dir)")
+    print(f"recorded in {where}; once the run has stopped: rtctl identify {where}")
+    return ExitStatus.OK if e["ended"].startswith("done") else ExitStatus.FAILED

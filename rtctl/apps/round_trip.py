@@ -1,0 +1,83 @@
+"""`rtctl identify --round-trip`: record → identify → synth → verify → balance, in one go.
+
+On the embedded simulator, whose [sim] makes the plant other than [plant] says
+(configs/sim-identify.toml): a run balanced by the paper's K* with a bounded PRBS torque
+added, recorded; the parameters identified from that recording and compared with the
+simulator's truth; a gain designed over their intervals and verified; then that gain
+balancing the simulated plant for 20 s from the paper's x0, the platform moving.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from rtctl.apps.demo import balance
+from rtctl.config import configs_dir, load_config
+from rtctl.design.identify import PARAMETERS, IdentificationError
+from rtctl.errors import ExitStatus
+from rtctl.sim.simulator import true_plant
+
+ROUND_TRIP_CONFIG = configs_dir() / "sim-identify.toml"
+SETTLE_S = 3.0  # the release from x0 before the excitation starts
+BALANCE_S = 20.0
+
+
+def round_trip(config: Path | None, out_dir: Path, seconds: float) -> int:
+    from rtctl.apps import cli
+    from rtctl.apps.identify import identify_files
+
+    config = config or ROUND_TRIP_CONFIG
+    cfg = load_config(config)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    identified, gain, png = (out_dir / "identified.toml", out_dir / "K-identified.json",
+                             out_dir / "identified.png")
+
+    print(f"== 1/5 record: {seconds:g} s of excitation on the simulated {cfg.rig.name} rig "
+          f"({config}), balanced by the paper's K*")
+    run = balance(SETTLE_S + seconds + 0.5, None, quiet=True, silent=True, config=config,
+                  record_dir=out_dir / "recordings",
+                  excite={"seconds": seconds, "delay_s": SETTLE_S})
+    print("\n".join(run.lines(run.tau_inv)[:4] + run.lines(run.tau_inv)[-1:]))
+    if not (run.balanced and run.recording and run.excitation
+            and run.excitation["ended"].startswith("done")):
+        print(f"round trip: the recording run failed ({run.excitation}); stopped")
+        return ExitStatus.FAILED
+    print(f"recording: {run.recording}")
+
+    print("== 2/5 identify")
+    try:
+        ident = identify_files([Path(run.recording)], cfg, identified, png)
+    except IdentificationError as exc:
+        print(f"round trip: {exc}")
+        return ExitStatus.FAILED
+    truth = true_plant(cfg)
+    print("against the simulator's truth:")
+    covered = True
+    for name, e in ident.estimates.items():
+        true = getattr(truth, name)
+        inside = e.held or e.low <= true <= e.high
+        covered &= inside
+        err = f"{(e.value - true) / true:+.2%}" if true else f"{e.value - true:+.3g}"
+        print(f"  {name:<27} true {true:<9.5g} {PARAMETERS[name][0]:<8} estimate off by {err}"
+              + (" (held)" if e.held else "" if inside else "  OUTSIDE its interval"))
+
+    print(f"== 3/5 synth over the identified intervals: {identified}")
+    # The torque limit as a constraint: with twice the deadzone, (33) alone asks for more.
+    if cli.main(["gains", "synth", "--config", str(identified), "-o", str(gain),
+                 "--name", "identified", "--torque-limit",
+                 repr(cfg.control.torque_limit_Nm)]) != ExitStatus.OK:
+        return ExitStatus.FAILED
+
+    print(f"== 4/5 verify {gain} against {identified}")
+    if cli.main(["gains", "verify", str(gain), "--config", str(identified)]) != ExitStatus.OK:
+        return ExitStatus.FAILED
+
+    print(f"== 5/5 balance: {gain} on the simulated plant, {BALANCE_S:g} s from the paper's x0,"
+          " the platform moving")
+    final = balance(BALANCE_S, gain, quiet=True, silent=True, config=config, record=False,
+                    sim_changes={"platform_scale": 1.0})
+    print("\n".join(final.lines(final.tau_inv)[:4] + final.lines(final.tau_inv)[-1:]))
+    ok = final.balanced and final.seconds >= 0.95 * BALANCE_S
+    print("round trip: " + ("BALANCED" if ok else "NOT BALANCED")
+          + ("" if covered else " (an interval missed the truth)"))
+    return ExitStatus.OK if ok and covered else ExitStatus.FAILED

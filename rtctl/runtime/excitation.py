@@ -1,0 +1,86 @@
+"""A PRBS torque added to u = K x̂ while balancing, for `rtctl identify --excite`.
+
+Its amplitude is bounded by what the running gain's certificate leaves: the excitation
+enters exactly like the actuator band, so the sampled loop's disturbance margin α (the
+band and the platform's bounds times α keep |x_c| within the soft track limit) leaves
+(α − 1) times the band for it. It ends by itself, or at once when the loop is no longer
+RUNNING or x̂ leaves the certified set x'Px <= 1: the supervisor stays in charge.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from rtctl.design.certify import sampled_bounds
+from rtctl.design.estimator_model import EstimatorSpec
+from rtctl.design.plant import Polytope
+from rtctl.errors import RtctlError
+
+# The PRBS holds each level this long: power from ~0.1 Hz to ~4 Hz, around the pendulum's
+# own ~1 Hz, where the stick's mass and length show apart from the cart's.
+BIT_S = 0.1
+DEFAULT_FRACTION = 0.8  # of the allowance, when no amplitude is asked for
+
+
+class ExcitationError(RtctlError):
+    """An excitation the running gain cannot take; the message gives the allowance."""
+
+
+def allowance_Nm(model: Polytope, K: np.ndarray, rate_hz: float, est: EstimatorSpec,
+                 half_count: tuple[float, float], soft_track_m: float) -> float:
+    """The largest excitation amplitude (N*m) the gain's sampled loop keeps within the soft
+    track limit on top of the model's disturbance bounds; 0 if it leaves none."""
+    bounds = sampled_bounds(model, np.atleast_2d(K), rate_hz, est, half_count)
+    alpha = min(max(soft_track_m - b.xc_from_rounding_m, 0.0) / b.xc_from_w_m
+                for b in bounds)
+    return max(alpha - 1.0, 0.0) * float(model.w_upper[0])
+
+
+@dataclass
+class Excitation:
+    """±amplitude_Nm, a level per `bit_cycles` cycles drawn from `seed`, after
+    `delay_cycles`; `torque` is called once a cycle by the update."""
+
+    amplitude_Nm: float
+    cycles: int
+    delay_cycles: int = 0
+    seed: int = 0
+    bit_cycles: int = 100
+    k: int = 0  # cycles since it was started
+    ended: str = ""  # why it ended, once it has
+
+    def __post_init__(self) -> None:
+        bits = np.random.default_rng(self.seed).integers(0, 2, -(-self.cycles // self.bit_cycles))
+        self._levels = tuple(float(v) for v in (2.0 * bits - 1.0) * self.amplitude_Nm)
+
+    @property
+    def active(self) -> bool:
+        return not self.ended
+
+    def torque(self, running: bool, xPx: float) -> float:
+        """This cycle's excitation (N*m). Started while ARMED, it waits for RUNNING; once
+        running, leaving RUNNING ends it, and after its delay so does leaving the set."""
+        if self.ended:
+            return 0.0
+        if not running:
+            if self.k:
+                self.ended = "the loop left RUNNING"
+            return 0.0
+        i = self.k - self.delay_cycles
+        self.k += 1
+        if i < 0:
+            return 0.0  # the delay: the release from x0 settles, whatever its x'Px
+        if xPx > 1.0:
+            self.ended = f"x^ left the certified set (x'Px = {xPx:.3f} > 1)"
+            return 0.0
+        if i >= self.cycles:
+            self.ended = f"done: {self.cycles} cycles"
+            return 0.0
+        return self._levels[i // self.bit_cycles]
+
+    def status(self) -> dict[str, object]:
+        done = min(max(self.k - self.delay_cycles, 0), self.cycles)
+        return {"amplitude_Nm": self.amplitude_Nm, "cycles": self.cycles, "done_cycles": done,
+                "ended": self.ended}

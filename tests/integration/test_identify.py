@@ -1,0 +1,76 @@
+"""`rtctl identify`: the simulated rig made other than [plant] says, identified from the
+daemon's recordings, designed for over its intervals, and balanced (lockstep)."""
+
+import re
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from rtctl.apps.demo import balance
+from rtctl.apps.round_trip import ROUND_TRIP_CONFIG
+from rtctl.config import load_config
+from rtctl.sim.simulator import true_plant
+
+
+def rtctl(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rtctl.apps.cli", *args], cwd=cwd,
+                          capture_output=True, text=True, timeout=900, stdin=subprocess.DEVNULL)
+
+
+def test_the_round_trip_identifies_the_plant_and_its_gains_balance_it(tmp_path):
+    r = rtctl("identify", "--round-trip", "--out-dir", str(tmp_path), cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    out = r.stdout
+    truth = true_plant(load_config(ROUND_TRIP_CONFIG))
+    # What the simulator was made: cart +10 %, stick -10 %, twice the deadzone, viscous.
+    assert truth.cart_mass_kg == pytest.approx(5.73 * 1.1)
+    assert truth.stick_mass_kg == pytest.approx(0.48 * 0.9)
+    assert truth.deadzone_Nm == pytest.approx(2 * 0.0228)
+    assert truth.viscous_friction_N_per_mps == 8.0
+    cfg = tomllib.loads((tmp_path / "identified.toml").read_text())
+    plant, intervals = cfg["plant"], cfg["plant_intervals"]
+    for name, within in (("cart_mass_kg", 0.05), ("stick_mass_kg", 0.05),
+                         ("stick_half_length_m", 0.05), ("ballscrew_efficiency", 0.05),
+                         ("deadzone_Nm", 0.2), ("viscous_friction_N_per_mps", 0.2)):
+        true = getattr(truth, name)
+        assert abs(plant[name] - true) <= within * true, (name, plant[name], true)
+        if name in intervals:
+            low, high = intervals[name]
+            assert low <= true <= high, (name, intervals[name], true)
+    assert "ballscrew_efficiency" not in intervals  # held: only m/eta is identifiable
+    assert "polytope: 32 vertices" in out and "VERIFIED" in out, out
+    assert out.rstrip().endswith("round trip: BALANCED"), out
+    assert (tmp_path / "identified.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # The config it wrote is one `rtctl gains synth` and the daemon read.
+    assert load_config(tmp_path / "identified.toml").plant_intervals.given()
+
+
+def record(tmp_path: Path, seconds: float, **sim) -> Path:
+    run = balance(seconds, None, quiet=True, silent=True, config=ROUND_TRIP_CONFIG,
+                  record_dir=tmp_path / "rec", sim_changes=sim)
+    assert run.balanced and run.recording
+    return Path(run.recording)
+
+
+def test_a_recording_too_short_says_so_and_writes_nothing(tmp_path):
+    mcap = record(tmp_path, 3.0)
+    r = rtctl("identify", str(mcap), "--config", str(ROUND_TRIP_CONFIG), cwd=tmp_path)
+    assert r.returncode == 1, r.stdout + r.stderr
+    held = re.search(r"too short: the recordings hold (\d+\.\d\d) s of balancing", r.stdout)
+    assert held and 2.5 < float(held[1]) < 3.5, r.stdout  # the 3 s run, as the loop stopped
+    assert "at least 5 s" in r.stdout
+    assert "nothing written" in r.stdout
+    assert not (tmp_path / "identified.toml").exists()
+
+
+def test_a_recording_without_excitation_says_what_is_missing(tmp_path):
+    # Upright and still, the platform still: the loop has almost nothing to do.
+    mcap = record(tmp_path, 8.0, x0=(0.0, 0.0, 0.0, 0.0))
+    r = rtctl("identify", str(mcap), "--config", str(ROUND_TRIP_CONFIG), cwd=tmp_path)
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "do not determine" in r.stdout and "rtctl identify --excite" in r.stdout, r.stdout
+    assert "interval" not in r.stdout  # no numbers offered as if they were estimates
+    assert not (tmp_path / "identified.toml").exists()
