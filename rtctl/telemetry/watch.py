@@ -34,7 +34,8 @@ class RigRow:
     up: bool = True
     since: float = field(default_factory=time.monotonic)  # of the last join or leave
     changed: bool = True
-    # Its liveliness token heard: a status can arrive before it, and the join is still said.
+    # Its join said, from its liveliness token or from its first status, whichever came
+    # first (a client's liveliness history can miss a token declared before it connected).
     heard: bool = False
 
 
@@ -95,6 +96,9 @@ class Fleet:
             row = self.rows.setdefault(name, RigRow())
             row.status, row.changed = s, True
             self.statuses += 1
+            if not row.heard:  # its status came first: that it is up is news all the same
+                row.up, row.since, row.heard = True, time.monotonic(), True
+                self.pending.append(f"rig {name} is up")
 
     def event(self, sample) -> None:
         name = printable(keyspace.rig_of(sample.key_expr))
