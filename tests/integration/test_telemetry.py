@@ -159,8 +159,11 @@ def test_rtctl_watch_shows_a_live_run(rig_factory, tmp_path):
     rig.run(2000)
     time.sleep(1.0)  # the last status (10 Hz of wall time) reaches the watcher
     watcher.send_signal(signal.SIGINT)
-    out, err = watcher.communicate(timeout=60)
+    # Not communicate(): it reads the pipe itself, and what readline() above already
+    # buffered (the join, when it came in the same read as the first line) would be lost.
+    out, err = watcher.stdout.read(), watcher.stderr.read()
+    watcher.wait(timeout=60)
     assert watcher.returncode == 0, err
-    assert "rig sim is up" in out
+    assert "rig sim is up" in out, out
     assert re.search(r"^sim +RUNNING .*x_c .*x'Px", out, re.M), out
     assert re.search(r"^sim: event t=.* mode ARMED -> RUNNING", out, re.M), out
