@@ -199,14 +199,17 @@ def accelerations(plant: PlantParams, theta_rad: np.ndarray, thetadot_radps: np.
 
 
 def rk4_step(f: Callable[[Sequence[float], float], Sequence[float]], x: Sequence[float],
-             t: float, h: float) -> tuple[float, ...]:
-    """One classical Runge–Kutta step of ẋ = f(x, t) from (x, t) over h; plain floats."""
-    def at(k: Sequence[float], a: float) -> tuple[float, ...]:
-        return tuple(xi + a * ki for xi, ki in zip(x, k, strict=True))
-
+             t: float, h: float) -> tuple[float, float, float, float]:
+    """One classical Runge–Kutta step of ẋ = f(x, t) for the 4 states, from (x, t) over h.
+    Unrolled on plain floats: the simulator takes 16 of these per loop period."""
     k1 = f(x, t)
-    k2 = f(at(k1, 0.5 * h), t + 0.5 * h)
-    k3 = f(at(k2, 0.5 * h), t + 0.5 * h)
-    k4 = f(at(k3, h), t + h)
-    return tuple(x[i] + (h / 6.0) * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i])
-                 for i in range(len(x)))
+    k2 = f((x[0] + 0.5 * h * k1[0], x[1] + 0.5 * h * k1[1], x[2] + 0.5 * h * k1[2],
+            x[3] + 0.5 * h * k1[3]), t + 0.5 * h)
+    k3 = f((x[0] + 0.5 * h * k2[0], x[1] + 0.5 * h * k2[1], x[2] + 0.5 * h * k2[2],
+            x[3] + 0.5 * h * k2[3]), t + 0.5 * h)
+    k4 = f((x[0] + h * k3[0], x[1] + h * k3[1], x[2] + h * k3[2], x[3] + h * k3[3]), t + h)
+    c = h / 6.0
+    return (x[0] + c * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]),
+            x[1] + c * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]),
+            x[2] + c * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2]),
+            x[3] + c * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3]))

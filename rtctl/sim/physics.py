@@ -129,6 +129,8 @@ class Physics:
     at_end_stop: bool = False  # the cart rests against one
     fallen: bool = False  # the stick fell over
     events: list[tuple[float, str]] = field(default_factory=list)
+    _tau: float = 0.0  # the torque of the step being taken, after the band
+    _friction: float = 0.0  # friction_N, for that step
 
     @property
     def friction_N(self) -> float:
@@ -137,24 +139,22 @@ class Physics:
 
     def step(self, dt_s: float, tau_Nm: float) -> None:
         """Advance by dt_s with the drive's torque held at tau_Nm (through the band)."""
-        tau = self.band(tau_Nm)
+        # Held for the step, read by _f (16 calls a period: no closures, no recomputing).
+        self._tau, self._friction = self.band(tau_Nm), self.friction_N
         h = dt_s / self.substeps
         x, t = tuple(float(v) for v in self.x), self.t_s
         for _ in range(self.substeps):
-            x = self._rk4(x, t, h, tau)
+            x = rk4_step(self._f, x, t, h)
             t += h
-            x = self._constrain(x, t, tau)
+            x = self._constrain(x, t)
         self.x, self.t_s = np.array(x), t
 
-    def _f(self, x: State, t: float, tau: float) -> State:
+    def _f(self, x: State, t: float) -> State:
         xdd, zdd = self.profile.accel(t)
-        d = nonlinear_derivative(self.plant, x, tau, xdd, zdd, self.friction_N)
+        d = nonlinear_derivative(self.plant, x, self._tau, xdd, zdd, self._friction)
         return (d[0], d[1], 0.0, 0.0) if self.fallen else d
 
-    def _rk4(self, x: State, t: float, h: float, tau: float) -> State:
-        return rk4_step(lambda s, ts: self._f(s, ts, tau), x, t, h)
-
-    def _constrain(self, x: State, t: float, tau: float) -> State:
+    def _constrain(self, x: State, t: float) -> State:
         end = self.plant.track_half_length_m
         if abs(x[0]) >= end:
             if abs(x[1]) > END_STOP_CRASH_MPS and not self.crashed:
@@ -168,7 +168,7 @@ class Physics:
             x = (math.copysign(end, x[0]), 0.0, x[2], x[3])  # inelastic stop
         else:
             self.at_end_stop = False
-        if self.friction_N and abs(x[1]) < STICK_MPS and self._f(x, t, tau)[1] == 0.0:
+        if self._friction and abs(x[1]) < STICK_MPS and self._f(x, t)[1] == 0.0:
             x = (x[0], 0.0, x[2], x[3])  # come to rest: friction holds it
         if abs(x[2]) >= FALLEN_RAD and not self.fallen:
             self.fallen = True
