@@ -4,8 +4,9 @@ Two ways to keep time:
 - lockstep: every SYNC on the bus advances the plant by exactly one loop period and
   nothing reads the wall clock, so a closed-loop run is deterministic and as fast as the
   two sides can exchange frames;
-- real time: the physics follows the wall clock (stretched by `slowdown` for slow VMs), a
-  thread advances it between SYNCs, and each SYNC samples it at the moment it arrives.
+- real time: the physics follows the wall clock (stretched by `slowdown` for slow VMs, and
+  stopped while the simulator itself was held off the CPUs: `PlantClock`), a thread
+  advances it between SYNCs, and each SYNC samples it at the moment it arrives.
 
 At SYNC k the devices sample x(t_k) into their TPDOs and the drive latches the RPDO sent
 after SYNC k−1, so the torque that acts over [t_k, t_k+1) was computed from y_k−1: the
@@ -26,6 +27,7 @@ import canopen
 import numpy as np
 
 from rtctl.config import PlantParams, RigConfig
+from rtctl.sim.clock import PlantClock
 from rtctl.sim.drive import SimDrive
 from rtctl.sim.encoder import SimEncoder
 from rtctl.sim.faults import Fault, Step
@@ -121,8 +123,6 @@ class Simulator:
         self.encoder_noise_counts = cfg.sim.encoder_noise_counts
         self.sync_count = 0
         self._t_lockstep = 0.0
-        self._t0 = time.monotonic()
-        self._wall0 = time.time()  # python-can stamps frames with time.time()
         self._last_sync_t = -math.inf
         self._timed_ends: list[tuple[float, str]] = []
         self._stop = threading.Event()
@@ -131,6 +131,7 @@ class Simulator:
         # Real time: the thread that advances physics between SYNCs and runs the devices'
         # timers wakes every tick_s (one loop period by default).
         self.tick_s = tick_s or self.period_s
+        self.clock = PlantClock(slowdown, self.tick_s * slowdown)
         # The stick is held at x0 until the drive is first enabled: physics time starts then.
         self.held = cfg.sim.hold_until_enabled
         self._t_release = 0.0
@@ -160,10 +161,10 @@ class Simulator:
 
     # -- time ------------------------------------------------------------------------------
     def now(self) -> float:
-        """Simulated time, s: SYNCs × period in lockstep, (wall time / slowdown) otherwise."""
+        """Simulated time, s: SYNCs × period in lockstep, `PlantClock` otherwise."""
         if self.lockstep:
             return self._t_lockstep
-        return (time.monotonic() - self._t0) / self.slowdown
+        return self.clock.now()
 
     # -- sensors ---------------------------------------------------------------------------
     def _reading(self, key: str, exact_counts: float) -> int:
@@ -291,7 +292,7 @@ class Simulator:
         if not self.lockstep:
             # A device samples at the SYNC edge, not when this thread gets to it: the
             # frame's timestamp, so the samples are as evenly spaced as the SYNCs are.
-            t = min(self.now(), (timestamp - self._wall0) / self.slowdown)
+            t = min(self.now(), self.clock.at_stamp(timestamp))
             self._last_sync_t = t
             self._advance_to(t)
         self._housekeeping()

@@ -51,7 +51,7 @@ class Rig:
             sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         self.sim = Simulator(cfg, can.Bus(interface="virtual", channel=cfg.bus.channel),
                              lockstep=lockstep, scenario=[parse_step(f) for f in faults],
-                             x0=x0, tick_s=0.01, truth_capacity=int(40 * rate),
+                             x0=x0, tick_s=0.002, truth_capacity=int(40 * rate),
                              slowdown=cfg.loop.slowdown)
         self.sim.start()
         self.daemon = Daemon(cfg, config_path=None, gains_file=gains, lockstep=lockstep,

@@ -12,6 +12,9 @@ the host's figures.
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -22,8 +25,10 @@ from rtctl.runtime.supervisor import Cause, Mode
 def test_on_the_host_clock_a_1_kHz_run_slowed_3x_balances_for_20_s(rig_factory, record_property):
     # Slowed 3x: this host stalls the shared interpreter for up to 10 ms (measured at 1x:
     # 9 cycles on time without replies, in 1 run of 3 a fault), 3.3 ms of plant time here.
+    # It also stops the whole process, up to 96 ms seen: the plant stands still through
+    # that (`PlantClock`), the loop skips 32 deadlines, under its overrun streak of 100.
     rig = rig_factory(lockstep=False, loop={"slowdown": 3.0},
-                      supervisor={"stale_cycles": 10, "overrun_streak": 50},
+                      supervisor={"stale_cycles": 10, "overrun_streak": 100},
                       bus={"rpdo_timeout_ms": 100})
     rig.run_async(20_400)
     assert rig.loop.request("arm", timeout=10)["ok"]
@@ -39,6 +44,47 @@ def test_on_the_host_clock_a_1_kHz_run_slowed_3x_balances_for_20_s(rig_factory, 
     assert released[-1, 0] > 19.5
     assert np.max(np.abs(released[:, 1])) < 0.15
     assert stats["wake_error_us"]["p50"] < 500  # generous: a sanity bound, not a benchmark
+
+
+def test_on_the_host_clock_the_plant_stands_still_while_this_process_is_stopped(rig_factory):
+    """Four stops of this whole process (SIGSTOP, 100 ms each, as the host's worst seen)
+    while it balances slowed 3x: the plant does not run open loop through them, and the
+    loop, which skips 33 deadlines each time, balances on."""
+    stall_s, stops = 0.1, 4
+    rig = rig_factory(lockstep=False, loop={"slowdown": 3.0},
+                      supervisor={"stale_cycles": 10, "overrun_streak": 100},
+                      bus={"rpdo_timeout_ms": 100})
+    rig.run_async(8000)
+    assert rig.loop.request("arm", timeout=10)["ok"], rig.host_figures()
+    stopper = subprocess.Popen([sys.executable, "-c", STOPPER, str(os.getpid()), str(stall_s),
+                                str(stops)])
+    try:
+        rig._thread.join(timeout=120)
+    finally:
+        stopper.wait(timeout=60)
+    clock = rig.sim.clock
+    assert stopper.returncode == 0, f"the stopping process failed ({stopper.returncode})"
+    assert clock.stalls >= stops, f"{clock.stalls} stalls seen of {stops}; {rig.host_figures()}"
+    # Each stop but the first stall_s of it (the plant moves through shorter delays).
+    assert clock.lost_s > 0.8 * stops * (stall_s - clock.stall_s), clock.lost_s
+    assert rig.loop.stats.skipped >= stops * 20, rig.host_figures()
+    assert rig.loop.sup.cause == Cause.NONE, rig.host_figures()
+    assert not rig.sim.crashed and not rig.sim.fallen
+    assert np.max(np.abs(rig.truth()[:, 1])) < 0.15
+
+
+# Stops the process `pid` `count` times for `stall_s` each, 1.5 s apart, and always lets it go.
+STOPPER = """
+import os, signal, sys, time
+pid, stall_s, count = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
+for _ in range(count):
+    time.sleep(1.5)
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        time.sleep(stall_s)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+"""
 
 
 def test_on_the_host_clock_a_slowed_loop_keeps_plant_time(rig_factory):

@@ -129,7 +129,11 @@ def test_pdo_contents_and_timing_relative_to_sync(cfg, sim_factory, master, raw_
     for _ in range(20):
         raw_bus.send(can.Message(arbitration_id=0x80, data=b"", is_extended_id=False))
         time.sleep(0.005)
-    time.sleep(0.1)
+    end = time.monotonic() + 5
+    while len(pdos := [m for m in observer() if m.arbitration_id in (0x181, 0x182)]) < 40:
+        assert time.monotonic() < end, f"{len(pdos)} of 40 TPDOs within 5 s of 20 SYNCs"
+        time.sleep(0.01)
+    time.sleep(0.05)  # any TPDO beyond one per SYNC
     seen = [m for m in observer() if m.arbitration_id in (0x80, 0x181, 0x182)]
     t181 = [m for m in seen if m.arbitration_id == 0x181]
     t182 = [m for m in seen if m.arbitration_id == 0x182]
@@ -138,7 +142,9 @@ def test_pdo_contents_and_timing_relative_to_sync(cfg, sim_factory, master, raw_
     order = [m.arbitration_id for m in seen]
     assert order == [0x80, 0x181, 0x182] * 20
     lag = [b.timestamp - a.timestamp for a, b in zip(seen[::3], seen[2::3], strict=True)]
-    assert max(lag) < 0.005  # generous: measured well under 1 ms here
+    # The median: this host stops the process for up to 96 ms now and then, and a stop
+    # between a SYNC and its TPDOs is the host's, not the simulator's (well under 1 ms here).
+    assert statistics.median(lag) < 0.002, f"SYNC to second TPDO: {lag} s"
     sw, pos, torque = struct.unpack("<HiH", t181[-1].data)
     assert sw & 0x4F == 0x40 and torque == 0
     assert pos == 25000  # 0.05 m / 0.02 m/rev * 10000 counts/rev

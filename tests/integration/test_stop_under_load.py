@@ -79,11 +79,14 @@ def test_stop_under_load_is_answered_and_acted_on_within_100_ms_unless_the_host_
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # as `rtctl run` does
     try:
         # Simulator and loop share this interpreter, so a GIL stall of the host must not
-        # be an interlock here: test_realtime's drive deadline, the HIL suite's streaks, and
-        # the cart at the centre (a reply that crossed into the next cycle reads as speed).
+        # be an interlock here: test_realtime's drive deadline, the cart at the centre (a
+        # reply that crossed into the next cycle reads as speed), and no overrun streak
+        # under 1 s (this host has run 361 of 1416 cycles late with the load going in,
+        # enough for a streak of 50); the plant stands still while the host stops the
+        # process (`PlantClock`).
         measure_stop_under_load(rig_factory(
             gains=PAPER_GAINS, lockstep=False, x0=np.zeros(4), bus={"rpdo_timeout_ms": 100},
-            supervisor={"stale_cycles": 25, "overrun_streak": 50}), observer)
+            supervisor={"stale_cycles": 100, "overrun_streak": 1000}), observer)
     finally:
         sys.setswitchinterval(switch)
 
