@@ -157,8 +157,12 @@ def _round(value: Any, direction: int = 0) -> Any:
     return round(value, digits)
 
 
-def plot(segments: list[Segment], ident: Identification, rate_hz: float, out: Path) -> Path:
-    """The longest stretch: measured x_c and θ against the model's predictions over PREDICTION_S."""
+Prediction = tuple[np.ndarray, np.ndarray]  # x_c (m) and θ (rad), as `predict` gives them
+
+
+def plot(seg: Segment, prediction: Prediction, ident: Identification, rate_hz: float,
+         out: Path) -> Path:
+    """One stretch: measured x_c and θ against the model's predictions over PREDICTION_S."""
     try:
         import matplotlib
     except ImportError:
@@ -166,8 +170,7 @@ def plot(segments: list[Segment], ident: Identification, rate_hz: float, out: Pa
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    seg = max(segments, key=lambda s: s.cycles)
-    xc_p, th_p = predict(seg, ident, rate_hz)
+    xc_p, th_p = prediction
     n = len(xc_p)
     t = np.arange(n) / rate_hz
     first = max(-ident.lag_cycles, 0)
@@ -197,13 +200,12 @@ def plot(segments: list[Segment], ident: Identification, rate_hz: float, out: Pa
     return out
 
 
-def prediction_rms(segments: list[Segment], ident: Identification, rate_hz: float
+def prediction_rms(segments: list[Segment], predictions: list[Prediction], lag_cycles: int
                    ) -> tuple[float, float]:
     """RMS of measured minus predicted x_c (m) and θ (rad) over all stretches."""
     err = [[], []]
-    for seg in segments:
-        xc_p, th_p = predict(seg, ident, rate_hz)
-        first = max(-ident.lag_cycles, 0)
+    first = max(-lag_cycles, 0)
+    for seg, (xc_p, th_p) in zip(segments, predictions, strict=True):
         err[0].append(seg.x_c_m[first:first + len(xc_p)] - xc_p)
         err[1].append(seg.theta_rad[first:first + len(th_p)] - th_p)
     return tuple(float(np.sqrt(np.mean(np.concatenate(e) ** 2))) for e in err)
@@ -215,13 +217,16 @@ def identify_files(paths: list[Path], cfg: RigConfig, out: Path, png: Path | Non
     rate = cfg.control.rate_hz
     segments = load_segments(paths, rate)
     ident = identify(segments, cfg.plant, rate, encoder_counts(cfg)[1], cart_mass_kg)
-    ident.prediction_rms = prediction_rms(segments, ident, rate)
+    predictions = [predict(seg, ident, rate) for seg in segments]
+    ident.prediction_rms = prediction_rms(segments, predictions, ident.lag_cycles)
     print("\n".join(ident.lines()))
     write_config(ident, cfg, out)
     print(f"wrote {out}: [plant] and [plant_intervals] (design: rtctl gains synth --config "
           f"{out} -o K.json)")
     if png is not None:
-        print(f"wrote {plot(segments, ident, rate, png)}: measured against predicted")
+        longest = max(range(len(segments)), key=lambda i: segments[i].cycles)
+        written = plot(segments[longest], predictions[longest], ident, rate, png)
+        print(f"wrote {written}: measured against predicted")
     return ident
 
 

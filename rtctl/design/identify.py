@@ -29,6 +29,7 @@ from rtctl.design.plant import (
     nonlinear_derivative,
     rk4_step,
 )
+from rtctl.errors import ExitStatus, RtctlError
 
 # Every parameter the fit can estimate, with its unit and bounds of what is physical.
 PARAMETERS = {
@@ -65,8 +66,10 @@ WELL_DETERMINED = {"cart_mass_kg": 0.1, "stick_mass_kg": 0.1, "stick_half_length
                    "ballscrew_efficiency": 0.1}
 
 
-class IdentificationError(ValueError):
+class IdentificationError(RtctlError):
     """Recordings that cannot give the parameters; the message says what is missing."""
+
+    exit_status = ExitStatus.FAILED
 
 
 @dataclass(frozen=True)
