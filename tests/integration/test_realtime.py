@@ -8,6 +8,14 @@ reaction is tested in lockstep and on vcan). These tests depend on the host's ti
 say so in their names: where the supervisor stopped a run because the host stalled (an
 overrun streak, or one stall longer than the drive's deadline), the failure says that, with
 the host's figures.
+
+The balances start from the paper's stick (θ0, θ̇0) with the cart at the centre (the 8x
+run, 1 s long, needs the paper's cart transient for its velocities). The paper's
+x_c0 = -0.117 m is 13 mm inside the soft limit, and the stopping-distance check needs only
+a velocity estimate of 0.35 m/s there to trip: with the CPUs stolen in bursts (1-10 ms,
+tens a second, as this host does) the finite-difference loop's chatter reaches 0.4-0.6 m/s
+(measured; one CI run faulted so). The paper's x0 is balanced in lockstep
+(test_daemon_balance) and on the guest clock (tests/hil).
 """
 
 from __future__ import annotations
@@ -19,7 +27,11 @@ import time
 
 import numpy as np
 
+from rtctl.config import load_config
 from rtctl.runtime.supervisor import Cause, Mode
+from rtctl.sim.service import SIM_CONFIG
+
+CENTRED_X0 = (0.0, *load_config(SIM_CONFIG).sim.x0[1:])
 
 
 def test_on_the_host_clock_a_1_kHz_run_slowed_3x_balances_for_20_s(rig_factory, record_property):
@@ -27,7 +39,7 @@ def test_on_the_host_clock_a_1_kHz_run_slowed_3x_balances_for_20_s(rig_factory, 
     # 9 cycles on time without replies, in 1 run of 3 a fault), 3.3 ms of plant time here.
     # It also stops the whole process, up to 96 ms seen: the plant stands still through
     # that (`PlantClock`), the loop skips 32 deadlines, under its overrun streak of 100.
-    rig = rig_factory(lockstep=False, loop={"slowdown": 3.0},
+    rig = rig_factory(lockstep=False, x0=CENTRED_X0, loop={"slowdown": 3.0},
                       supervisor={"stale_cycles": 10, "overrun_streak": 100},
                       bus={"rpdo_timeout_ms": 100})
     rig.run_async(20_400)
@@ -51,7 +63,7 @@ def test_on_the_host_clock_the_plant_stands_still_while_this_process_is_stopped(
     while it balances slowed 3x: the plant does not run open loop through them, and the
     loop, which skips 33 deadlines each time, balances on."""
     stall_s, stops = 0.1, 4
-    rig = rig_factory(lockstep=False, loop={"slowdown": 3.0},
+    rig = rig_factory(lockstep=False, x0=CENTRED_X0, loop={"slowdown": 3.0},
                       supervisor={"stale_cycles": 10, "overrun_streak": 100},
                       bus={"rpdo_timeout_ms": 100})
     rig.run_async(8000)
@@ -91,7 +103,8 @@ def test_on_the_host_clock_a_slowed_loop_keeps_plant_time(rig_factory):
     """--slowdown 8 (as the HIL suite's VM does): SYNC every 8 ms of wall time, yet the
     estimator and gains see 1 kHz. Differences over wall time would make every velocity
     8x small."""
-    rig = rig_factory(lockstep=False, loop={"slowdown": 8.0}, bus={"rpdo_timeout_ms": 100},
+    rig = rig_factory(lockstep=False, loop={"slowdown": 8.0},
+                      bus={"rpdo_timeout_ms": 100},
                       supervisor={"stale_cycles": 10, "overrun_streak": 50})
     rig.run_async(1000)
     assert rig.loop.request("arm", timeout=10)["ok"]
@@ -112,7 +125,7 @@ def test_on_the_host_clock_a_stalled_loop_trips_the_overrun_interlock(rig_factor
     # interpreter tripped ENCODER_STALE while ARMED once, before the stall. Slowed 3x, as
     # above: at 1 kHz the host once ran 20 cycles late in a row while IDLE (CI, stop 20),
     # and tripped OVERRUN before the arm. An overrun streak of 20, well under the stall's 50.
-    rig = rig_factory(lockstep=False, loop={"slowdown": 3.0},
+    rig = rig_factory(lockstep=False, x0=CENTRED_X0, loop={"slowdown": 3.0},
                       supervisor={"stale_cycles": 10, "overrun_streak": 20},
                       bus={"rpdo_timeout_ms": 100})
     stalled_at: list[int] = []
