@@ -79,9 +79,11 @@ def for_a_slow_guest(sim_toml: str, x0: tuple[float, float, float, float] | None
         assert n == 1, "the sim config has no one x0 line to replace"
     if SLOWDOWN > 1:
         # A slowed VM's scheduler stalls a few % of cycles past their period, in bursts:
-        # streaks of 25 late or 10 missing cycles, not 5 and 3, before the supervisor
+        # streaks of 100 late or 10 missing cycles, not 5 and 3, before the supervisor
         # calls it an overrun or a stale encoder. The drive's own deadlines are unchanged.
-        sim_toml += "\n[supervisor]\noverrun_streak = 25\nstale_cycles = 10\n"
+        # 25 was too few: a CI run's guest ran 25 late in a row after 8.6 s of the balance
+        # (174 of 9570 late, its cyclictest's worst 34 ms); late here is 1 ms of plant time.
+        sim_toml += "\n[supervisor]\noverrun_streak = 100\nstale_cycles = 10\n"
     return sim_toml
 
 
