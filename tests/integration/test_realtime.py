@@ -1,5 +1,5 @@
-"""The loop on the host clock (not lockstep): 20 s balancing at 1 kHz (slowed 3x), and the
-overrun interlock.
+"""The loop on the host clock (not lockstep): 20 s balancing at 1 kHz (slowed 8x), the
+plant through stops of the process, and the overrun interlock.
 
 Simulator and daemon share one interpreter here (the HIL suite separates them), so a SYNC
 the loop sent on time can wait in the simulated drive's queue while the other threads hold
@@ -34,17 +34,19 @@ from rtctl.sim.service import SIM_CONFIG
 CENTRED_X0 = (0.0, *load_config(SIM_CONFIG).sim.x0[1:])
 
 
-def test_on_the_host_clock_a_1_kHz_run_slowed_3x_balances_for_20_s(rig_factory, record_property):
-    # Slowed 3x: this host stalls the shared interpreter for up to 10 ms (measured at 1x:
-    # 9 cycles on time without replies, in 1 run of 3 a fault), 3.3 ms of plant time here.
-    # It also stops the whole process, up to 96 ms seen: the plant stands still through
-    # that (`PlantClock`), the loop skips 32 deadlines, under its overrun streak of 100.
-    rig = rig_factory(lockstep=False, x0=CENTRED_X0, loop={"slowdown": 3.0},
+def test_on_the_host_clock_a_1_kHz_run_slowed_8x_balances_for_20_s(rig_factory, record_property):
+    # Slowed 8x: this host steals the CPUs in bursts of 1-10 ms, tens a second (cyclictest
+    # averages 140-190 us there), 1.3 ms of plant time here. At 3x (3.3 ms) the
+    # finite-difference loop's chatter grew with them, and 3 CI runs of 4 faulted on
+    # SOFT_TRACK, from the centre too (476 late, 86 crossed). It also stops the whole
+    # process, up to 96 ms seen: the plant stands still through that (`PlantClock`), the
+    # loop skips 12 deadlines, under its overrun streak of 100.
+    rig = rig_factory(lockstep=False, x0=CENTRED_X0, loop={"slowdown": 8.0},
                       supervisor={"stale_cycles": 10, "overrun_streak": 100},
                       bus={"rpdo_timeout_ms": 100})
     rig.run_async(20_400)
     assert rig.loop.request("arm", timeout=10)["ok"]
-    rig._thread.join(timeout=180)
+    rig._thread.join(timeout=400)
     stats = rig.loop.stats.summary()
     for name in ("wake_error_us", "sync_to_tpdo_us", "compute_us", "send_us"):
         record_property(name, {k: round(v, 1) for k, v in stats[name].items()})
@@ -59,14 +61,14 @@ def test_on_the_host_clock_a_1_kHz_run_slowed_3x_balances_for_20_s(rig_factory, 
 
 
 def test_on_the_host_clock_the_plant_stands_still_while_this_process_is_stopped(rig_factory):
-    """Four stops of this whole process (SIGSTOP, 100 ms each, as the host's worst seen)
-    while it balances slowed 3x: the plant does not run open loop through them, and the
-    loop, which skips 33 deadlines each time, balances on."""
-    stall_s, stops = 0.1, 4
-    rig = rig_factory(lockstep=False, x0=CENTRED_X0, loop={"slowdown": 3.0},
+    """Four stops of this whole process (SIGSTOP, 250 ms each: 31 ms of plant time, as the
+    host's worst seen is at 3x) while it balances slowed 8x: the plant does not run open
+    loop through them, and the loop, which skips 31 deadlines each time, balances on."""
+    stall_s, stops = 0.25, 4
+    rig = rig_factory(lockstep=False, x0=CENTRED_X0, loop={"slowdown": 8.0},
                       supervisor={"stale_cycles": 10, "overrun_streak": 100},
                       bus={"rpdo_timeout_ms": 100})
-    rig.run_async(8000)
+    rig.run_async(4000)
     assert rig.loop.request("arm", timeout=10)["ok"], rig.host_figures()
     stopper = subprocess.Popen([sys.executable, "-c", STOPPER, str(os.getpid()), str(stall_s),
                                 str(stops)])
