@@ -115,7 +115,8 @@ class CanRig:
     def read(self, t_sync: float, budget_s: float, lockstep: bool) -> Reading:
         """Receive the TPDOs until both devices answered the newest SYNC, or for `budget_s`
         after `t_sync` (CLOCK_MONOTONIC); each device's newest reply is decoded. In lockstep
-        the simulator has answered already: what is not in is lost."""
+        the simulator has answered already (on the host-local bus, before the SYNC's `send`
+        returned): what is not in is lost."""
         n = self.syncs.newest
         drive = encoder = NONE  # the SYNC each device's newest reply in hand answers
         drive_data = encoder_data = b""
@@ -124,9 +125,12 @@ class CanRig:
         r.t_last = t_sync
         limit_s = t_sync + budget_s
         bus = self.bus
+        # A simulator that answers in the SYNC's own `send` (rtctl_local): what is not in
+        # now never comes, so a lost reply costs no wait.
+        settled = lockstep and getattr(bus, "peers_handle_in_sender", False)
         while drive < n or encoder < n:
-            left = limit_s - time.monotonic()
-            if left <= 0:
+            left = 0.0 if settled else limit_s - time.monotonic()
+            if left <= 0 and not settled:
                 break
             msg = bus.recv(timeout=left)
             if msg is None:

@@ -163,7 +163,8 @@ def cmd_gains_verify(args: argparse.Namespace) -> int:
         print(f"estimator: {est.describe()}"
               + ("" if gain.estimator is not None else " (from the config: the file names none)"))
     j = judge(model, gain, rate, torque, cfg.design.check_tol,
-              with_margin=not args.no_margin, est=est, counts=encoder_counts(cfg))
+              with_margin=not args.no_margin, est=est, counts=encoder_counts(cfg),
+              min_rate=not args.no_min_rate)
     if args.json:
         print(json.dumps({"passed": j.report.passed,
                           "failed": [c.name for c in j.report.failed()],
@@ -279,7 +280,8 @@ def install_offline(args: argparse.Namespace) -> int:
     model = rig_polytope(cfg)
     gain = gains.load(args.file)
     j = judge(model, gain, cfg.control.rate_hz, cfg.control.torque_limit_Nm,
-              cfg.design.check_tol, with_margin=False, est=estimator_for(gain, cfg))
+              cfg.design.check_tol, with_margin=False, est=estimator_for(gain, cfg),
+              min_rate=False)
     if not j.report.passed:
         print(format_judgement(j), file=sys.stderr)
         print(f"rtctl: {args.file} refused at {cfg.control.rate_hz:g} Hz; the store is "
@@ -371,7 +373,7 @@ def cmd_record_info(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from rtctl.apps.bench.run import run_bench
 
-    return run_bench(args.quick, args.output)
+    return run_bench(args.quick, args.output, args.seconds)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -438,6 +440,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="torque limit |Kx| on the certified set must keep to (default: config)")
     v.add_argument("--no-margin", action="store_true",
                    help="skip the disturbance-margin solve")
+    v.add_argument("--no-min-rate", action="store_true",
+                   help="skip the scan for the lowest safe rate (seconds of loop designs): the "
+                        "checks at --rate only, as the daemon runs them for an install")
     v.add_argument("--json", action="store_true", help="machine-readable verdict on stdout")
     v.set_defaults(func=cmd_gains_verify)
 
@@ -617,6 +622,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true",
                    help="10 s runs (about 2 minutes in all); the full run takes 60 s runs and "
                         "a 10-minute telemetry soak (about 15 minutes)")
+    b.add_argument("--seconds", type=_positive("s"), metavar="S",
+                   help="plant seconds per timed run instead of --quick's 10 or the full 60")
     b.add_argument("-o", "--output", type=Path, default=Path("bench-report.json"),
                    metavar="FILE.json")
     b.set_defaults(func=cmd_bench)

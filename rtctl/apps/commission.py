@@ -473,10 +473,7 @@ def daemon_running(path) -> bool:
 
 def run(args) -> int:
     """`rtctl commission [STEP]`, from its parsed arguments."""
-    import os
     from pathlib import Path
-
-    import can
 
     from rtctl.config import load_config
     from rtctl.runtime.commissioning import CommissioningStore
@@ -509,12 +506,10 @@ def run(args) -> int:
         base = None
     sim = None
     if args.embedded_sim:
-        from rtctl.sim.simulator import Simulator
+        from rtctl.sim.simulator import Simulator, on_local_bus
 
-        cfg = dataclasses.replace(cfg, bus=dataclasses.replace(
-            cfg.bus, interface="virtual", channel=f"rtctl-commission-{os.getpid()}"))
-        sim = Simulator(cfg, can.Bus(interface="virtual", channel=cfg.bus.channel),
-                        lockstep=True).start()
+        cfg, bus = on_local_bus(cfg, "rtctl-commission")
+        sim = Simulator(cfg, bus, lockstep=True).start()
     operator: Operator = SimulatedHand(sim) if sim is not None else TerminalOperator(args.yes)
     try:
         devices = Devices(cfg, torque_limit_Nm=cfg.commissioning.torque_limit_Nm)

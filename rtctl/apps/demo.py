@@ -1,4 +1,4 @@
-"""`rtctl demo`: the simulated rig and the daemon on one python-can `virtual` bus.
+"""`rtctl demo`: the simulated rig and the daemon on one host-local python-can bus.
 
 No set-up: the paper's scenario (x0, the platform's sinusoids, the deadzone, 10000-count
 encoders) against the daemon with the paper's K*, armed at once, a live status line, and
@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import os
 import sys
 import tempfile
 import threading
@@ -18,7 +17,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import can
 import numpy as np
 
 from rtctl.config import configs_dir, load_config
@@ -29,7 +27,7 @@ from rtctl.runtime.loop import ControlLoop, stats_line
 from rtctl.runtime.service import GIL_SWITCH_INTERVAL_S
 from rtctl.runtime.supervisor import Mode
 from rtctl.sim.service import SIM_CONFIG
-from rtctl.sim.simulator import Simulator
+from rtctl.sim.simulator import Simulator, on_local_bus
 from rtctl.telemetry.report import entered_at
 from rtctl.telemetry.ring import RingReader
 
@@ -137,17 +135,14 @@ def balance(seconds: float, gains: Path | None, lockstep: bool = True, quiet: bo
     `quiet`, a summary unless `silent`; recorded to `record_dir` (./recordings) if `record`;
     `excite`: an excitation request (the control socket's "excite") from the first cycle;
     `sim_changes`: [sim] keys other than the config's."""
-    cfg = load_config(config)
-    channel = f"rtctl-demo-{os.getpid()}-{threading.get_ident()}"
-    cfg = dataclasses.replace(
-        cfg, bus=dataclasses.replace(cfg.bus, interface="virtual", channel=channel),
-        sim=dataclasses.replace(cfg.sim, encoder_noise_counts=encoder_noise_counts,
-                                **(sim_changes or {})))
+    cfg, bus = on_local_bus(load_config(config), "rtctl-demo")
+    cfg = dataclasses.replace(cfg, sim=dataclasses.replace(
+        cfg.sim, encoder_noise_counts=encoder_noise_counts, **(sim_changes or {})))
     rate = cfg.control.rate_hz
     cycles = round(seconds * rate)
     # Real time: the simulator's own thread only keeps the devices' timers (10 ms); the
     # physics advances to each SYNC, so it does not compete with the loop for the GIL.
-    sim = Simulator(cfg, can.Bus(interface="virtual", channel=channel), lockstep=lockstep,
+    sim = Simulator(cfg, bus, lockstep=lockstep,
                     tick_s=0.01, truth_capacity=cycles + 2000)
     work = Path(tempfile.mkdtemp(prefix="rtctl-demo-"))
     # The recording outlives the demo: in the current directory's recordings/.

@@ -93,6 +93,7 @@ class Report:
     rate_hz: float = 0.0
     spectral_radius: list[float] = field(default_factory=list)
     min_stable_rate_hz: float | None = None
+    min_rate_scanned: bool = False  # False: not asked for (the daemon's checks at its rate)
     saturation_Nm: list[float] = field(default_factory=list)
     torque_limit_Nm: float | None = None
     estimator: EstimatorSpec = PAPER_ESTIMATOR
@@ -404,11 +405,13 @@ def verify(
     torque_limit_Nm: float | None = None, tol: float = DEFAULT_TOL,
     rounding: dict[str, float] | None = None, est: EstimatorSpec = PAPER_ESTIMATOR,
     est_at: EstimatorAt | None = None, half_count: tuple[float, float] | None = None,
+    min_rate: bool = True,
 ) -> Report:
     """All installability checks of DESIGN.md §6 for one gain at one loop rate, with the
     estimator `est` it runs with (`est_at(rate)`: the same estimator designed for another
     rate, for the lowest safe rate; `half_count` (m, rad): the encoders' rounding, for the
-    sampled loop's disturbance margin).
+    sampled loop's disturbance margin). `min_rate`: scan for the lowest safe rate too
+    (hundreds of loop designs: seconds, which an install at the daemon's rate does not need).
 
     With a torque limit, |K_i x| on the certified set above it is a failing check: the drive
     would clip the torque the certificate counts on.
@@ -419,7 +422,9 @@ def verify(
     report.checks.extend(certificate_checks(model, K, cert, tol, rounding))
     with _finite_arithmetic(f"checks at {rate_hz:g} Hz"):
         report.saturation_Nm = [float(s) for s in saturation(K, cert.P)]
-        report.min_stable_rate_hz = min_stable_rate(model, K, est_at or same_estimator(est))
+        if min_rate:
+            report.min_stable_rate_hz = min_stable_rate(model, K, est_at or same_estimator(est))
+            report.min_rate_scanned = True
         if est.observer is not None and est.observer.rate_hz != rate_hz:
             # Its matrices are for another period: no loop at this rate to check.
             report.checks.append(Check(

@@ -143,40 +143,53 @@ def rig_polytope(cfg: RigConfig) -> Polytope:
     return polytope(cfg.plant, cfg.platform, cfg.plant_intervals)
 
 
+Derivative = Callable[[Sequence[float], float, float, float], tuple[float, float, float, float]]
+
+
+def cart_stick_dynamics(plant: PlantParams, friction_N: float = 0.0) -> Derivative:
+    """ẋ of eqs. (21)–(22) as f(x, τ N*m, ẍ_p, z̈_p m/s²): the cart–stick dynamics, torque
+    and platform in; `friction_N`, Coulomb friction at the cart (Karnopp: a cart slower
+    than STICK_MPS stays put while the friction can hold it; ẍ_c is then exactly 0).
+
+    Plain floats in and out, the plant's constants taken once: the simulator calls it 16
+    times per loop period.
+    """
+    ms, mc, ls = plant.stick_mass_kg, plant.cart_mass_kg, plant.stick_half_length_m
+    g = plant.gravity_mps2
+    k = force_per_torque(plant)
+    b = plant.viscous_friction_N_per_mps
+    m, msls, ms34 = mc + ms, ms * ls, 0.75 * ms
+    sin, cos, copysign = math.sin, math.cos, math.copysign
+
+    def f(x: Sequence[float], tau_Nm: float, xdd_p_mps2: float, zdd_p_mps2: float
+          ) -> tuple[float, float, float, float]:
+        _, xc_dot, th, th_dot = x
+        s, c = sin(th), cos(th)
+        # [[m_c + m_s, m_s l_s cos θ], [3/4 m_s cos θ, m_s l_s]] [ẍ_c, θ̈]ᵀ = rhs
+        a12, a21 = msls * c, ms34 * c
+        r1 = k * tau_Nm + m * xdd_p_mps2 + msls * s * th_dot**2 - b * xc_dot
+        r2 = ms34 * ((g - zdd_p_mps2) * s + xdd_p_mps2 * c)
+        if friction_N:
+            if abs(xc_dot) < STICK_MPS:
+                th_dd_held = r2 / msls  # the stick on a cart that does not move
+                hold_N = r1 - a12 * th_dd_held  # what friction must take to keep it so
+                if abs(hold_N) <= friction_N:
+                    return (xc_dot, 0.0, th_dot, th_dd_held)
+                r1 -= copysign(friction_N, hold_N)
+            else:
+                r1 -= copysign(friction_N, xc_dot)
+        det = m * msls - a12 * a21
+        return (xc_dot, (r1 * msls - a12 * r2) / det, th_dot, (m * r2 - a21 * r1) / det)
+
+    return f
+
+
 def nonlinear_derivative(
     plant: PlantParams, x: Sequence[float], tau_Nm: float, xdd_p_mps2: float,
     zdd_p_mps2: float, friction_N: float = 0.0,
 ) -> tuple[float, float, float, float]:
-    """ẋ of eqs. (21)–(22): the cart–stick dynamics, torque and platform in; `friction_N`,
-    Coulomb friction at the cart (Karnopp: a cart slower than STICK_MPS stays put while the
-    friction can hold it; ẍ_c is then exactly 0).
-
-    Plain floats in and out: the simulator calls this 40 times per loop period.
-    """
-    ms, mc, ls = plant.stick_mass_kg, plant.cart_mass_kg, plant.stick_half_length_m
-    g = plant.gravity_mps2
-    _, xc_dot, th, th_dot = x
-    s, c = math.sin(th), math.cos(th)
-    f = force_per_torque(plant) * tau_Nm
-    # [[m_c + m_s, m_s l_s cos θ], [3/4 m_s cos θ, m_s l_s]] [ẍ_c, θ̈]ᵀ = rhs
-    a11, a12 = mc + ms, ms * ls * c
-    a21, a22 = 0.75 * ms * c, ms * ls
-    r1 = (f + (mc + ms) * xdd_p_mps2 + ms * ls * s * th_dot**2
-          - plant.viscous_friction_N_per_mps * xc_dot)
-    r2 = 0.75 * ms * ((g - zdd_p_mps2) * s + xdd_p_mps2 * c)
-    if friction_N:
-        if abs(xc_dot) < STICK_MPS:
-            th_dd_held = r2 / a22  # the stick on a cart that does not move
-            hold_N = r1 - a12 * th_dd_held  # what friction must take to keep it so
-            if abs(hold_N) <= friction_N:
-                return (xc_dot, 0.0, th_dot, th_dd_held)
-            r1 -= math.copysign(friction_N, hold_N)
-        else:
-            r1 -= math.copysign(friction_N, xc_dot)
-    det = a11 * a22 - a12 * a21
-    xc_dd = (r1 * a22 - a12 * r2) / det
-    th_dd = (a11 * r2 - a21 * r1) / det
-    return (xc_dot, xc_dd, th_dot, th_dd)
+    """ẋ of eqs. (21)–(22) once (`cart_stick_dynamics` for many calls)."""
+    return cart_stick_dynamics(plant, friction_N)(x, tau_Nm, xdd_p_mps2, zdd_p_mps2)
 
 
 def deadzone(tau_Nm: np.ndarray, delta_Nm: float) -> np.ndarray:

@@ -103,11 +103,12 @@ def with_estimator(cfg: RigConfig, model: Polytope, gain: GainFile, kind: str,
 def judge(model: Polytope, gain: GainFile, rate_hz: float, torque_limit_Nm: float,
           tol: float, with_margin: bool = True,
           est: EstimatorSpec = certify.PAPER_ESTIMATOR,
-          counts: tuple[float, float] | None = None) -> Judgement:
+          counts: tuple[float, float] | None = None, min_rate: bool = True) -> Judgement:
     """All checks of a gain at a rate, with the estimator it runs with (`est`: see
     `estimator_for`); a bare K first gets the best certificate we can find (one whose set
     keeps |Kx| within the torque limit, which the checks require). `counts` (m, rad per
-    count): the encoders, for the sampled loop's disturbance margin."""
+    count): the encoders, for the sampled loop's disturbance margin. `min_rate`: scan for
+    the lowest safe rate (seconds; the daemon's start-up and installs need this rate only)."""
     check_shape(model, gain.K, gain.name or "gain")
     searched = gain.cert is None
     cert = gain.cert
@@ -117,7 +118,7 @@ def judge(model: Polytope, gain: GainFile, rate_hz: float, torque_limit_Nm: floa
         cert = synth.certificate_for_gain(model, gain.K, opts).cert
     half = (0.5 * counts[0], 0.5 * counts[1]) if with_margin and counts else None
     report = certify.verify(model, gain.K, cert, rate_hz, torque_limit_Nm, tol, gain.rounding,
-                            est, redesign_at(model, est), half)
+                            est, redesign_at(model, est), half, min_rate=min_rate)
     alpha, note = None, ""
     if with_margin:
         try:
@@ -192,7 +193,9 @@ def format_judgement(j: Judgement) -> str:
     radii = ", ".join(f"{x:.6f}" for x in r.spectral_radius) or "not computed"
     lines.append(f"discrete loop at {r.rate_hz:g} Hz: spectral radius per vertex {radii}")
     redesigned = " (the observer redesigned for each rate)" if r.estimator.observer else ""
-    if r.min_stable_rate_hz is None:
+    if not r.min_rate_scanned:
+        lines.append("minimum safe loop rate: not scanned (the checks at this rate only)")
+    elif r.min_stable_rate_hz is None:
         lines.append("minimum safe loop rate: none (unstable at every rate scanned)")
     else:
         lines.append(f"minimum safe loop rate: {r.min_stable_rate_hz:.0f} Hz{redesigned}")

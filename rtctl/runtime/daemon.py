@@ -228,7 +228,7 @@ class Daemon:
         """Start-up only (no loop yet): the same checks the install subprocess runs."""
         check_shape(self.model, gain.K, gain.name or "gain")
         j = judge(self.model, gain, self.rate, self.cfg.control.torque_limit_Nm,
-                  self.cfg.design.check_tol, with_margin=False,
+                  self.cfg.design.check_tol, with_margin=False, min_rate=False,
                   est=estimator_for(gain, self.cfg))
         if not j.report.passed:
             raise GainsRefusedError(f"gains {gain.id} refused at {self.rate:g} Hz: "
@@ -441,7 +441,7 @@ class Daemon:
                                     "changed")
         nice = ["nice", "-n", "10"] if shutil.which("nice") else []
         args = [*nice, sys.executable, "-m", "rtctl.apps.cli", "gains", "verify", "-",
-                "--json", "--no-margin", "--rate", repr(self.rate),
+                "--json", "--no-margin", "--no-min-rate", "--rate", repr(self.rate),
                 "--torque-limit", repr(self.cfg.control.torque_limit_Nm)]
         if self.config_path is not None:
             args += ["--config", str(self.config_path)]

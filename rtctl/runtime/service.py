@@ -9,15 +9,12 @@ STOPPING=1 when SIGTERM starts the controlled stop.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import os
 import signal
 import sys
 import threading
 from collections.abc import Callable
-
-import can
 
 from rtctl.config import load_config, with_slowdown
 from rtctl.journal import setup_logging
@@ -78,13 +75,12 @@ def run_daemon(args: argparse.Namespace) -> int:
         signal.signal(sig, on_signal)
     sim = None
     if args.embedded_sim:
-        # The simulated rig in this process, on a virtual bus: no rig, no vcan needed.
-        from rtctl.sim.simulator import Simulator
-        cfg = dataclasses.replace(cfg, bus=dataclasses.replace(
-            cfg.bus, interface="virtual", channel=f"rtctl-embedded-{os.getpid()}"))
+        # The simulated rig in this process, on a host-local bus: no rig, no vcan needed.
+        from rtctl.sim.simulator import Simulator, on_local_bus
+        cfg, bus = on_local_bus(cfg, "rtctl-embedded")
         # One clock for both: a lockstep loop with a wall-clock simulator sees the devices'
         # heartbeats (100 ms of wall time) as many loop periods old: HEARTBEAT_LOST.
-        sim = Simulator(cfg, can.Bus(interface="virtual", channel=cfg.bus.channel),
+        sim = Simulator(cfg, bus,
                         lockstep=args.lockstep, tick_s=0.01,
                         slowdown=cfg.loop.slowdown).start()
     daemon = Daemon(cfg, config_path=args.config, gains_file=args.gains,

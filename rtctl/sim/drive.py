@@ -29,6 +29,7 @@ ERR_REG_GENERIC, ERR_REG_CURRENT, ERR_REG_COMMUNICATION = 0x01, 0x02, 0x10
 
 
 class SimDrive(SimNode):
+    LIVE = frozenset((0x6041, 0x6064, 0x6077, 0x6061, 0x6071))
     def __init__(self, network: canopen.Network, node_id: int, master_id: int,
                  clock: Callable[[], float], position_counts: Callable[[], int]) -> None:
         super().__init__(network, node_id, "cia402_drive.eds", master_id, clock, "drive")
@@ -133,6 +134,8 @@ class SimDrive(SimNode):
     def _on_rpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if self.deaf or self.state != STATE_OPERATIONAL:
             return
+        if len(data) != self._layout(0x1600)[0].size:
+            return  # a PDO of the wrong length is not processed (CiA 301)
         self._pending = self.unpack_pdo(0x1600, bytes(data))
         self._last_rpdo = self.clock()
 

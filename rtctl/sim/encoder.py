@@ -10,6 +10,7 @@ from rtctl.sim.node import SimNode
 
 
 class SimEncoder(SimNode):
+    LIVE = frozenset((0x6004,))
     def __init__(self, network: canopen.Network, node_id: int, master_id: int,
                  clock: Callable[[], float], position_counts: Callable[[int], int]) -> None:
         super().__init__(network, node_id, "cia406_encoder.eds", master_id, clock, "encoder")

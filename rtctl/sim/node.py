@@ -10,6 +10,7 @@ objects (0x1600/0x1A00) as the device holds them, so a master that remaps sees t
 from __future__ import annotations
 
 import logging
+import struct
 from collections.abc import Callable
 
 import canopen
@@ -74,13 +75,17 @@ class SimNode:
         self._values: dict[tuple[int, int], int] = {}
         self._vars: dict[tuple[int, int], object] = {}
         self._maps: dict[int, list[tuple[int, int]]] = {}
+        self._layouts: dict[int, tuple[struct.Struct, list[tuple[int, int]]]] = {}
 
     # -- object dictionary ---------------------------------------------------------------
+    LIVE: frozenset[int] = frozenset()  # the indices `live_value` computes
+
     def get(self, index: int, sub: int = 0) -> int:
         """Read an object as the device itself does (no SDO, so no NMT-state check)."""
-        live = self.live_value(index, sub)
-        if live is not None:
-            return live
+        if index in self.LIVE:
+            live = self.live_value(index, sub)
+            if live is not None:
+                return live
         key = (index, sub)
         value = self._values.get(key)
         if value is None:
@@ -103,6 +108,7 @@ class SimNode:
         self._values[(index, sub)] = value
         if 0x1400 <= index <= 0x1BFF:
             self._maps.clear()
+            self._layouts.clear()
 
     def _var(self, index: int, sub: int):
         key = (index, sub)
@@ -138,6 +144,7 @@ class SimNode:
         store = self.od_node.data_store
         self._values.clear()
         self._maps.clear()
+        self._layouts.clear()
         if reset_application:
             store.clear()
         else:  # reset communication: only the communication profile area 0x1000–0x1FFF
@@ -235,18 +242,29 @@ class SimNode:
             self._maps[map_index] = entries
         return entries
 
+    def _layout(self, map_index: int) -> tuple[struct.Struct, list[tuple[int, int]]]:
+        """The PDO's frame as one struct over its mapped objects, kept with the maps."""
+        layout = self._layouts.get(map_index)
+        if layout is None:
+            entries = self.mapped(map_index)
+            codes = [self._var(i, s).STRUCT_TYPES.get(self._var(i, s).data_type)
+                     for i, s in entries]
+            if not all(isinstance(c, struct.Struct) for c in codes):
+                raise ValueError(f"{self.label} node {self.id}: PDO 0x{map_index:04X} maps an "
+                                 "object that is not a plain number")
+            layout = struct.Struct("<" + "".join(c.format.lstrip("<") for c in codes)), entries
+            self._layouts[map_index] = layout
+        return layout
+
     def pack_pdo(self, map_index: int) -> bytes:
-        return b"".join(self._var(index, sub).encode_raw(self.get(index, sub))
-                        for index, sub in self.mapped(map_index))
+        frame, entries = self._layout(map_index)
+        get = self.get
+        return frame.pack(*[get(index, sub) for index, sub in entries])
 
     def unpack_pdo(self, map_index: int, data: bytes) -> dict[int, int]:
-        values, offset = {}, 0
-        for index, sub in self.mapped(map_index):
-            var = self._var(index, sub)
-            size = len(var) // 8
-            values[index] = var.decode_raw(data[offset:offset + size])
-            offset += size
-        return values
+        frame, entries = self._layout(map_index)
+        return {index: value for (index, _), value in zip(entries, frame.unpack_from(data),
+                                                          strict=True)}
 
     def send_emcy(self, code: int, register: int) -> None:
         self.set(0x1001, 0, register)

@@ -14,11 +14,20 @@ from pathlib import Path
 import numpy as np
 
 from rtctl.config import ConfigError, PlantParams, PlatformMotion
-from rtctl.design.plant import STICK_MPS, force_per_torque, nonlinear_derivative, rk4_step
+from rtctl.design.plant import (
+    STICK_MPS,
+    Derivative,
+    cart_stick_dynamics,
+    force_per_torque,
+    rk4_step,
+)
 
 FALLEN_RAD = math.pi / 2  # the stick lies on the cart
 # Met faster than this, an end stop is a crash; slower (homing), the cart just stops there.
 END_STOP_CRASH_MPS = 0.1
+# The longest RK4 step away from events: 3e-13 m from 64 substeps (tests/unit/test_physics.py
+# holds it within 1e-10 m); a step that meets an event takes [sim] rk4_substeps.
+COARSE_STEP_S = 1e-3
 State = tuple[float, float, float, float]
 
 
@@ -122,7 +131,8 @@ class Physics:
     band: ActuatorBand
     x: np.ndarray
     t_s: float = 0.0
-    substeps: int = 10
+    substeps: int = 10  # per step that meets an event
+    max_step_s: float = COARSE_STEP_S  # the longest step elsewhere
     # Coulomb friction at the motor (N*m), which a breakaway torque must overcome.
     friction_Nm: float = 0.0
     crashed: bool = False  # the cart hit an end stop
@@ -131,6 +141,10 @@ class Physics:
     events: list[tuple[float, str]] = field(default_factory=list)
     _tau: float = 0.0  # the torque of the step being taken, after the band
     _friction: float = 0.0  # friction_N, for that step
+    _dynamics: Derivative | None = None  # eqs. (21)–(22) for _dynamics_of = (plant, friction)
+    _dynamics_of: tuple[PlantParams, float] | None = None
+    _accel_t: float = math.nan  # the platform's accelerations at that time, m/s²
+    _accel: tuple[float, float] = (0.0, 0.0)
 
     @property
     def friction_N(self) -> float:
@@ -138,20 +152,46 @@ class Physics:
         return self.friction_Nm * force_per_torque(self.plant) + self.plant.coulomb_friction_N
 
     def step(self, dt_s: float, tau_Nm: float) -> None:
-        """Advance by dt_s with the drive's torque held at tau_Nm (through the band)."""
-        # Held for the step, read by _f (16 calls a period: no closures, no recomputing).
+        """Advance by dt_s with the drive's torque held at tau_Nm (through the band): RK4
+        steps of at most `max_step_s`, each taken again in `substeps` where it meets an
+        end stop, friction's sticking or a fall (`_eventful`)."""
         self._tau, self._friction = self.band(tau_Nm), self.friction_N
-        h = dt_s / self.substeps
-        x, t = tuple(float(v) for v in self.x), self.t_s
-        for _ in range(self.substeps):
-            x = rk4_step(self._f, x, t, h)
-            t += h
-            x = self._constrain(x, t)
+        of = self._dynamics_of
+        if of is None or of[0] is not self.plant or of[1] != self._friction:
+            self._dynamics = cart_stick_dynamics(self.plant, self._friction)
+            self._dynamics_of = (self.plant, self._friction)
+        self._accel_t = math.nan  # the profile may have changed since the last step
+        n = max(1, math.ceil(dt_s / self.max_step_s - 1e-9))
+        h = dt_s / n
+        x, t = tuple(self.x.tolist()), self.t_s
+        for _ in range(n):
+            coarse = rk4_step(self._f, x, t, h)
+            if self.substeps > 1 and self._eventful(x, coarse, h):
+                hs = h / self.substeps
+                for _ in range(self.substeps):
+                    x = self._constrain(rk4_step(self._f, x, t, hs), t + hs)
+                    t += hs
+            else:
+                t += h
+                x = self._constrain(coarse, t)
         self.x, self.t_s = np.array(x), t
 
+    def _eventful(self, x0: State, x1: State, h: float) -> bool:
+        """Whether a step from x0 to x1 (over h s) comes near what RK4 cannot step over:
+        the end stops, the speed at which friction holds the cart, the stick falling."""
+        reach = self.plant.track_half_length_m - max(abs(x0[1]), abs(x1[1])) * h
+        return (max(abs(x0[0]), abs(x1[0])) >= reach or self.fallen
+                or abs(x1[2]) >= FALLEN_RAD
+                or (bool(self._friction) and (min(abs(x0[1]), abs(x1[1])) < STICK_MPS
+                                             or (x0[1] > 0) != (x1[1] > 0))))
+
     def _f(self, x: State, t: float) -> State:
-        xdd, zdd = self.profile.accel(t)
-        d = nonlinear_derivative(self.plant, x, self._tau, xdd, zdd, self._friction)
+        # RK4 asks for the platform at t + h/2 twice, and at t + h again as the next
+        # substep's t: computed once each.
+        if t != self._accel_t:
+            self._accel_t, self._accel = t, self.profile.accel(t)
+        xdd, zdd = self._accel
+        d = self._dynamics(x, self._tau, xdd, zdd)
         return (d[0], d[1], 0.0, 0.0) if self.fallen else d
 
     def _constrain(self, x: State, t: float) -> State:

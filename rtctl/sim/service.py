@@ -34,8 +34,10 @@ def run_simulator(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    # The devices' timers every 2 ms (each SYNC also runs them): a 1 ms tick thread took
+    # the GIL from the frames' thread a thousand times a second, for deadlines of 20 ms.
     sim = Simulator(cfg, bus, lockstep=args.lockstep, rate_hz=args.rate, scenario=steps,
-                    slowdown=cfg.loop.slowdown)
+                    slowdown=cfg.loop.slowdown, tick_s=0.002)
     mode = "lockstep" if args.lockstep else f"real time, slowdown {cfg.loop.slowdown:g}"
     log.info("simulating rig '%s' on %s %s (%s, %d fault step(s)); drive node %d, "
              "encoder node %d", cfg.rig.name, interface, channel, mode, len(steps),

@@ -16,8 +16,10 @@ one-cycle delay that `rtctl.design.certify` models.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Iterable
@@ -31,6 +33,7 @@ from rtctl.sim.clock import PlantClock
 from rtctl.sim.drive import SimDrive
 from rtctl.sim.encoder import SimEncoder
 from rtctl.sim.faults import Fault, Step
+from rtctl.sim.localbus import INTERFACE, LocalBus
 from rtctl.sim.physics import ActuatorBand, Physics, platform_profile
 from rtctl_drivers.canopen_ids import SYNC_ID
 from rtctl_drivers.cia402 import PowerState
@@ -86,6 +89,18 @@ def true_plant(cfg: RigConfig) -> PlantParams:
         stick_mass_kg=p.stick_mass_kg * s.stick_mass_scale,
         deadzone_Nm=p.deadzone_Nm * s.deadzone_scale,
         viscous_friction_N_per_mps=s.viscous_friction_N_per_mps or p.viscous_friction_N_per_mps)
+
+
+_embedded = itertools.count()
+
+
+def on_local_bus(cfg: RigConfig, name: str) -> tuple[RigConfig, can.BusABC]:
+    """`cfg` on a fresh `rtctl_local` channel of this process, and the simulator's bus on
+    it: the rig embedded in a program (demo, tests, `--embedded-sim`)."""
+    channel = f"{name}-{os.getpid()}-{next(_embedded)}"
+    cfg = dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, interface=INTERFACE,
+                                                           channel=channel))
+    return cfg, LocalBus(channel)
 
 
 class Simulator:
@@ -188,14 +203,14 @@ class Simulator:
     def _cart_counts(self) -> int:
         """0x6064: the ballscrew's turns in position units of the drive's feed constant."""
         sn, p, s = self.cfg.sensors, self.cfg.plant, self.cfg.sim
-        turns = (self.physics.x[0] - s.cart_zero_offset_m) / p.ballscrew_pitch_m_per_rev
+        turns = (self.physics.x.item(0) - s.cart_zero_offset_m) / p.ballscrew_pitch_m_per_rev
         feed = self.drive.get(0x6092, 1) / self.drive.get(0x6092, 2)
         return self._reading("drive", sn.cart_sign * turns * feed + sn.cart_zero_counts)
 
     def _stick_counts(self, counts_per_rev: int) -> int:
         sn, s = self.cfg.sensors, self.cfg.sim
         sign = -sn.stick_sign if s.stick_sign_flipped else sn.stick_sign
-        exact = sign * self.physics.x[2] / (2 * math.pi) * counts_per_rev
+        exact = sign * self.physics.x.item(2) / (2 * math.pi) * counts_per_rev
         return self._reading("encoder", exact + sn.stick_zero_counts + s.stick_zero_offset_counts)
 
     def true_zero_counts(self) -> tuple[int, int]:
@@ -216,13 +231,26 @@ class Simulator:
             self.drive.boot()
             self.encoder.boot()
         self.network.connect()
+        if isinstance(self.network.bus, LocalBus):
+            # The loop's SYNC is answered before its send returns: no thread hand-off.
+            self.network.bus.handle_in_sender(self._in_sender)
         if not self.lockstep:
             self._thread = threading.Thread(target=self._run_real_time, name="rtctl-sim",
                                             daemon=True)
             self._thread.start()
         return self
 
+    def _in_sender(self, msg: can.Message) -> None:
+        if msg.is_error_frame or msg.is_remote_frame:  # as canopen's MessageListener
+            return
+        try:
+            self.network.notify(msg.arbitration_id, msg.data, msg.timestamp)
+        except Exception:  # the simulator's own failure: never raised in the sender's thread
+            log.exception("simulator: frame 0x%03X not handled", msg.arbitration_id)
+
     def stop(self) -> None:
+        if isinstance(self.network.bus, LocalBus):
+            self.network.bus.handle_in_sender(None)
         self._stop.set()
         for t in self._timers:
             t.cancel()
@@ -270,7 +298,7 @@ class Simulator:
         if self.drive.power == PowerState.ENABLED:
             return self.drive.torque_Nm()
         p = self.physics.plant
-        motor_radps = self.physics.x[1] * 2 * math.pi / p.ballscrew_pitch_m_per_rev
+        motor_radps = self.physics.x.item(1) * 2 * math.pi / p.ballscrew_pitch_m_per_rev
         return -self.cfg.sim.dynamic_brake_Nm_per_radps * motor_radps
 
     def _holding(self, t: float) -> bool:

@@ -83,7 +83,7 @@ class Telemetry:
         self.session = None
         self._pubs: dict[str, Any] = {}
         self._declared: list[Any] = []  # the liveliness token and the queryables
-        self._last: np.void | None = None
+        self._last: dict[str, Any] | None = None
         self._lost_reported = 0
         self._gains_version = -1
         # What the queryables answer: None until there is something (a reply_err then).
@@ -160,17 +160,19 @@ class Telemetry:
         if self._wall_minus_loop is None:
             self._wall_minus_loop = time.time() - float(recs[-1]["t_s"])
         self._keep_recording(float(recs[-1]["t_s"]))
-        self._events_of(recs)
-        self._record(recs)
-        self._publish_state(recs)
-        self._last = recs[-1]
+        rows = schema.rows(recs)
+        states = [schema.state(r) for r in rows]
+        self._events_of(rows)
+        self._record(rows, states)
+        self._publish_state(states)
+        self._last = rows[-1]
         now = time.monotonic()
         if now >= self._next_status:
             self._next_status = now + self.status_period
             self._publish_status(recs)
         return len(recs)
 
-    def _events_of(self, recs: np.ndarray) -> None:
+    def _events_of(self, recs: list[dict[str, Any]]) -> None:
         prev = self._last
         for r in recs:
             if prev is not None and r["mode"] != prev["mode"]:
@@ -182,7 +184,7 @@ class Telemetry:
                 self._gains_changed(r)
             prev = r
 
-    def _gains_changed(self, r: np.void) -> None:
+    def _gains_changed(self, r: dict[str, Any]) -> None:
         version = int(r["gains_version"])
         before = self._gains_version
         self._gains_version = version
@@ -214,14 +216,14 @@ class Telemetry:
         if self._safe_record("/events", t_s, msg):
             self._safe_record("/log", t_s, foxglove.log(self._ns(t_s), kind, text))
 
-    def _record(self, recs: np.ndarray) -> None:
-        for r in recs:
-            t = float(r["t_s"])
-            for topic, make in (("/state", schema.state), ("/command", schema.command),
-                                ("/timing", schema.timing)):
-                if not self._safe_record(topic, t, make(r)):
-                    return
-            if int(r["seq"]) % foxglove.SCENE_EVERY == 0:
+    def _record(self, recs: list[dict[str, Any]], states: list[dict[str, Any]]) -> None:
+        for r, st in zip(recs, states, strict=True):
+            t = r["t_s"]
+            if not (self._safe_record("/state", t, st)
+                    and self._safe_record("/command", t, schema.command(r))
+                    and self._safe_record("/timing", t, schema.timing(r))):
+                return
+            if r["seq"] % foxglove.SCENE_EVERY == 0:
                 self._safe_record("/scene", t, foxglove.scene(
                     self._ns(t), self.geometry, float(r["x_c_m"]), float(r["theta_rad"])))
 
@@ -284,13 +286,12 @@ class Telemetry:
     def _ns(self, t_s: float) -> int:
         return int((t_s + (self._wall_minus_loop or 0.0)) * 1e9)
 
-    def _publish_state(self, recs: np.ndarray) -> None:
+    def _publish_state(self, states: list[dict[str, Any]]) -> None:
         pub = self._pubs.get("state")
         if pub is None:
             return
-        for i in range(0, len(recs), self.state_batch):
-            pub.put(schema.encode({"records": [schema.state(r)
-                                               for r in recs[i:i + self.state_batch]]}))
+        for i in range(0, len(states), self.state_batch):
+            pub.put(schema.encode({"records": states[i:i + self.state_batch]}))
 
     def _publish_status(self, recs: np.ndarray) -> None:
         r = recs[-1]

@@ -54,6 +54,18 @@ RECORD = struct.Struct("<" + "".join(f[1] for f in FIELDS))
 DTYPE = np.dtype({"names": [f[0] for f in FIELDS], "formats": [f[2] for f in FIELDS],
                   "offsets": [struct.calcsize("<" + "".join(f[1] for f in FIELDS[:i]))
                               for i in range(len(FIELDS))], "itemsize": RECORD.size})
+WRITTEN = tuple(f[0] for f in FIELDS[1:])  # what `RingWriter.write` takes, in order
+
+
+def record_values(**given: float) -> tuple[float, ...]:
+    """A record for `RingWriter.write` by field name, zero where not given (benchmarks and
+    tests: the loop passes its fields in order)."""
+    unknown = set(given) - set(WRITTEN)
+    if unknown:
+        raise ValueError(f"not ring fields: {sorted(unknown)}")
+    return tuple(given.get(name, 0) for name in WRITTEN)
+
+
 HEADER = struct.Struct("<QII")
 HEADER_SIZE = 64
 SEQ = struct.Struct("<Q")

@@ -60,15 +60,28 @@ TOPICS = {"/state": "rtctl.State", "/command": "rtctl.Command", "/timing": "rtct
           "/events": "rtctl.Event", "/status": "rtctl.Status", "/gains": "rtctl.Gains"}
 
 
+Record = np.void | dict[str, Any]  # a ring record, or one of `rows`
+
+_MODE_NAMES = {int(m): m.name for m in Mode}
+_CAUSE_NAMES = {int(c): c.name for c in Cause}
+
+
 def mode_name(v: int) -> str:
-    return Mode(int(v)).name
+    return _MODE_NAMES[int(v)]
 
 
 def cause_name(v: int) -> str:
-    return Cause(int(v)).name
+    return _CAUSE_NAMES[int(v)]
 
 
-def state(r: np.void) -> dict[str, Any]:
+def rows(recs: np.ndarray) -> list[dict[str, Any]]:
+    """Ring records as plain dicts of Python numbers: what the messages below are made
+    of, converted once per batch (a numpy record costs ~0.3 us per field read)."""
+    names = recs.dtype.names
+    return [dict(zip(names, t, strict=True)) for t in recs.tolist()]
+
+
+def state(r: Record) -> dict[str, Any]:
     return {"seq": int(r["seq"]), "t_s": float(r["t_s"]), "x_c_m": float(r["x_c_m"]),
             "xdot_c_mps": float(r["xdot_c_mps"]), "theta_rad": float(r["theta_rad"]),
             "thetadot_radps": float(r["thetadot_radps"]),
@@ -77,7 +90,7 @@ def state(r: np.void) -> dict[str, Any]:
             "mode": mode_name(r["mode"]), "cause": cause_name(r["cause"])}
 
 
-def command(r: np.void) -> dict[str, Any]:
+def command(r: Record) -> dict[str, Any]:
     return {"seq": int(r["seq"]), "t_s": float(r["t_s"]), "u_Nm": float(r["u_Nm"]),
             "excitation_Nm": float(r["excitation_Nm"]),
             "torque_cmd_Nm": float(r["torque_cmd_Nm"]),
@@ -86,7 +99,7 @@ def command(r: np.void) -> dict[str, Any]:
             "saturated": bool(r["flags"] & FLAG_SATURATED)}
 
 
-def timing(r: np.void) -> dict[str, Any]:
+def timing(r: Record) -> dict[str, Any]:
     return {"seq": int(r["seq"]), "t_s": float(r["t_s"]),
             "wake_error_us": float(r["wake_error_us"]),
             "sync_to_tpdo_us": float(r["sync_to_tpdo_us"]), "compute_us": float(r["compute_us"]),
@@ -98,5 +111,8 @@ def timing(r: np.void) -> dict[str, Any]:
             "reply_discarded": bool(r["flags"] & FLAG_DISCARDED)}
 
 
+_ENCODER = json.JSONEncoder(separators=(",", ":"))  # made once: json.dumps makes one a call
+
+
 def encode(obj: Any) -> bytes:
-    return json.dumps(obj, separators=(",", ":")).encode()
+    return _ENCODER.encode(obj).encode()

@@ -1,4 +1,4 @@
-"""A whole rig (simulator + daemon, one process, python-can's virtual bus) to attack."""
+"""A whole rig (simulator + daemon, one process, the host-local bus) to attack."""
 
 from __future__ import annotations
 

@@ -131,9 +131,9 @@ def test_the_drive_refuses_an_unfit_config_before_writing_any_sdo():
     cfg = load_config(SIM_CONFIG)
     channel = f"rtctl-hostile-cfg-{id(cfg)}"
     cfg = dataclasses.replace(cfg, bus=dataclasses.replace(
-        cfg.bus, interface="virtual", channel=channel, rpdo_timeout_ms=100000))
-    sim = Simulator(cfg, can.Bus(interface="virtual", channel=channel), lockstep=True).start()
-    net = canopen.Network(can.Bus(interface="virtual", channel=channel))
+        cfg.bus, interface="rtctl_local", channel=channel, rpdo_timeout_ms=100000))
+    sim = Simulator(cfg, can.Bus(interface="rtctl_local", channel=channel), lockstep=True).start()
+    net = canopen.Network(can.Bus(interface="rtctl_local", channel=channel))
     net.connect()
     try:
         before = {(i, s): sim.drive.get(i, s)

@@ -1,4 +1,5 @@
-"""Fixtures for runs on python-can's `virtual` bus: a fresh channel per test."""
+"""Fixtures for runs on the host-local bus (`rtctl_local`, rtctl.sim.localbus): a fresh
+channel per test."""
 
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ def sim_factory(cfg, channel):
     started: list[Simulator] = []
 
     def make(**kwargs) -> Simulator:
-        sim = Simulator(kwargs.pop("cfg", cfg), can.Bus(interface="virtual", channel=channel),
+        sim = Simulator(kwargs.pop("cfg", cfg), can.Bus(interface="rtctl_local", channel=channel),
                         **kwargs)
         started.append(sim.start())
         return sim
@@ -39,7 +40,7 @@ def sim_factory(cfg, channel):
 @pytest.fixture
 def master(channel):
     """An independent CANopen master: the canopen library itself, on the same bus."""
-    net = canopen.Network(can.Bus(interface="virtual", channel=channel))
+    net = canopen.Network(can.Bus(interface="rtctl_local", channel=channel))
     net.NOTIFIER_CYCLE = 0.05
     net.connect()
     yield net
@@ -49,7 +50,7 @@ def master(channel):
 @pytest.fixture
 def raw_bus(channel):
     """A plain python-can bus to send and watch frames as an observer would (candump)."""
-    bus = can.Bus(interface="virtual", channel=channel)
+    bus = can.Bus(interface="rtctl_local", channel=channel)
     yield bus
     bus.shutdown()
 
@@ -57,7 +58,7 @@ def raw_bus(channel):
 @pytest.fixture
 def observer(channel):
     """Records every frame on the bus from now on, like candump; call it for the list."""
-    bus = can.Bus(interface="virtual", channel=channel)
+    bus = can.Bus(interface="rtctl_local", channel=channel)
     reader = can.BufferedReader()
     notifier = can.Notifier(bus, [reader], timeout=0.05)
     seen: list[can.Message] = []

@@ -24,8 +24,8 @@ class MinimalMaster:
         self.K = np.asarray(K, float).ravel()
         self.period = 1.0 / cfg.control.rate_hz
         self.budget_s = budget_s
-        self.bus = can.Bus(interface="virtual", channel=channel)
-        self.net = canopen.Network(can.Bus(interface="virtual", channel=channel))
+        self.bus = can.Bus(interface="rtctl_local", channel=channel)
+        self.net = canopen.Network(can.Bus(interface="rtctl_local", channel=channel))
         self.net.NOTIFIER_CYCLE = 0.05
         self.net.connect()
         self.drive = canopen.RemoteNode(cfg.bus.drive_node_id, canopen.ObjectDictionary())

@@ -1,4 +1,4 @@
-"""A whole rig in one process: the simulator and the daemon on one virtual channel."""
+"""A whole rig in one process: the simulator and the daemon on one host-local channel."""
 
 from __future__ import annotations
 
@@ -22,9 +22,9 @@ from ..host_clock import HostClock
 
 
 def sim_config(channel: str, **tables) -> RigConfig:
-    """configs/sim.toml on a virtual channel, with tables replaced field by field."""
+    """configs/sim.toml on a host-local channel, with tables replaced field by field."""
     cfg = load_config(SIM_CONFIG)
-    cfg = dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, interface="virtual",
+    cfg = dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, interface="rtctl_local",
                                                            channel=channel))
     # No telemetry process unless a test asks for one (configs/sim.toml turns it on).
     telemetry = tables.pop("telemetry", None)
@@ -49,7 +49,7 @@ class Rig:
         self._switch_interval = sys.getswitchinterval()
         if not lockstep:
             sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
-        self.sim = Simulator(cfg, can.Bus(interface="virtual", channel=cfg.bus.channel),
+        self.sim = Simulator(cfg, can.Bus(interface="rtctl_local", channel=cfg.bus.channel),
                              lockstep=lockstep, scenario=[parse_step(f) for f in faults],
                              x0=x0, tick_s=0.002, truth_capacity=int(40 * rate),
                              slowdown=cfg.loop.slowdown)

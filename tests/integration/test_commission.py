@@ -48,7 +48,7 @@ def commissioned(tmp_path_factory):
 
 def truth(channel):
     """What the wrong rig really is: 0x6064 at the track's centre, 0x6004 upright."""
-    sim = Simulator(sim_config(channel, sim=WRONG), can.Bus(interface="virtual",
+    sim = Simulator(sim_config(channel, sim=WRONG), can.Bus(interface="rtctl_local",
                                                            channel=channel), lockstep=True)
     return sim.true_zero_counts()
 
@@ -105,7 +105,7 @@ def test_a_record_of_another_drive_is_not_taken(commissioned, channel, tmp_path)
     """The same model with another serial number: the record is not this rig's."""
     shutil.copytree(commissioned[0], tmp_path / "state", symlinks=True)
     cfg = sim_config(channel, sim=WRONG, commissioning={"required": True})
-    sim = Simulator(cfg, can.Bus(interface="virtual", channel=channel), lockstep=True)
+    sim = Simulator(cfg, can.Bus(interface="rtctl_local", channel=channel), lockstep=True)
     sim.drive.od_node.object_dictionary[0x1018][4].default = 0x2A
     sim.start()
     daemon = Daemon(cfg, gains_file=PAPER_GAINS, lockstep=True, state_dir=tmp_path / "state",
@@ -136,7 +136,7 @@ class Hand:
 def run_steps(channel, steps, commissioning_cfg=None, **sim):
     """`commission` through its API on a simulated rig; its outcome."""
     cfg = sim_config(channel, sim={**WRONG, **sim})
-    rig_sim = Simulator(cfg, can.Bus(interface="virtual", channel=channel), lockstep=True)
+    rig_sim = Simulator(cfg, can.Bus(interface="rtctl_local", channel=channel), lockstep=True)
     rig_sim.start()
     cfg = commissioning_cfg(cfg) if commissioning_cfg else cfg
     devices = Devices(cfg, torque_limit_Nm=cfg.commissioning.torque_limit_Nm)

@@ -18,7 +18,7 @@ def start(channel, tmp_path, drive_od=(), **tables) -> str:
     """The daemon's start against the simulated rig, whose drive holds `drive_od`
     ((index, sub, value), as its factory settings); what it refused, or "" if it ran."""
     cfg = sim_config(channel, **tables)
-    sim = Simulator(cfg, can.Bus(interface="virtual", channel=channel), lockstep=True)
+    sim = Simulator(cfg, can.Bus(interface="rtctl_local", channel=channel), lockstep=True)
     for index, sub, value in drive_od:
         sim.drive.od_node.object_dictionary[index][sub].default = value
     sim.start()

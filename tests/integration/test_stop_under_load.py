@@ -1,6 +1,6 @@
 """`stop` is heard whatever else the control socket is doing: a slow client (a byte every
 3 s), 200 held-open connections and a gain install verifying, against a daemon balancing
-on the clock (simulator and daemon in this process, python-can's virtual bus; the attacking
+on the clock (simulator and daemon in this process, the host-local bus; the attacking
 clients in a process of their own, as they would be). Measured off the bus, as candump
 would see it: the first RPDO that commands the drive to stop.
 

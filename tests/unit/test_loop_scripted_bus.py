@@ -1,6 +1,6 @@
 """The loop against a scripted bus: each reply is read with the time of the SYNC it answers.
 
-A responder on python-can's virtual bus plays the drive and the encoder. On each SYNC it
+A responder on the host-local bus plays the drive and the encoder. On each SYNC it
 samples a known motion (the cart and the stick at constant speeds) at the SYNC's time, as a
 device samples at the SYNC edge, and sends each device's TPDO after a scripted delay, in
 order per device, as a device on a loaded bus would. The loop runs on the host clock at
@@ -80,7 +80,7 @@ class Responder:
 
     def __init__(self, channel: str, script: Script, sync_time: Callable[[int], float],
                  t0: float) -> None:
-        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.bus = can.Bus(interface="rtctl_local", channel=channel)
         self.script = script
         self.sync_time = sync_time  # the plant time the loop gave SYNC i
         self.t0 = t0
@@ -129,7 +129,7 @@ class Responder:
 
 
 def make_loop(channel: str, ring: Ring) -> ControlLoop:
-    bus = can.Bus(interface="virtual", channel=channel, can_filters=[
+    bus = can.Bus(interface="rtctl_local", channel=channel, can_filters=[
         {"can_id": 0x180 + n, "can_mask": 0x7FF, "extended": False}
         for n in (DRIVE_ID, ENCODER_ID)])
     zeros = np.zeros(4)

@@ -166,3 +166,40 @@ def test_bad_csv_profile_is_named(tmp_path):
     path.write_text("t_s,x_p_m,z_p_m\n0,0,0\n0,1,1\n")
     with pytest.raises(ConfigError, match=r"bad\.csv"):
         CsvProfile(path)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_one_rk4_step_per_period_away_from_events_is_within_1e_10_of_64_substeps(seed):
+    # The paper's plant on the moving platform under exact state feedback (no encoders, no
+    # rounding: nothing that amplifies a 1e-12 difference into a count), from a random
+    # state near the paper's x0: the simulator's stepping against a reference of 64 RK4
+    # substeps per period.
+    from rtctl.config import load_config
+    from rtctl.sim.physics import COARSE_STEP_S
+    cfg = load_config()
+    rng = np.random.default_rng(seed)
+    x0 = np.array([-0.117, 0.0, -0.014, 0.128]) * rng.uniform(0.5, 1.2, 4)
+    K = np.array([4.78, 11.38, 21.39, 4.44])
+    profile = Sinusoid(cfg.platform)
+    fast = Physics(cfg.plant, profile, ActuatorBand("deadzone", cfg.plant.deadzone_Nm),
+                   x0.copy(), substeps=4)
+    ref = Physics(cfg.plant, profile, ActuatorBand("deadzone", cfg.plant.deadzone_Nm),
+                  x0.copy(), substeps=1, max_step_s=COARSE_STEP_S / 64)
+    worst = np.zeros(4)
+    for _ in range(5000):  # 5 s
+        fast.step(1e-3, float(K @ fast.x))  # each its own loop: the stick is unstable
+        ref.step(1e-3, float(K @ ref.x))
+        worst = np.maximum(worst, np.abs(fast.x - ref.x))
+    assert abs(fast.t_s - ref.t_s) < 1e-9  # 320000 additions of h against 5000
+    assert worst[0] < 1e-10 and worst[2] < 1e-10, worst  # m, rad (measured: 3e-13)
+    assert worst[1] < 1e-9 and worst[3] < 1e-9, worst  # m/s, rad/s
+
+
+def test_a_step_that_meets_the_end_stop_is_taken_in_substeps():
+    # 1 m/s toward the end: the coarse step would carry the cart 1 mm past it; in
+    # substeps the stop is met within a quarter period, as the uniform substeps did.
+    p = physics([0.1495, 1.0, 0.0, 0.0], substeps=4)
+    p.step(1e-3, 0.0)
+    assert p.crashed and p.x[0] == pytest.approx(0.15) and p.x[1] == 0.0
+    t_hit = p.events[0][0]
+    assert t_hit == pytest.approx(0.5e-3)  # the substep that crossed 0.15 m

@@ -19,11 +19,12 @@ from typing import Any
 import can
 import numpy as np
 
+from rtctl.apps.bench.cpu import cpu_section
 from rtctl.config import RigConfig, configs_dir, load_config
 from rtctl.runtime.commands import CommandName
 from rtctl.runtime.daemon import Daemon
-from rtctl.sim.simulator import Simulator
-from rtctl.telemetry.ring import Ring, RingReader, RingWriter
+from rtctl.sim.simulator import Simulator, on_local_bus
+from rtctl.telemetry.ring import Ring, RingReader, RingWriter, record_values
 from rtctl_drivers.bus import CYCLE_FRAMES, bits_per_cycle
 
 PAPER_GAINS = configs_dir() / "gains" / "paper.json"
@@ -38,28 +39,27 @@ def pct(a: np.ndarray) -> dict[str, float]:
             "n": len(a)}
 
 
-def bench_config(channel: str, rate_hz: float, telemetry: bool) -> RigConfig:
-    cfg = load_config(SIM_CONFIG)
+def bench_config(rate_hz: float, telemetry: bool) -> tuple[RigConfig, can.BusABC]:
+    """The simulated rig's config on a fresh host-local channel, and the simulator's bus."""
+    cfg, bus = on_local_bus(load_config(SIM_CONFIG), "rtctl-bench")
     return dataclasses.replace(
-        cfg, bus=dataclasses.replace(cfg.bus, interface="virtual", channel=channel),
-        control=dataclasses.replace(cfg.control, rate_hz=rate_hz),
+        cfg, control=dataclasses.replace(cfg.control, rate_hz=rate_hz),
         telemetry=dataclasses.replace(cfg.telemetry, enabled=telemetry, zenoh_config="",
                                       record=telemetry),
         # A bench measures timing; it must not stop itself on a timing interlock.
         supervisor=dataclasses.replace(cfg.supervisor, stale_cycles=1_000_000,
-                                       overrun_streak=1_000_000))
+                                       overrun_streak=1_000_000)), bus
 
 
 def run_loop(seconds: float, rate_hz: float = 1000.0, telemetry: bool = False,
              arm: bool = True) -> dict[str, Any]:
     """The daemon's loop against the simulator, in real time; its per-cycle records."""
-    channel = f"rtctl-bench-{time.monotonic_ns()}"
-    cfg = bench_config(channel, rate_hz, telemetry)
+    cfg, bus = bench_config(rate_hz, telemetry)
     work = Path(tempfile.mkdtemp(prefix="rtctl-bench-"))
     if telemetry:
         cfg = dataclasses.replace(cfg, telemetry=dataclasses.replace(
             cfg.telemetry, record_dir=str(work / "rec")))
-    sim = Simulator(cfg, can.Bus(interface="virtual", channel=channel), tick_s=0.01)
+    sim = Simulator(cfg, bus, tick_s=0.01)
     sim.start()
     daemon = Daemon(cfg, gains_file=PAPER_GAINS, state_dir=work / "state",
                     control_socket=work / "c.sock", telemetry_log_level="WARNING",
@@ -142,7 +142,7 @@ def cost_section(loop: dict[str, Any]) -> dict[str, Any]:
     r = loop["records"]
     ring = Ring.create(1 << 12)
     w = RingWriter(ring)
-    fields = [0.0] * 13 + [0, 0, 0, 0, 0, 1]
+    fields = record_values(mode=2, gains_version=1)
     t = []
     for _ in range(20000):
         t0 = time.perf_counter_ns()
@@ -177,7 +177,8 @@ def top_rate_section(seconds_each: float, rates=(1000, 2000, 3000, 4000, 6000, 8
     return {"steps": steps, "top_rate_hz": best}
 
 
-def telemetry_section(seconds: float, loop_off: dict[str, Any]) -> dict[str, Any]:
+def telemetry_section(seconds: float, loop_off: dict[str, Any], records: int = 50_000
+                      ) -> dict[str, Any]:
     on = run_loop(seconds, telemetry=True)
     p99_on = pct(on["records"]["wake_error_us"].astype(float)).get("p99", float("nan"))
     p99_off = pct(loop_off["records"]["wake_error_us"].astype(float)).get("p99", float("nan"))
@@ -185,8 +186,8 @@ def telemetry_section(seconds: float, loop_off: dict[str, Any]) -> dict[str, Any
     from rtctl.telemetry.process import Telemetry
     ring = Ring.create(1 << 16)
     w = RingWriter(ring)
-    for k in range(50_000):
-        w.write(k * 1e-3, *([0.0] * 12), 0, 0, 2, 0, 0, 1)
+    for k in range(records):
+        w.write(*record_values(t_s=k * 1e-3, mode=2, gains_version=1))
     with tempfile.TemporaryDirectory() as d:
         import json as _json
         zconf = _json.dumps({"mode": "peer", "listen": {"endpoints": ["tcp/127.0.0.1:0"]},
@@ -195,7 +196,7 @@ def telemetry_section(seconds: float, loop_off: dict[str, Any]) -> dict[str, Any
         tele = Telemetry(ring, "bench", zconf, Path(d), Path(d))
         t0 = time.perf_counter()
         n = 0
-        while n < 49_000:
+        while n < records - 1000:
             n += tele.step()
         rate = n / (time.perf_counter() - t0)
         tele.close()
@@ -205,13 +206,13 @@ def telemetry_section(seconds: float, loop_off: dict[str, Any]) -> dict[str, Any
             "ratio_on_over_off": p99_on / p99_off if p99_off else None}
 
 
-def synthesis_section() -> dict[str, Any]:
+def synthesis_section(solvers: tuple[str, ...] = ("CLARABEL", "SCS")) -> dict[str, Any]:
     from rtctl.design import certify, synth
     from rtctl.design.plant import rig_polytope
     cfg = load_config()
     model = rig_polytope(cfg)
     out = {}
-    for solver in ("CLARABEL", "SCS"):
+    for solver in solvers:
         opts = synth.SynthOptions(solver=solver)
         for name, fn in (("(33)", lambda o: synth.synthesize(model, o)),
                          ("(15)", lambda o: synth.synthesize_free_disturbance(model, o))):
@@ -279,6 +280,18 @@ def goals(rep: dict[str, Any]) -> list[tuple[str, str, str]]:
     row("wake p99 with telemetry <= 1.1 x without", t["ratio_on_over_off"], 1.1, "ratio {v:.2f}")
     s = rep["synthesis"].get("(33) CLARABEL", {})
     row("problem (33) under 0.3 s", s.get("wall_s_median"), 0.3, "{v:.3f} s")
+    lock = rep["cpu"]["lockstep"]
+    cost = lock["cpu_us_per_cycle"]
+    row("daemon loop CPU <= 80 us per cycle (lockstep, telemetry on)", cost["loop_thread"], 80,
+        "{v:.0f} us")
+    row("simulator CPU <= 80 us per SYNC (lockstep)", cost["simulator"], 80, "{v:.0f} us")
+    row("lockstep >= 10x real time", 1 / lock["real_time_factor"], 0.1,
+        f"{lock['real_time_factor']:.1f}x")
+    for mode in ("realtime", "realtime_sim_process"):
+        r = rep["cpu"][mode]
+        rows.append((f"{mode}: balanced at 1x, no late cycle",
+                     "met" if r["balanced"] and r["late"] == 0 else "NOT met",
+                     f"{r['final_mode']}, {r['late']} late of {r['cycles']}"))
     return rows
 
 
@@ -317,16 +330,24 @@ def markdown(rep: dict[str, Any]) -> str:
         w = s["wall_s_median"]
         lines.append(f"| {name} | {'-' if w is None else f'{w:.3f}'} | {s['status'][:40]} | "
                      f"{'passes' if s['certificate_passes'] else 'FAILS'} |")
+    lines += ["", "| CPU per cycle (us) | loop thread | daemon's other threads | telemetry "
+              "process | simulator | total | plant s / wall s |", "|---|---|---|---|---|---|---|"]
+    for mode, r in rep["cpu"].items():
+        c = r["cpu_us_per_cycle"]
+        lines.append(f"| {mode} | {c['loop_thread']:.0f} | {c['daemon_other_threads']:.1f} | "
+                     f"{c['telemetry_process']:.0f} | {c['simulator']:.0f} | {c['total']:.0f} | "
+                     f"{r['real_time_factor']:.2f} |")
     lines += ["", "| goal | verdict | measured |", "|---|---|---|"]
     lines += [f"| {g} | {v} | {t} |" for g, v, t in rep["goals"]]
     return "\n".join(lines)
 
 
-def run_bench(quick: bool, output: Path) -> int:
+def run_bench(quick: bool, output: Path, seconds: float | None = None) -> int:
     # Each timed run ends with the loop stopping; the simulated drive then rightly reports
     # SYNC and heartbeat lost. That is not news here.
     logging.getLogger("rtctl.sim").setLevel(logging.ERROR)
-    seconds = 10.0 if quick else 60.0
+    logging.getLogger("rtctl").setLevel(logging.ERROR)
+    seconds = seconds or (10.0 if quick else 60.0)
     rep: dict[str, Any] = {
         "quick": quick, "seconds": seconds, "date": time.strftime("%Y-%m-%d %H:%M UTC",
                                                                   time.gmtime()),
@@ -336,18 +357,21 @@ def run_bench(quick: bool, output: Path) -> int:
     }
     print(f"rtctl bench: {'quick' if quick else 'full'} run, {seconds:g} s per timed run",
           flush=True)
+    rep["cpu"] = cpu_section(seconds)
+    print("  CPU per cycle done", flush=True)
     rep["jitter"] = jitter_section(seconds)
     if "error" in rep["jitter"]["cyclictest_us"]:
         print(f"  {rep['jitter']['cyclictest_us']['error']}", flush=True)
     loop_off = rep["jitter"].pop("_loop")
     rep["cost"] = cost_section(loop_off)
     print("  jitter and cycle cost done", flush=True)
-    rep["top_rate"] = top_rate_section(2.0 if quick else 10.0)
+    rep["top_rate"] = top_rate_section(min(seconds, 2.0) if quick else 10.0)
     print("  top rate done", flush=True)
     # Issue 5 asks for the drop count at 1 kHz over 10 minutes: the full run does that.
-    rep["telemetry"] = telemetry_section(seconds if quick else 600.0, loop_off)
+    rep["telemetry"] = telemetry_section(seconds if quick else 600.0, loop_off,
+                                         records=10_000 if quick else 50_000)
     print("  telemetry done", flush=True)
-    rep["synthesis"] = synthesis_section()
+    rep["synthesis"] = synthesis_section(("CLARABEL",) if quick else ("CLARABEL", "SCS"))
     rep["bus"] = bus_section(rep["cost"]["read_sync_to_tpdo_us"])
     rep["goals"] = goals(rep)
     output.write_text(json.dumps(rep, indent=2, default=float))
@@ -356,4 +380,3 @@ def run_bench(quick: bool, output: Path) -> int:
     print(md)
     print(f"\nwrote {output} and {output.with_suffix('.md')}")
     return 0
-
