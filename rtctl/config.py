@@ -11,10 +11,10 @@ import dataclasses
 import logging
 import math
 import re
-import sys
 import tomllib
 from dataclasses import dataclass, field
 from enum import StrEnum
+from importlib import resources
 from pathlib import Path
 from typing import Any, get_type_hints
 
@@ -30,11 +30,10 @@ log = logging.getLogger("rtctl.config")
 
 
 def configs_dir() -> Path:
-    """configs/ of the checkout around this package, or the installed copy's."""
-    checkout = Path(__file__).resolve().parent.parent / "configs"
-    if checkout.is_dir():
-        return checkout
-    return Path(sys.prefix) / "share" / "rtctl" / "configs"
+    """The configs shipped as rtctl's package data (a checkout's configs/ links to them)."""
+    # A directory, not a Traversable: a config names files beside it (zenoh_config), and
+    # pip installs a wheel unpacked, so the package's data is always one.
+    return Path(str(resources.files("rtctl") / "configs"))
 
 
 DEFAULT_CONFIG = configs_dir() / "rig.toml"

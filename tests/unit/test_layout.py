@@ -71,6 +71,17 @@ def test_the_install_holds_every_package_of_the_tree_and_no_generic_top_level_na
     assert {p.split(".")[0] for p in tool["packages"]} == {"rtctl", "rtctl_drivers"}
 
 
+def test_every_file_under_rtctl_configs_ships_as_package_data():
+    """An install reads its configs and gain files from the package (issue 28): a file added
+    to rtctl/configs that no package-data pattern names would be missing from the wheel."""
+    import tomllib
+
+    patterns = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"][
+        "package-data"]["rtctl"]
+    shipped = {p for pattern in patterns for p in (ROOT / "rtctl").glob(pattern)}
+    assert shipped == {p for p in (ROOT / "rtctl" / "configs").rglob("*") if p.is_file()}
+
+
 # Who may not import whom: the offline design and the simulated rig know nothing of the
 # runtime, and nothing but the applications knows the applications.
 LAYERS = {
