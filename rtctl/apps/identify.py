@@ -2,7 +2,8 @@
 
 RUN.mcap files in, their RUNNING stretches fitted (rtctl/design/identify.py), the estimates
 with their intervals printed, a config written ([plant] the estimates, [plant_intervals]
-the intervals) and a PNG of the measured state against the model's prediction. `--excite`
+the intervals) and a PNG of the measured state against the model's prediction (skipped,
+and said, without matplotlib). `--excite`
 asks a running daemon for a bounded PRBS torque to record; `--round-trip` does it all on
 the embedded simulator: record → identify → synth → verify → balance.
 """
@@ -225,8 +226,13 @@ def identify_files(paths: list[Path], cfg: RigConfig, out: Path, png: Path | Non
           f"{out} -o K.json)")
     if png is not None:
         longest = max(range(len(segments)), key=lambda i: segments[i].cycles)
-        written = plot(segments[longest], predictions[longest], ident, rate, png)
-        print(f"wrote {written}: measured against predicted")
+        try:
+            written = plot(segments[longest], predictions[longest], ident, rate, png)
+        except UnavailableError as exc:
+            # The PNG only illustrates the fit: the config, the result, is written already.
+            print(f"skipped {png}: {exc}")
+        else:
+            print(f"wrote {written}: measured against predicted")
     return ident
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from rtctl.apps.demo import balance
-from rtctl.apps.round_trip import ROUND_TRIP_CONFIG
+from rtctl.apps.round_trip import ROUND_TRIP_CONFIG, SETTLE_S
 from rtctl.config import load_config
 from rtctl.sim.simulator import true_plant
 
@@ -74,3 +74,24 @@ def test_a_recording_without_excitation_says_what_is_missing(tmp_path):
     assert "do not determine" in r.stdout and "rtctl identify --excite" in r.stdout, r.stdout
     assert "interval" not in r.stdout  # no numbers offered as if they were estimates
     assert not (tmp_path / "identified.toml").exists()
+
+
+@pytest.mark.slow
+def test_without_matplotlib_the_png_is_skipped_once_and_the_config_written(tmp_path):
+    run = balance(SETTLE_S + 8.0 + 0.5, None, quiet=True, silent=True, config=ROUND_TRIP_CONFIG,
+                  record_dir=tmp_path / "rec", excite={"seconds": 8.0, "delay_s": SETTLE_S})
+    assert run.balanced and run.recording
+    # A None in sys.modules makes `import matplotlib` raise ImportError, as if not installed.
+    code = ("import sys\n"
+            "sys.modules['matplotlib'] = None\n"
+            "from rtctl.apps.cli import main\n"
+            "sys.exit(main(sys.argv[1:]))\n")
+    r = subprocess.run([sys.executable, "-c", code, "identify", run.recording, "--config",
+                        str(ROUND_TRIP_CONFIG)], cwd=tmp_path, capture_output=True, text=True,
+                       timeout=900, stdin=subprocess.DEVNULL)
+    assert r.returncode == 0, r.stdout + r.stderr
+    skipped = [line for line in r.stdout.splitlines() if "matplotlib" in line]
+    assert skipped == ["skipped identified.png: the plot needs matplotlib: pip install "
+                       "'rtctl[plot]'"], r.stdout + r.stderr
+    assert load_config(tmp_path / "identified.toml").plant_intervals.given()
+    assert not (tmp_path / "identified.png").exists()

@@ -121,3 +121,17 @@ def test_the_can_id_pattern_catches_what_it_should():
         assert CAN_ID.search(text), text
     for text in ("0x6064", "0x80000000", "0x1400", "x0x12", "10x80"):
         assert not CAN_ID.search(text), text
+
+
+def test_the_readmes_first_install_has_the_extras_its_examples_use_and_the_daemons_not_plot():
+    """`rtctl demo`'s summary points to `rtctl plot` (matplotlib) and the README designs gains
+    (synth): its first command installs both; tools/install, the daemon's, draws nothing."""
+    import tomllib
+
+    first = re.search(r"pip install -e '\.\[([a-z,]+)\]'", (ROOT / "README.md").read_text())
+    assert first, "the README's first command is no `pip install -e '.[...]'`"
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"]
+    assert {"synth", "plot"} <= set(first[1].split(",")) <= set(extras)
+    # No extra in the daemon's venv: `pip install "$src"`, never "$src[...]".
+    assert not re.search(r"pip\"? install[^\n]*\[", (ROOT / "tools" / "install").read_text())
