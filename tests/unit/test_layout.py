@@ -135,3 +135,23 @@ def test_the_readmes_first_install_has_the_extras_its_examples_use_and_the_daemo
     assert {"synth", "plot"} <= set(first[1].split(",")) <= set(extras)
     # No extra in the daemon's venv: `pip install "$src"`, never "$src[...]".
     assert not re.search(r"pip\"? install[^\n]*\[", (ROOT / "tools" / "install").read_text())
+
+
+def test_constraints_pin_every_dependency_and_extra_and_tools_test_installs_with_them():
+    """constraints.txt pins each name pyproject depends on, extras too: a dependency added
+    without its pin would be installed at whatever version the day gives."""
+    import tomllib
+
+    def name(requirement: str) -> str:
+        return re.sub(r"[-_.]+", "-", re.match(r"[A-Za-z0-9._-]+", requirement)[0]).lower()
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    wanted = [*project["dependencies"], *(r for extra in project["optional-dependencies"].values()
+                                         for r in extra)]
+    lines = [line for line in (ROOT / "constraints.txt").read_text().splitlines()
+             if line and not line.startswith("#")]
+    pins = [name(line) for line in lines if re.fullmatch(r"[A-Za-z0-9._-]+==[0-9][\w.]*", line)]
+    assert len(pins) == len(lines), lines  # nothing but name==version
+    assert len(set(pins)) == len(pins), pins
+    assert {name(r) for r in wanted} <= set(pins)
+    assert "-c constraints.txt" in (ROOT / "tools" / "test").read_text()
