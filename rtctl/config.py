@@ -8,10 +8,10 @@ the table and the key named, so a typo never silently falls back to a default.
 from __future__ import annotations
 
 import dataclasses
-import logging
 import math
 import re
 import tomllib
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from enum import StrEnum
 from importlib import resources
@@ -25,8 +25,6 @@ from rtctl_drivers import cia402, cia406
 from rtctl_drivers.bus import bits_per_cycle
 from rtctl_drivers.device import EDS_ERRORS, Heartbeats, Identity, out_of_range, value_range
 from rtctl_drivers.units import Units
-
-log = logging.getLogger("rtctl.config")
 
 
 def configs_dir() -> Path:
@@ -495,8 +493,8 @@ class RigConfig:
     paths: PathParams = field(default_factory=PathParams)
     telemetry: TelemetryParams = field(default_factory=TelemetryParams)
     source: str = ""  # the file this was read from (for relative paths in it)
-    # "[loop] spin_us = 200 us": each key the file left out, with the default it took.
-    defaulted: tuple[str, ...] = ()
+    # (table, key) of each key the file left out: it took its field's default.
+    defaulted: tuple[tuple[str, str], ...] = ()
 
 
 NOT_KEYS = {"source", "defaulted"}  # RigConfig fields that are not read from the file
@@ -509,6 +507,10 @@ _UNITS = sorted({"_m": "m", "_s": "s", "_ms": "ms", "_us": "us", "_hz": "Hz", "_
                  "_Nm_per_radps": "N*m/(rad/s)",
                  "_Nm_per_s": "N*m/s", "_N": "N", "_N_per_mps": "N/(m/s)"}.items(),
                key=lambda kv: -len(kv[0]))
+
+
+def _default(f: dataclasses.Field) -> Any:
+    return f.default_factory() if f.default is dataclasses.MISSING else f.default
 
 
 def _with_unit(table: str, key: str, value: Any) -> str:
@@ -534,10 +536,10 @@ def _is_number(value: Any) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool)
 
 
-def _build(cls: type, table: dict[str, Any], where: str, defaulted: list[str],
+def _build(cls: type, table: dict[str, Any], where: str, defaulted: list[tuple[str, str]],
            name_of_table: str = "") -> Any:
     """Build dataclass `cls` from a TOML table, refusing unknown keys and wrong types;
-    every key left out is added to `defaulted` with the value it takes."""
+    every key left out is added to `defaulted` as (table, key)."""
     hints = get_type_hints(cls)
     fields = [f for f in dataclasses.fields(cls) if f.name not in NOT_KEYS]
     known = {f.name for f in fields}
@@ -550,8 +552,7 @@ def _build(cls: type, table: dict[str, Any], where: str, defaulted: list[str],
         if dataclasses.is_dataclass(hints[f.name]):
             _build(hints[f.name], {}, f"{where} [{f.name}]", defaulted, f.name)
         else:
-            default = f.default_factory() if f.default is dataclasses.MISSING else f.default
-            defaulted.append(_with_unit(name_of_table, f.name, default))
+            defaulted.append((name_of_table, f.name))
     kwargs: dict[str, Any] = {}
     for name, value in table.items():
         expected = hints[name]
@@ -596,16 +597,28 @@ def load_config(path: str | Path | None = None) -> RigConfig:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    defaulted: list[str] = []
+    defaulted: list[tuple[str, str]] = []
     cfg = _build(RigConfig, data, str(path), defaulted)
     problems = check_config(cfg)
     cfg = dataclasses.replace(cfg, source=str(path.resolve()))
     problems += [p for table in ("drive", "encoder") if (p := eds_problem(cfg, table))]
     if problems:
         raise ConfigError(f"{path}: " + "; ".join(problems))
-    if defaulted:
-        log.info("config %s: defaults used for %s", path, ", ".join(defaulted))
     return dataclasses.replace(cfg, defaulted=tuple(defaulted))
+
+
+def defaults_line(cfg: RigConfig, unused: Collection[str] = ()) -> str:
+    """"config F: defaults used for [loop] spin_us = 200 us, ...": each key the file left
+    out that still holds its default, so not one replaced since (--slowdown, --state-dir),
+    nor any of the tables `unused` names (the [estimator] a gain file's own stands in for);
+    "" when there is none. A process logs it once, at start-up."""
+    shown = []
+    for table, key in cfg.defaulted:
+        params = getattr(cfg, table)
+        default = _default(next(f for f in dataclasses.fields(params) if f.name == key))
+        if table not in unused and getattr(params, key) == default:
+            shown.append(_with_unit(table, key, default))
+    return f"config {cfg.source}: defaults used for {', '.join(shown)}" if shown else ""
 
 
 def check_config(cfg: RigConfig) -> list[str]:

@@ -11,6 +11,7 @@ runs in its own request thread of the control server (one at a time), never in t
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -25,7 +26,7 @@ from typing import Any
 import can
 import numpy as np
 
-from rtctl.config import RigConfig, driver_units
+from rtctl.config import RigConfig, defaults_line, driver_units
 from rtctl.design import gains as gainfile
 from rtctl.design.certify import Certificate
 from rtctl.design.gains import GainFile
@@ -79,12 +80,15 @@ class Daemon:
                  state_dir: Path | None = None, control_socket: Path | None = None,
                  realtime: bool = True, ring_capacity: int = 1 << 16,
                  telemetry_log_level: str = "INFO") -> None:
-        self.cfg = cfg
+        # --state-dir and --socket in the config's place: the config logged is the one run.
+        self.cfg = cfg = dataclasses.replace(cfg, paths=dataclasses.replace(
+            cfg.paths, state_dir=str(state_dir or cfg.paths.state_dir),
+            control_socket=str(control_socket or cfg.paths.control_socket)))
         self.config_path = config_path
         self.lockstep = lockstep
         self.realtime_wanted = realtime and not lockstep
-        self.state_dir = Path(state_dir or cfg.paths.state_dir)
-        self.socket_path = Path(control_socket or cfg.paths.control_socket)
+        self.state_dir = Path(cfg.paths.state_dir)
+        self.socket_path = Path(cfg.paths.control_socket)
         self.store = GainStore(self.state_dir / "gains")
         self.commissioning = CommissioningStore(self.state_dir / "commissioning")
         self.commissioning_status = ""
@@ -111,6 +115,10 @@ class Daemon:
         # touched.
         self.server = ControlServer(self.socket_path, self.handle).bind()
         stored = self._initial_gains()
+        # A gain file that carries its estimator runs it: [estimator] is then not in effect.
+        own_estimator = stored.gain.estimator is not None
+        if line := defaults_line(self.cfg, ("estimator",) if own_estimator else ()):
+            log.info("%s", line)
         self.devices = devices = Devices(self.cfg)
         rig = devices.rig(self._units(devices))
         b, c = self.cfg.bus, self.cfg.control
@@ -139,8 +147,10 @@ class Daemon:
                         level=logging.WARNING, fields="event=commissioning state=missing")
         self._event(f"ready: drive node {b.drive_node_id} and encoder node "
                     f"{b.encoder_node_id} configured on {b.interface} {b.channel}; gains "
-                    f"{self.loop.gains.id} at {self.rate:g} Hz; control socket "
-                    f"{self.socket_path}")
+                    f"{self.loop.gains.id} at {self.rate:g} Hz with the "
+                    f"{self.loop.gains.estimator.kind} estimator ("
+                    + ("the gain file's" if own_estimator else "[estimator]'s")
+                    + f"); control socket {self.socket_path}; state dir {self.state_dir}")
 
     def _units(self, devices: Devices) -> Units:
         """Counts to SI: the commissioning record's when it is this rig's; else [sensors],

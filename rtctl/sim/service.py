@@ -9,7 +9,7 @@ import signal
 import sys
 import threading
 
-from rtctl.config import ConfigError, configs_dir, load_config, with_slowdown
+from rtctl.config import ConfigError, configs_dir, defaults_line, load_config, with_slowdown
 from rtctl.journal import setup_logging
 from rtctl.sim.faults import load_scenario, parse_step
 from rtctl.sim.simulator import Simulator
@@ -30,6 +30,8 @@ def run_simulator(args: argparse.Namespace) -> int:
     channel = args.channel or cfg.bus.channel
     cfg = dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, interface=interface,
                                                            channel=channel))
+    if line := defaults_line(cfg):
+        log.info("%s", line)
     bus = open_bus(cfg.bus.interface, cfg.bus.channel)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -5,7 +5,6 @@ a value its object cannot hold (checked again before the first SDO write)."""
 from __future__ import annotations
 
 import dataclasses
-import logging
 import tempfile
 import tomllib
 from pathlib import Path
@@ -17,7 +16,14 @@ import tomli_w
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rtctl.config import ConfigError, RigConfig, drive_setup, load_config
+from rtctl.config import (
+    ConfigError,
+    RigConfig,
+    defaults_line,
+    drive_setup,
+    load_config,
+    with_slowdown,
+)
 from rtctl.sim.service import SIM_CONFIG
 from rtctl.sim.simulator import Simulator
 from rtctl_drivers.cia402 import Cia402Drive
@@ -111,18 +117,24 @@ def test_nan_and_inf_are_refused_naming_the_key(tmp_path):
             write(tmp_path, loop={"slowdown": value}))
 
 
-def test_missing_keys_are_listed_once_in_one_log_line(tmp_path, caplog):
+def test_missing_keys_are_listed_in_one_line_with_their_units(tmp_path):
     path = write(tmp_path, loop={"read_budget_fraction": None})
-    with caplog.at_level(logging.INFO, logger="rtctl.config"):
-        cfg = load_config(path)
-    lines = [r.getMessage() for r in caplog.records if "defaults used" in r.getMessage()]
-    assert len(lines) == 1, lines
-    assert lines[0].startswith(f"config {path}: defaults used for ")
+    cfg = load_config(path)
+    line = defaults_line(cfg)
+    assert line.startswith(f"config {path.resolve()}: defaults used for ")
     for item in ("[loop] spin_us = 200 us", "[loop] read_budget_fraction = 0.6",
                  "[plant] track_half_length_m = 0.15 m", "[control] rate_hz = 1000 Hz"):
-        assert item in lines[0]
-    assert "[sim] seed" not in lines[0]  # given in the file
-    assert "[loop] read_budget_fraction = 0.6" in cfg.defaulted
+        assert item in line
+    assert "[sim] seed" not in line  # given in the file
+    assert ("loop", "read_budget_fraction") in cfg.defaulted
+
+
+def test_the_defaults_line_leaves_out_what_was_replaced_since_and_unused_tables(tmp_path):
+    cfg = load_config(write(tmp_path, loop={"slowdown": None}))
+    assert "[loop] slowdown = 1" in defaults_line(cfg)
+    line = defaults_line(with_slowdown(cfg, 40.0), unused=("estimator",))
+    assert "[loop] slowdown" not in line and "[estimator]" not in line
+    assert "[loop] spin_us = 200 us" in line
 
 
 def test_the_drive_refuses_an_unfit_config_before_writing_any_sdo():

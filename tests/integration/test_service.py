@@ -114,6 +114,41 @@ def test_ready_watchdog_stopping_and_a_safe_drive(tmp_path):
     assert ("drive='READY TO SWITCH ON'" in out or "drive='SWITCH ON DISABLED'" in out)
 
 
+def test_the_start_up_log_gives_the_defaults_in_effect_once(tmp_path):
+    """Not the [paths] that --state-dir and --socket replace, nor the [estimator] the gain
+    file's observer stands in for; and not again from the telemetry process (issue 28)."""
+    config = tmp_path / "sim.toml"
+    config.write_text((ROOT / "configs/sim.toml").read_text()
+                      .replace('zenoh_config = "zenoh-loopback.json5"', 'zenoh_config = ""'))
+    state = tmp_path / "state"
+    proc = subprocess.Popen([sys.executable, "-m", "rtctl.apps.cli", "run", "--config", str(config),
+                             "--embedded-sim", "--lockstep", "--gains",
+                             str(ROOT / "configs/gains/paper-observer.json"), "--state-dir",
+                             str(state), "--socket", str(tmp_path / "c.sock")],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    try:
+        # The recording's line comes once the telemetry process has read its config.
+        for line in proc.stdout:
+            lines.append(line)
+            if "event=recording state=on" in line:
+                break
+        proc.send_signal(signal.SIGTERM)
+        lines += proc.communicate(timeout=30)[0].splitlines()
+    finally:
+        proc.kill()
+    out = "".join(lines)
+    defaults = [line for line in lines if "defaults used for" in line]
+    assert len(defaults) == 1, out
+    assert "[plant] track_half_length_m = 0.15 m" in defaults[0]  # left out, in effect
+    for replaced in ("[paths] state_dir", "[paths] control_socket", "[estimator]",
+                     "[bus] interface"):
+        assert replaced not in defaults[0], replaced
+    ready = next(line for line in lines if "event=info: ready:" in line)
+    assert ready.rstrip().endswith(f"state dir {state}"), ready
+    assert "with the observer estimator (the gain file's)" in ready, ready
+
+
 def test_a_killed_daemon_leaves_a_complete_recording(tmp_path):
     """SIGKILL: no controlled stop, no goodbye. The telemetry process notices it is
     orphaned, drains the ring, writes the MCAP footer and summary, and exits."""
