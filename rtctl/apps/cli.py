@@ -7,8 +7,10 @@ small lab PC (or in the HIL suite's slow VM) should not wait for numpy and scipy
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
+import shlex
 import signal
 import sys
 import traceback
@@ -170,8 +172,16 @@ def cmd_gains_verify(args: argparse.Namespace) -> int:
                           "failed": [c.name for c in j.report.failed()],
                           "min_stable_rate_hz": j.report.min_stable_rate_hz,
                           "report": format_judgement(j)}))
-    else:
-        print(format_judgement(j))
+        return ExitStatus.OK if j.report.passed else ExitStatus.FAILED
+    print(format_judgement(j))
+    # Verified as stored, never redesigned: the daemon's install runs this very check at
+    # its rate, then runs the file's observer matrices as they are.
+    if est.observer is not None and est.observer.rate_hz != rate and source != "-":
+        out = args.file.with_name(f"{args.file.stem}-{rate:g}hz.json")
+        config = [] if args.config is None else ["--config", str(args.config)]
+        print(f"a file for {rate:g} Hz, its observer designed for that rate and certified: "
+              + shlex.join(["rtctl", "gains", "estimator", source, "--rate", f"{rate:g}",
+                            *config, "-o", str(out)]))
     return ExitStatus.OK if j.report.passed else ExitStatus.FAILED
 
 
@@ -181,6 +191,9 @@ def cmd_gains_estimator(args: argparse.Namespace) -> int:
     from rtctl.design.workflow import format_judgement, with_estimator
 
     cfg = load_config(args.config)
+    if args.rate is not None:  # the estimator designed and certified for that loop rate
+        cfg = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control,
+                                                                   rate_hz=args.rate))
     model = rig_polytope(cfg)
     new, j = with_estimator(cfg, model, gains.load(args.file), args.estimator, args.name)
     print(f"estimator: {new.estimator.describe()}")
@@ -424,6 +437,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("-o", "--output", type=Path, required=True, metavar="OUT.json")
     _add_estimator(e)
     e.add_argument("--name", help="name stored in the new file (default: <name>-<estimator>)")
+    e.add_argument("--rate", type=_positive("Hz"), metavar="HZ",
+                   help="loop rate to design and certify the estimator for (default: config)")
     e.set_defaults(func=cmd_gains_estimator)
 
     v = gsub.add_parser(

@@ -430,7 +430,8 @@ def verify(
             report.checks.append(Check(
                 f"observer designed for {rate_hz:g} Hz", 1.0, 0.0,
                 f"the observer's model and gain are for {est.observer.rate_hz:g} Hz; the "
-                f"loop runs at {rate_hz:g} Hz (design one for this rate: rtctl gains synth)"))
+                f"loop runs at {rate_hz:g} Hz (`rtctl gains estimator --rate {rate_hz:g}` "
+                "gives K an observer for it)"))
         else:
             report.spectral_radius = spectral_radii(model, K, rate_hz, est)
         if half_count is not None and report.spectral_radius \

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shlex
 import subprocess
 import sys
 
@@ -60,6 +61,28 @@ def test_verify_refuses_the_paper_gain_at_500_Hz():
     assert "FAIL  discrete loop at 500 Hz, vertex 1" in r.stdout
     assert "NOT VERIFIED" in r.stdout
     assert "minimum safe loop rate: 564 Hz" in r.stdout
+
+
+@pytest.mark.slow
+def test_verify_at_another_rate_names_the_command_whose_file_passes_there(tmp_path):
+    """A synthesized K is safe from 158 Hz with its observer redesigned, but the file's
+    observer is for 1 kHz: refused at 500 Hz as stored (the daemon runs it as stored), with
+    the command that writes a file for 500 Hz, which then passes at 500 Hz."""
+    K = tmp_path / "K.json"
+    assert rtctl("gains", "synth", "-o", str(K), cwd=tmp_path).returncode == 0
+    v = rtctl("gains", "verify", str(K), "--rate", "500", "--no-margin", cwd=tmp_path)
+    assert v.returncode == ExitStatus.FAILED, v.stdout + v.stderr
+    assert "minimum safe loop rate: 158 Hz" in v.stdout
+    assert "FAIL  observer designed for 500 Hz" in v.stdout
+    command = f"rtctl gains estimator {K} --rate 500 -o {tmp_path / 'K-500hz.json'}"
+    assert v.stdout.rstrip().splitlines()[-1].endswith(f"certified: {command}"), v.stdout
+    e = rtctl(*shlex.split(command)[1:], cwd=tmp_path)
+    assert e.returncode == 0, e.stdout + e.stderr
+    v = rtctl("gains", "verify", str(tmp_path / "K-500hz.json"), "--rate", "500", "--no-margin",
+              cwd=tmp_path)
+    assert v.returncode == 0, v.stdout + v.stderr
+    assert "estimator: observer (steady-state Kalman) at 500 Hz" in v.stdout
+    assert "VERIFIED" in v.stdout and "gains estimator" not in v.stdout
 
 
 def test_verify_bare_K_searches_a_certificate(tmp_path):
