@@ -14,11 +14,10 @@ from __future__ import annotations
 import datetime
 import hashlib
 import json
-import math
 from dataclasses import asdict, dataclass, replace
 from fractions import Fraction
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from rtctl.config import RigConfig, driver_units
 from rtctl.errors import RtctlError
@@ -31,6 +30,42 @@ from rtctl_drivers.units import Units
 SCHEMA = "rtctl.commissioning/1"
 MAX_RECORD_BYTES = 1 << 14  # a record is about 1 kB
 PARTS = ("cart", "stick", "breakaway")
+MAX_INTEGER_DIGITS = 20  # a record's integers are 32-bit: longer is damage, not a count
+
+
+class Bound(NamedTuple):
+    """What a measured value may be; `least` excluded where the value divides."""
+
+    least: float
+    most: float
+    unit: str = ""
+    least_excluded: bool = False
+
+    def holds(self, value: float) -> bool:
+        # Written so that NaN fails both comparisons.
+        return (self.least < value if self.least_excluded else self.least <= value) and (
+            value <= self.most)
+
+    def text(self) -> str:
+        return (f"{'(' if self.least_excluded else '['}{self.least:g}, {self.most:g}]"
+                + (f" {self.unit}" if self.unit else ""))
+
+
+INT32 = Bound(-(1 << 31), (1 << 31) - 1, "counts")
+# Each measured value's range, by its field: anything outside is a damaged record. The
+# ends are generous (any rig this daemon can drive is well inside), not tuned.
+BOUNDS: dict[str, Bound] = {
+    "cart.zero_counts": INT32,  # 0x6064 is INTEGER32
+    "cart.m_per_count": Bound(0.0, 0.1, "m", least_excluded=True),  # at most a pitch
+    "cart.travel_m": Bound(0.0, 10.0, "m", least_excluded=True),
+    "cart.end_stops_counts": INT32,
+    "stick.zero_counts": Bound(-(1 << 31), (1 << 32) - 1, "counts"),  # signed or not
+    "stick.counts_per_rev": Bound(1, (1 << 32) - 1, "counts"),  # 0x6001 UNSIGNED32
+    "stick.noise_rms_counts": Bound(0.0, 1e6, "counts"),
+    "stick.span_counts": Bound(0, (1 << 32) - 1, "counts"),
+    "breakaway.positive_Nm": Bound(0.0, 100.0, "N*m"),
+    "breakaway.negative_Nm": Bound(0.0, 100.0, "N*m"),
+}
 
 
 class RecordError(RtctlError, ValueError):
@@ -174,8 +209,9 @@ def parse(text: str, source: str) -> Record:
     if len(text) > MAX_RECORD_BYTES:
         raise RecordError(f"{source}: over {MAX_RECORD_BYTES} bytes: not a commissioning record")
     try:
-        doc = json.loads(text, parse_constant=lambda c: _refuse(source, "json", f"{c} is not "
-                                                                 "a number a record holds"))
+        doc = json.loads(text, parse_int=lambda digits: _integer(source, digits),
+                         parse_constant=lambda c: _refuse(source, "json", f"{c} is not "
+                                                          "a number a record holds"))
     except (json.JSONDecodeError, RecursionError) as exc:
         raise RecordError(f"{source}: not valid JSON: {exc}") from None
     r = _Reader(source)
@@ -204,6 +240,15 @@ def _refuse(source: str, where: str, text: str) -> Any:
     raise RecordError(f"{source}: {where}: {text}")
 
 
+def _integer(source: str, digits: str) -> int:
+    """A JSON integer, refused before int() when too long: Python will not even print one
+    of 4300 digits."""
+    if len(digits.lstrip("-")) > MAX_INTEGER_DIGITS:
+        _refuse(source, "json", f"an integer of {len(digits.lstrip('-'))} digits is not a "
+                "number a record holds")
+    return int(digits)
+
+
 class _Reader:
     def __init__(self, source: str) -> None:
         self.source = source
@@ -228,10 +273,14 @@ class _Reader:
             raise self.fail(where, f"must be an integer in {lo}..{hi}, not {value!r}")
         return value
 
-    def number(self, value: Any, where: str) -> float:
+    def counts(self, value: Any, where: str) -> int:
+        bound = BOUNDS[where]
+        return self.integer(value, where, int(bound.least), int(bound.most))
+
+    def number(self, value: Any, where: str, bound: Bound) -> float:
         if (isinstance(value, bool) or not isinstance(value, int | float)
-                or not math.isfinite(value) or not 0 <= value < 1e6):
-            raise self.fail(where, f"must be a finite number in [0, 1e6), not {value!r}")
+                or not bound.holds(value)):
+            raise self.fail(where, f"must be a number in {bound.text()}, not {value!r}")
         return float(value)
 
     def device(self, value: Any, where: str) -> DeviceId:
@@ -264,14 +313,14 @@ class _Reader:
                     raise self.fail(key, f"must be +1 or -1, not {d[name]!r}")
                 out[name] = d[name]
             elif f.type == "int":
-                out[name] = self.integer(d[name], key, -(1 << 31), (1 << 32) - 1)
+                out[name] = self.counts(d[name], key)
             elif f.type == "float":
-                out[name] = self.number(d[name], key)
+                out[name] = self.number(d[name], key, BOUNDS[key])
             else:  # the end stops: two counts
                 v = d[name]
                 if not isinstance(v, list) or len(v) != 2:
                     raise self.fail(key, "must be [counts, counts]")
-                out[name] = tuple(self.integer(c, key, -(1 << 31), (1 << 31) - 1) for c in v)
+                out[name] = tuple(self.counts(c, key) for c in v)
         return cls(**out)
 
 
@@ -287,6 +336,7 @@ def load(path: Path) -> Record:
 def save(record: Record, path: Path) -> str:
     """Write atomically (temp file, fsync, rename); returns the content hash."""
     text = record.dumps()
+    parse(text, str(path))  # a record that would not read back is refused, not stored
     write_atomically(path, text, lambda why: RecordError(f"{path}: {why}"))
     return json.loads(text)["sha256"]
 

@@ -69,7 +69,7 @@ def test_text_that_is_no_record_is_refused(text, says):
     (("cart", "sign"), 0, "cart.sign: must be +1 or -1, not 0"),
     (("cart", "sign"), True, "cart.sign: must be +1 or -1, not True"),
     (("stick", "zero_counts"), 1.5, "stick.zero_counts: must be an integer"),
-    (("cart", "m_per_count"), -1.0, "cart.m_per_count: must be a finite number in [0, 1e6)"),
+    (("cart", "m_per_count"), -1.0, "cart.m_per_count: must be a number in (0, 0.1] m"),
     (("cart", "end_stops_counts"), [1], "cart.end_stops_counts: must be [counts, counts]"),
     (("devices", "drive", "identity"), [1, 2], "devices.drive.identity: must be 3 or 4"),
     (("devices", "drive", "node_id"), 128, "devices.drive.node_id: must be an integer in 1..127"),
@@ -84,6 +84,41 @@ def test_a_bad_field_is_refused_by_name(path, value, says):
         node = node[key]
     node[path[-1]] = value
     assert says in refusal(sealed(doc))
+
+
+HUGE = "1" * 5000  # Python's int() would take it; printing it raises "Exceeds the limit"
+
+
+@pytest.mark.parametrize("path, value, says", [
+    (("cart", "m_per_count"), 0.0, "cart.m_per_count: must be a number in (0, 0.1] m, not 0.0"),
+    (("cart", "m_per_count"), 0, "cart.m_per_count: must be a number in (0, 0.1] m, not 0"),
+    (("cart", "m_per_count"), -0.0, "cart.m_per_count: must be a number in (0, 0.1] m"),
+    (("cart", "m_per_count"), 1e308, "cart.m_per_count: must be a number in (0, 0.1] m"),
+    (("cart", "m_per_count"), "NaN", "json: NaN is not a number a record holds"),
+    (("cart", "m_per_count"), "-Infinity", "json: -Infinity is not a number a record holds"),
+    (("cart", "m_per_count"), "1e999", "cart.m_per_count: must be a number in (0, 0.1] m, not inf"),
+    (("cart", "m_per_count"), HUGE, "json: an integer of 5000 digits is not a number"),
+    (("cart", "zero_counts"), "-" + HUGE, "json: an integer of 5000 digits is not a number"),
+    (("cart", "travel_m"), 0.0, "cart.travel_m: must be a number in (0, 10] m, not 0.0"),
+    (("cart", "travel_m"), 1e6, "cart.travel_m: must be a number in (0, 10] m"),
+    (("cart", "zero_counts"), 1 << 31, "cart.zero_counts: must be an integer in"),
+    (("stick", "counts_per_rev"), 0, "stick.counts_per_rev: must be an integer in 1..4294967295"),
+    (("stick", "noise_rms_counts"), -1.0, "stick.noise_rms_counts: must be a number in [0, 1e+06]"),
+    (("stick", "span_counts"), -1, "stick.span_counts: must be an integer in 0..4294967295"),
+    (("breakaway", "positive_Nm"), 1e300, "breakaway.positive_Nm: must be a number in [0, 100]"),
+    (("breakaway", "negative_Nm"), -0.1, "breakaway.negative_Nm: must be a number in [0, 100] N*m"),
+], ids=lambda v: ".".join(v) if isinstance(v, tuple) else repr(v)[:12])
+def test_a_measured_value_out_of_its_range_is_refused_by_name(path, value, says):
+    """Reproduces issue 27: `cart.m_per_count` = 0 (sealed) was taken, so `arm` succeeded and
+    the loop died dividing by it; 1e308, inf and integers of thousands of digits (a
+    ValueError from int(), not a JSONDecodeError) crashed or passed. Each is one line
+    naming the field. A string `value` stands for itself in the JSON text."""
+    doc = copy.deepcopy(DOC)
+    doc[path[0]][path[1]] = "@" if isinstance(value, str) else value
+    text = sealed(doc)
+    if isinstance(value, str):  # not JSON json.dumps writes: put in after the seal
+        text = text.replace('"@"', value)
+    assert says in refusal(text)
 
 
 def test_a_record_edited_by_hand_is_refused_by_its_hash():
@@ -141,6 +176,45 @@ def test_a_mutated_record_reads_as_a_record_or_is_refused_by_field(mutations):
         return
     assert isinstance(record, Record)
     assert record.cart is None or record.cart.sign in (-1, 1)
+
+
+def stored_with(state_dir, path, value):
+    """A store whose current record has `value` at `path`, its hash made right."""
+    store = CommissioningStore(state_dir / "commissioning")
+    file = store.path_of(store.add(RECORD))
+    doc = copy.deepcopy(DOC)
+    doc[path[0]][path[1]] = value
+    file.write_text(sealed(doc))
+    return file
+
+
+def test_commission_show_names_a_value_out_of_range_and_exits_3(tmp_path, capsys):
+    """Reproduces issue 27: `rtctl commission show` on a record with cart.m_per_count = 0
+    exited 70 (ZeroDivisionError in its advice). Now: exit 3, the file and field named."""
+    from rtctl.apps.cli import main
+    from rtctl.errors import ExitStatus
+
+    from ..conftest import ROOT
+
+    file = stored_with(tmp_path / "state", ("cart", "m_per_count"), 0.0)
+    status = main(["commission", "show", "--config", str(ROOT / "configs" / "sim.toml"),
+                   "--state-dir", str(tmp_path / "state")])
+    err = capsys.readouterr().err
+    assert status == ExitStatus.BAD_INPUT, err
+    assert f"{file}: cart.m_per_count: must be a number in (0, 0.1] m, not 0.0" in err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_current_record_out_of_range_is_a_reason_not_a_crash(rig_factory, tmp_path):
+    """Reproduces issue 27: with cart.m_per_count = 0 in a sealed record, `arm` was accepted
+    and the loop died with ZeroDivisionError. Now the daemon starts, refuses to arm, and
+    names the file and the field."""
+    file = stored_with(tmp_path / "state", ("cart", "m_per_count"), 0.0)
+    rig = rig_factory(commissioning={"required": True})
+    reply = rig.request("arm")
+    assert not reply["ok"]
+    assert f"{file}: cart.m_per_count: must be a number in (0, 0.1] m" in reply["error"]
+    assert rig.loop.sup.mode.name != "FAULT"
 
 
 def test_a_damaged_current_record_leaves_the_daemon_up_and_arm_refused(rig_factory, tmp_path):
