@@ -1,5 +1,6 @@
-"""Small files read and written safely: bounded reads that never hang or grow, and
-atomic writes (a reader sees the old file or the new one, never half of one)."""
+"""Files read and written safely: only regular files, bounded, opened without ever
+hanging on a FIFO; and atomic writes (a reader sees the old file or the new one, never
+half of one)."""
 
 from __future__ import annotations
 
@@ -8,17 +9,18 @@ import stat
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import BinaryIO
 
 from rtctl.errors import RtctlError
 
 
-def read_bounded(path: str | Path, limit: int, what: str,
-                 error: Callable[[str], RtctlError]) -> bytes:
-    """A small file's bytes: only a regular file, refused over `limit` bytes before it is
-    read, and never more than `limit` + 1 bytes read (a file that grows, /dev/zero).
-    `error(text)` is what is raised, `what` names the kind of file in it."""
+def open_regular(path: str | Path, limit: int, what: str,
+                 error: Callable[[str], RtctlError]) -> BinaryIO:
+    """A file open for reading, only if it is a regular file of at most `limit` bytes (a
+    FIFO, a device or a directory refused, with what it is). `error(text)` is what is
+    raised, `what` names the kind of file in it; the caller closes the file."""
     try:
-        # O_NONBLOCK: opening a FIFO with no writer must not hang; stat below refuses it.
+        # O_NONBLOCK: opening a FIFO with no writer must not hang; fstat below refuses it.
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
     except OSError as exc:
         raise error(f"cannot read: {exc.strerror}") from None
@@ -28,12 +30,24 @@ def read_bounded(path: str | Path, limit: int, what: str,
             raise error(f"not a regular file: {_file_kind(mode)}")
         if size > limit:
             raise error(f"{size} bytes, over the limit of {limit} bytes for {what}")
-        with os.fdopen(os.dup(fd), "rb") as f:
-            data = f.read(limit + 1)
+        return os.fdopen(fd, "rb")
     except OSError as exc:
-        raise error(f"cannot read: {exc.strerror}") from None
-    finally:
         os.close(fd)
+        raise error(f"cannot read: {exc.strerror}") from None
+    except BaseException:
+        os.close(fd)
+        raise
+
+
+def read_bounded(path: str | Path, limit: int, what: str,
+                 error: Callable[[str], RtctlError]) -> bytes:
+    """A small file's bytes (`open_regular`), never more than `limit` + 1 bytes read (a
+    file that grows while it is read)."""
+    with open_regular(path, limit, what, error) as f:
+        try:
+            data = f.read(limit + 1)
+        except OSError as exc:
+            raise error(f"cannot read: {exc.strerror}") from None
     if len(data) > limit:
         raise error(f"over the limit of {limit} bytes for {what}")
     return data

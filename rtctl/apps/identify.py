@@ -32,8 +32,8 @@ from rtctl.design.identify import (
     predict,
 )
 from rtctl.design.workflow import encoder_counts
-from rtctl.errors import ExitStatus, RtctlError, UnavailableError
-from rtctl.telemetry.recorder import read_recording
+from rtctl.errors import ExitStatus, UnavailableError
+from rtctl.telemetry.recorder import RecordingError, read_recording
 
 MIN_SEGMENT_S = 1.0  # shorter RUNNING stretches are dropped: the filter's ends eat them
 # Keys that hold a path relative to their config file: absolute in the written config.
@@ -42,33 +42,21 @@ NOT_COPIED = ("plant", "plant_intervals", "sim")  # [sim] is the simulator's, no
 POLYTOPE_LMI_MARGIN = 1e-5  # [design] lmi_margin of the written config, at least
 
 
-class RecordingError(RtctlError):
-    """A file that is not a usable rtctl recording; the message names it and why."""
+# The fields identification reads, by topic: a recording without one is refused naming it.
+NEEDS = {"/state": ("seq", "mode", "x_c_measured_m", "theta_measured_rad"),
+         "/command": ("seq", "torque_cmd_Nm", "torque_actual_Nm"), "/timing": ("seq",)}
 
 
 def load_segments(paths: list[Path], rate_hz: float) -> list[Segment]:
     """The RUNNING stretches of each recording with both replies fresh, as Segments."""
-    segments = []
-    for path in paths:
-        if not path.is_file():
-            raise RecordingError(f"{path}: no such file (a recording, RUN.mcap)")
-        try:
-            with open(path, "rb") as f:
-                magic = f.read(8)
-        except OSError as exc:
-            raise RecordingError(f"{path}: cannot read: {exc.strerror}") from None
-        if magic != b"\x89MCAP0\r\n":
-            raise RecordingError(f"{path}: not an MCAP file (its first bytes are not MCAP's "
-                                 "magic)")
-        segments += _segments_of(path, rate_hz)
-    return segments
+    return [seg for path in paths for seg in _segments_of(path, rate_hz)]
 
 
 def _segments_of(path: Path, rate_hz: float) -> list[Segment]:
     state: dict[int, dict[str, Any]] = {}
     command: dict[int, dict[str, Any]] = {}
     stale: set[int] = set()
-    for topic, _, msg in read_recording(path):
+    for topic, _, msg in read_recording(path, NEEDS):
         if topic == "/state":
             state[msg["seq"]] = msg
         elif topic == "/command":
@@ -79,10 +67,6 @@ def _segments_of(path: Path, rate_hz: float) -> list[Segment]:
     if not state or not command:
         raise RecordingError(f"{path}: no /state and /command messages: not an rtctl "
                              "recording, or an empty one")
-    if "x_c_measured_m" not in next(iter(state.values())):
-        raise RecordingError(f"{path}: its /state carries no measured positions "
-                             "(x_c_measured_m): recorded by an rtctl older than `rtctl "
-                             "identify`; record a new run")
     usable = sorted(k for k, m in state.items()
                     if m.get("mode") == "RUNNING" and k in command and k not in stale)
     out = []

@@ -15,22 +15,26 @@ import json
 import os
 import struct
 import time
-from collections.abc import Iterator
+from collections import Counter
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 from google.protobuf.json_format import MessageToDict
+from google.protobuf.message import Error as ProtobufError
 from google.protobuf.message import Message
 from mcap import __version__ as mcap_version
 from mcap.data_stream import RecordBuilder
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
-from mcap.records import DataEnd, Footer
+from mcap.records import DataEnd, Footer, Schema
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 from mcap_protobuf.decoder import DecoderFactory
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from rtctl import __version__
+from rtctl.errors import RtctlError
+from rtctl.files import open_regular
 from rtctl.telemetry import foxglove
 from rtctl.telemetry.schema import SCHEMAS, TOPICS, encode
 
@@ -40,6 +44,9 @@ LIBRARY = f"rtctl {__version__}; mcap {mcap_version}"
 # Kept allocated beside the open file and freed to end it after a failed write: a footer
 # is 50 bytes, and a full filesystem may have no block left for them.
 RESERVE_BYTES = 64 << 10
+MAX_RECORDING_BYTES = 1 << 32  # 16 files' worth at [telemetry] rotate_mb's default
+MAX_MAGNITUDE = 1e12  # no field of a recording comes near it (1e12 us is 11 days)
+MAX_INT_DIGITS = 20  # a message's integers are 64-bit: longer is damage, not a count
 
 
 class _WholeWrites:
@@ -202,25 +209,112 @@ class Recorder:
         self._finish()
 
 
-def read_recording(path: str | Path) -> Iterator[tuple[str, int, dict[str, Any]]]:
+class RecordingError(RtctlError):
+    """A file that is not a usable rtctl recording; the message names it and why."""
+
+
+def read_recording(path: str | Path, need: Mapping[str, Iterable[str]] | None = None
+                   ) -> Iterator[tuple[str, int, dict[str, Any]]]:
     """(topic, log_time_ns, message) for every message, oldest first, each as a dict (the
     protobuf ones by their field names); a file cut short by a killed recorder yields what
-    its complete chunks hold and then stops."""
+    its complete chunks hold and then stops. Anything else that is not a recording is a
+    RecordingError naming the file, the message and the field: a file that is not a
+    regular one or not MCAP, a message that does not decode, a message on one of rtctl's
+    topics that is not an object of its schema's types (`check_message`), or one without
+    a field `need` (topic -> field names) asks for."""
+    need = need or {}
     protobuf = DecoderFactory()
-    with open(path, "rb") as f:
-        reader = NonSeekingReader(f)
+    counts: Counter[str] = Counter()
+    with open_regular(path, MAX_RECORDING_BYTES, "a recording (rotated at [telemetry] "
+                      "rotate_mb)", lambda text: RecordingError(f"{path}: {text}")) as f:
+        if f.read(len(MCAP0_MAGIC)) != MCAP0_MAGIC:
+            raise RecordingError(f"{path}: not an MCAP file (its first bytes are not MCAP's "
+                                 "magic)")
+        f.seek(0)
+        # File order: sorting by log time would read the whole file before the first
+        # message, and a truncated file would then give nothing at all.
+        messages = NonSeekingReader(f).iter_messages(log_time_order=False)
+        while True:
+            try:
+                schema, channel, message = next(messages)
+            except StopIteration:
+                return
+            # struct.error: a record header cut short (the file ends mid-record).
+            except (McapError, EOFError, ValueError, OSError, struct.error):
+                return
+            topic = channel.topic
+            counts[topic] += 1
+            where = f"{path}: {topic} message {counts[topic]}"
+            msg = _decode(where, schema, channel.message_encoding, message.data, protobuf)
+            if not isinstance(msg, dict):
+                raise RecordingError(f"{where}: a JSON {type(msg).__name__}, not an object")
+            if topic in TOPICS:
+                check_message(msg, SCHEMAS[TOPICS[topic]], where)
+            for name in need.get(topic, ()):
+                if name not in msg:
+                    raise RecordingError(f"{where}: no field {name} (recorded by another "
+                                         "version of rtctl, or not by rtctl)")
+            yield topic, message.log_time, msg
+
+
+def _decode(where: str, schema: Schema | None, encoding: str, data: bytes,
+            protobuf: DecoderFactory) -> Any:
+    if encoding == "protobuf":
+        name = schema.name if schema is not None else "none"
         try:
-            # File order: sorting by log time would read the whole file before the first
-            # message, and a truncated file would then give nothing at all.
-            for schema, channel, message in reader.iter_messages(log_time_order=False):
-                if channel.message_encoding == "protobuf":
-                    decode = protobuf.decoder_for(channel.message_encoding, schema)
-                    if decode is None:
-                        continue
-                    yield channel.topic, message.log_time, MessageToDict(
-                        decode(message.data), preserving_proto_field_name=True)
-                else:
-                    yield channel.topic, message.log_time, json.loads(message.data)
-        # struct.error: a record header cut short (the file ends mid-record).
-        except (McapError, EOFError, ValueError, OSError, struct.error):
-            return
+            decode = protobuf.decoder_for(encoding, schema)
+        # What building a descriptor pool from a file's bytes raises: a corrupt or
+        # incomplete FileDescriptorSet, or one the pool cannot hold.
+        except (ProtobufError, McapError, TypeError, KeyError) as exc:
+            raise RecordingError(f"{where}: its protobuf schema {name!r} cannot be read: "
+                                 f"{exc}") from None
+        if decode is None:
+            raise RecordingError(f"{where}: no protobuf schema (schema {name!r})")
+        try:
+            return MessageToDict(decode(data), preserving_proto_field_name=True)
+        except ProtobufError as exc:
+            raise RecordingError(f"{where}: not a {name} message: {exc}") from None
+    try:
+        return json.loads(data, parse_int=_json_int, parse_constant=_json_constant)
+    except (ValueError, RecursionError) as exc:  # UnicodeDecodeError is a ValueError
+        raise RecordingError(f"{where}: not a JSON message ({encoding!r}): {exc}") from None
+
+
+def _json_int(digits: str) -> int:
+    # Checked before int(): Python refuses to even print an int of 4300 digits.
+    if len(digits.lstrip("-")) > MAX_INT_DIGITS:
+        raise ValueError(f"an integer of {len(digits.lstrip('-'))} digits")
+    return int(digits)
+
+
+def _json_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not a number a recording holds")
+
+
+JSON_TYPE_TEXT = {"number": f"a number within +/-{MAX_MAGNITUDE:g}",
+                  "integer": "an integer of 64 bits", "string": "a string",
+                  "boolean": "true or false", "array": "an array"}
+
+
+def check_message(msg: dict[str, Any], schema: dict[str, Any], where: str) -> None:
+    """A message on one of rtctl's topics: the fields its schema has are of their type,
+    numbers within +/-MAX_MAGNITUDE (so neither NaN nor an infinity)."""
+    for name, spec in schema["properties"].items():
+        if name in msg and not _is_a(msg[name], spec["type"]):
+            raise RecordingError(f"{where}: field {name}: {_shown(msg[name])} is not "
+                                 + JSON_TYPE_TEXT[spec["type"]])
+
+
+def _is_a(value: Any, kind: str) -> bool:
+    if kind in ("number", "integer") and isinstance(value, bool):
+        return False
+    if kind == "number":
+        return isinstance(value, int | float) and -MAX_MAGNITUDE <= value <= MAX_MAGNITUDE
+    if kind == "integer":
+        return isinstance(value, int) and -(1 << 63) <= value < (1 << 63)
+    return isinstance(value, {"string": str, "boolean": bool, "array": list}[kind])
+
+
+def _shown(value: Any) -> str:
+    text = json.dumps(value)
+    return text if len(text) <= 40 else text[:37] + "..."

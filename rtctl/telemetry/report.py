@@ -10,20 +10,27 @@ import numpy as np
 
 from rtctl.config import SupervisorParams
 from rtctl.errors import UnavailableError
-from rtctl.telemetry.recorder import read_recording
+from rtctl.telemetry.recorder import RecordingError, read_recording
+
+# The fields each command reads, by topic: a recording without one is refused naming it.
+INFO_NEEDS = {"/events": ("t_s", "kind", "text")}
+PLOT_NEEDS = {"/state": ("t_s", "x_c_m", "theta_rad", "xPx"),
+              "/command": ("t_s", "torque_cmd_Nm", "torque_actual_Nm"),
+              "/events": ("kind",), "/gains": ("tau_inv",)}
 
 
-def load(path: str | Path) -> dict[str, list[tuple[int, dict[str, Any]]]]:
+def load(path: str | Path, need: dict[str, tuple[str, ...]]
+         ) -> dict[str, list[tuple[int, dict[str, Any]]]]:
     by_topic: dict[str, list[tuple[int, dict[str, Any]]]] = {}
-    for topic, t_ns, msg in read_recording(path):
+    for topic, t_ns, msg in read_recording(path, need):
         by_topic.setdefault(topic, []).append((t_ns, msg))
     return by_topic
 
 
 def info(path: str | Path) -> str:
-    data = load(path)
+    data = load(path, INFO_NEEDS)
     if not data:
-        return f"{path}: no messages (empty, or not an MCAP recording)"
+        return f"{path}: no messages (an empty recording, or one cut short before its first chunk)"
     times = [t for msgs in data.values() for t, _ in msgs]
     lines = [f"{path}", f"duration {(max(times) - min(times)) / 1e9:.3f} s, "
                         f"{sum(len(m) for m in data.values())} messages"]
@@ -65,11 +72,11 @@ def plot(path: str | Path, out: str | Path, limits: SupervisorParams | None = No
     import matplotlib.pyplot as plt
 
     limits = limits or SupervisorParams()
-    data = load(path)
+    data = load(path, PLOT_NEEDS)
     state = [m for _, m in data.get("/state", [])]
     cmd = [m for _, m in data.get("/command", [])]
     if not state:
-        raise ValueError(f"{path}: no /state messages to plot")
+        raise RecordingError(f"{path}: no /state messages to plot")
     t = np.array([m["t_s"] for m in state])
     t = t - t[0]
     gains = [m for _, m in data.get("/gains", [])]

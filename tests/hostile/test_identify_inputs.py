@@ -47,8 +47,9 @@ def refused(r: subprocess.CompletedProcess, status: int, *words: str) -> None:
 
 def test_a_missing_file_and_a_directory_are_refused(tmp_path):
     refused(rtctl(str(tmp_path / "nope.mcap"), cwd=tmp_path), ExitStatus.BAD_INPUT,
-            "nope.mcap: no such file")
-    refused(rtctl(str(tmp_path), cwd=tmp_path), ExitStatus.BAD_INPUT, "no such file")
+            "nope.mcap: cannot read: No such file or directory")
+    refused(rtctl(str(tmp_path), cwd=tmp_path), ExitStatus.BAD_INPUT,
+            "not a regular file: a directory")
     assert not (tmp_path / "identified.toml").exists()
 
 
@@ -79,7 +80,8 @@ def test_a_recording_from_before_the_measured_positions_is_refused(tmp_path):
                 {"seq": i, "torque_cmd_Nm": 0.0, "torque_actual_Nm": 0.0}).encode())
         w.finish()
     refused(rtctl(str(old), cwd=tmp_path), ExitStatus.BAD_INPUT,
-            "no measured positions (x_c_measured_m)", "record a new run")
+            "old.mcap: /state message 1: no field x_c_measured_m (recorded by another version "
+            "of rtctl, or not by rtctl)")
 
 
 def test_no_recording_at_all_says_what_to_give(tmp_path):
