@@ -8,6 +8,7 @@ the table and the key named, so a typo never silently falls back to a default.
 from __future__ import annotations
 
 import dataclasses
+import io
 import math
 import re
 import tomllib
@@ -21,6 +22,7 @@ from typing import Any, get_type_hints
 import canopen
 
 from rtctl.errors import RtctlError
+from rtctl.files import open_regular, read_bounded
 from rtctl_drivers import cia402, cia406
 from rtctl_drivers.bus import bits_per_cycle
 from rtctl_drivers.device import EDS_ERRORS, Heartbeats, Identity, out_of_range, value_range
@@ -39,6 +41,13 @@ DEFAULT_CONFIG = configs_dir() / "rig.toml"
 
 class ConfigError(RtctlError, ValueError):
     """A configuration file or value that cannot be used; the message names where."""
+
+
+# What each file a config names may weigh: far above any real one, far below harm.
+MAX_CONFIG_BYTES = 1 << 20
+MAX_EDS_BYTES = 4 << 20  # a vendor's EDS/DCF with every object: a few hundred kB
+MAX_ZENOH_CONFIG_BYTES = 1 << 20
+MAX_PLATFORM_PROFILE_BYTES = 64 << 20  # rows of t_s,x_p_m,z_p_m: hours of motion at 1 kHz
 
 
 @dataclass(frozen=True)
@@ -589,12 +598,12 @@ def _build(cls: type, table: dict[str, Any], where: str, defaulted: list[tuple[s
 def load_config(path: str | Path | None = None) -> RigConfig:
     """Read a rig config; `None` reads the packaged `configs/rig.toml` (the paper's rig)."""
     path = Path(path) if path is not None else DEFAULT_CONFIG
+    raw = read_bounded(path, MAX_CONFIG_BYTES, "a rig config",
+                       lambda text: ConfigError(f"{path}: {text}"))
     try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read config: {exc.strerror}") from None
-    try:
-        data = tomllib.loads(text)
+        data = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte offset {exc.start})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     defaulted: list[tuple[str, str]] = []
@@ -602,6 +611,7 @@ def load_config(path: str | Path | None = None) -> RigConfig:
     problems = check_config(cfg)
     cfg = dataclasses.replace(cfg, source=str(path.resolve()))
     problems += [p for table in ("drive", "encoder") if (p := eds_problem(cfg, table))]
+    problems += named_file_problems(cfg)
     if problems:
         raise ConfigError(f"{path}: " + "; ".join(problems))
     return dataclasses.replace(cfg, defaulted=tuple(defaulted))
@@ -688,10 +698,41 @@ def eds_problem(cfg: RigConfig, table: str) -> str:
         return ""
     path = device_eds(cfg, dev, "")
     try:
-        canopen.import_od(path)
+        data = read_bounded(path, MAX_EDS_BYTES, "an EDS/DCF", ConfigError)
+    except ConfigError as exc:
+        return f"[{table}] eds = {dev.eds!r}: cannot use {path} as an EDS/DCF: {exc}"
+    # Read from the bytes checked, not the path again; canopen takes the format from .name.
+    # Only the ASCII structure is checked: a vendor's names in another encoding pass.
+    text = io.StringIO(data.decode("utf-8", errors="replace"))
+    text.name = path
+    try:
+        canopen.import_od(text)
     except EDS_ERRORS as exc:
         return f"[{table}] eds = {dev.eds!r}: cannot use {path} as an EDS/DCF: {exc}"
     return ""
+
+
+def named_file_problems(cfg: RigConfig) -> list[str]:
+    """[telemetry] zenoh_config and [sim] platform_profile, where they name a file that is
+    there: a regular file within its size (a missing one is its reader's to report)."""
+    profile = cfg.sim.platform_profile
+    named = [("[sim] platform_profile", profile, Path(profile), "a platform profile (CSV)",
+              MAX_PLATFORM_PROFILE_BYTES)] if profile != "sinusoid" else []
+    z = cfg.telemetry.zenoh_config
+    if cfg.telemetry.enabled and z and not z.lstrip().startswith("{"):
+        base = Path(cfg.source).parent if cfg.source else Path.cwd()
+        named.append(("[telemetry] zenoh_config", z, base / z, "a Zenoh config (JSON5)",
+                      MAX_ZENOH_CONFIG_BYTES))
+    problems = []
+    for key, value, path, what, limit in named:
+        if not path.exists() and not path.is_symlink():
+            continue
+        try:
+            with open_regular(path, limit, what, ConfigError):
+                pass
+        except ConfigError as exc:
+            problems.append(f"{key} = {value!r}: cannot use {path} as {what}: {exc}")
+    return problems
 
 
 def device_eds(cfg: RigConfig, dev: DeviceParams, default: str) -> str:

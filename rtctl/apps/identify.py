@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import tomli_w
 
-from rtctl.config import INTERVAL_KEYS, RigConfig, load_config
+from rtctl.config import INTERVAL_KEYS, MAX_CONFIG_BYTES, RigConfig, load_config
 from rtctl.design.identify import (
     PREDICTION_S,
     Identification,
@@ -33,6 +33,7 @@ from rtctl.design.identify import (
 )
 from rtctl.design.workflow import encoder_counts
 from rtctl.errors import ExitStatus, UnavailableError
+from rtctl.files import read_bounded
 from rtctl.telemetry.recorder import RecordingError, read_recording
 
 MIN_SEGMENT_S = 1.0  # shorter RUNNING stretches are dropped: the filter's ends eat them
@@ -91,8 +92,10 @@ def write_config(ident: Identification, base: RigConfig, out: Path) -> None:
     out` designs for this rig), with their paths made absolute."""
     base_path = Path(base.source)
     try:
-        tables = tomllib.loads(base_path.read_text()) if base.source else {}
-    except (OSError, tomllib.TOMLDecodeError) as exc:
+        tables = tomllib.loads(read_bounded(
+            base_path, MAX_CONFIG_BYTES, "a rig config",
+            lambda text: RecordingError(f"{base_path}: {text}")).decode()) if base.source else {}
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         raise RecordingError(f"{base_path}: cannot copy its tables: {exc}") from None
     doc: dict[str, Any] = {"plant": {}, "plant_intervals": {}}
     for name, value in dataclasses.asdict(ident.plant).items():
