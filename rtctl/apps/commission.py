@@ -31,7 +31,14 @@ from typing import Protocol
 from rtctl.config import CommissioningParams, RigConfig
 from rtctl.design.plant import force_per_torque
 from rtctl.errors import ExitStatus, RtctlError
-from rtctl.runtime.commissioning import Breakaway, Cart, Record, Stick
+from rtctl.runtime.commissioning import (
+    Breakaway,
+    Cart,
+    Record,
+    Stick,
+    counts_per_rev,
+    metres_per_count,
+)
 from rtctl.runtime.devices import Devices
 from rtctl.runtime.loop import LOCKSTEP_READ_TIMEOUT_S
 from rtctl_drivers import cia402
@@ -262,14 +269,6 @@ class CartMotion:
                       / p.homing_speed_mps + 5.0, "the cart did not settle at the centre")
 
 
-def metres_per_count(cfg: RigConfig, devices: Devices) -> float:
-    """0x6064's unit: the ballscrew's pitch over the drive's feed constant 0x6092, or over
-    [sensors] cart_counts_per_rev for a drive without one."""
-    feed = devices.seen.scaling.feed
-    per_rev = float(feed) if feed is not None else cfg.sensors.cart_counts_per_rev
-    return cfg.plant.ballscrew_pitch_m_per_rev / per_rev
-
-
 def home(bench: Bench, operator: Operator, m_per_count: float) -> Cart:
     cfg, p = bench.cfg, bench.cfg.commissioning
     operator.ask(Ask.CLEAR_TRACK, Ask.CLEAR_TRACK.text(p))
@@ -348,17 +347,17 @@ class Outcome:
 def commission(cfg: RigConfig, devices: Devices, operator: Operator, base: Record | None,
                steps: tuple[str, ...], lockstep: bool,
                say: Callable[[str], None] = print) -> Outcome:
-    """Run `steps` in order on the rig; the record is `base`'s (if it is this rig's, else
-    a new one) with what the steps measured. A step that fails ends the run; the steps
-    before it count."""
+    """Run `steps` in order on the rig; the record is `base`'s (if it is this rig's and
+    agrees with the config, else a new one) with what the steps measured. A step that
+    fails ends the run; the steps before it count."""
     seen = devices.seen
     record = Record.new(cfg, seen)
     if base is not None and (base.drive, base.encoder, base.scaling) == (
-            seen.drive, seen.encoder, seen.scaling):
+            seen.drive, seen.encoder, seen.scaling) and not base.config_problems(cfg):
         record = dataclasses.replace(base, date=record.date, rig=record.rig)
     devices.start()
     bench = Bench(devices, cfg, lockstep)
-    m_per_count = metres_per_count(cfg, devices)
+    m_per_count = metres_per_count(seen.scaling, cfg)
     done: list[str] = []
     try:
         for step in steps:
@@ -412,11 +411,10 @@ def advice(cfg: RigConfig, record: Record) -> list[str]:
             if getattr(sn, key) != value:
                 lines.append(f"[sensors] {key} = {getattr(sn, key):+d}, but the record's is "
                              f"{value:+d}")
-    if (c := record.cart) is not None:
-        per_rev = cfg.plant.ballscrew_pitch_m_per_rev / c.m_per_count
-        if abs(per_rev - sn.cart_counts_per_rev) > 1e-6:
-            lines.append(f"[sensors] cart_counts_per_rev = {sn.cart_counts_per_rev}, but the "
-                         f"drive's feed constant makes 0x6064 count {per_rev:g} per revolution")
+    per_rev, _ = counts_per_rev(record.scaling, cfg)
+    if per_rev != sn.cart_counts_per_rev:
+        lines.append(f"[sensors] cart_counts_per_rev = {sn.cart_counts_per_rev}, but the "
+                     f"drive's feed constant makes 0x6064 count {per_rev:g} per revolution")
     if (b := record.breakaway) is not None and b.deadzone_Nm > cfg.plant.deadzone_Nm:
         lines.append(f"the breakaway torque {b.deadzone_Nm:.4f} N*m exceeds [plant] "
                      f"deadzone_Nm = {cfg.plant.deadzone_Nm:g} N*m, the band the gains are "
@@ -493,6 +491,9 @@ def run(args) -> int:
             print("incomplete: no " + ", ".join(record.missing()) + " step yet")
         for line in advice(cfg, record):
             print(f"note: {line}")
+        if problems := record.config_problems(cfg):
+            print("not for this config, the daemon will not use it: " + "; ".join(problems))
+            return ExitStatus.FAILED
         return ExitStatus.OK
     socket = Path(args.socket or cfg.paths.control_socket)
     if not args.embedded_sim and daemon_running(socket):

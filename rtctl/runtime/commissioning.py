@@ -31,6 +31,7 @@ SCHEMA = "rtctl.commissioning/1"
 MAX_RECORD_BYTES = 1 << 14  # a record is about 1 kB
 PARTS = ("cart", "stick", "breakaway")
 MAX_INTEGER_DIGITS = 20  # a record's integers are 32-bit: longer is damage, not a count
+SCALE_TOLERANCE = 1e-6  # relative: the same pitch over the same feed gives the same float
 
 
 class Bound(NamedTuple):
@@ -89,6 +90,20 @@ class SeenRig:
     drive: DeviceId
     encoder: DeviceId
     scaling: Scaling
+
+
+def counts_per_rev(scaling: Scaling, cfg: RigConfig) -> tuple[float, str]:
+    """0x6064's counts per turn of the ballscrew, and where that comes from: the drive's
+    feed constant 0x6092, or [sensors] cart_counts_per_rev for a drive without one."""
+    if scaling.feed is not None:
+        return float(scaling.feed), f"the drive's feed constant 0x6092 ({scaling.feed} counts)"
+    per_rev = cfg.sensors.cart_counts_per_rev
+    return float(per_rev), f"[sensors] cart_counts_per_rev = {per_rev} (the drive has no 0x6092)"
+
+
+def metres_per_count(scaling: Scaling, cfg: RigConfig) -> float:
+    """0x6064's unit: [plant] ballscrew_pitch_m_per_rev over `counts_per_rev`."""
+    return cfg.plant.ballscrew_pitch_m_per_rev / counts_per_rev(scaling, cfg)[0]
 
 
 @dataclass(frozen=True)
@@ -151,12 +166,28 @@ class Record:
         if self.scaling != seen.scaling:
             out.append(f"the drive's position scaling was {self.scaling.describe() or 'none'}"
                        f"; it is now {seen.scaling.describe() or 'none'}")
+        out += self.config_problems(cfg)
+        if missing := self.missing():
+            out.append("it has no " + ", ".join(missing) + " step yet")
+        return out
+
+    def config_problems(self, cfg: RigConfig) -> list[str]:
+        """Where this record contradicts the config (no bus needed: `commission show` says
+        the same as start-up); []: it does not."""
+        out = []
+        if self.rig != cfg.rig.name:
+            out.append(f"it was measured on the rig {self.rig!r}; [rig] name = {cfg.rig.name!r}")
+        if (c := self.cart) is not None:
+            expected = metres_per_count(self.scaling, cfg)
+            if not abs(c.m_per_count - expected) <= SCALE_TOLERANCE * expected:
+                out.append(f"its cart.m_per_count is {c.m_per_count:.6g} m, but [plant] "
+                           f"ballscrew_pitch_m_per_rev = {cfg.plant.ballscrew_pitch_m_per_rev:g}"
+                           f" m over {counts_per_rev(self.scaling, cfg)[1]} is "
+                           f"{expected:.6g} m per count")
         if self.stick is not None and self.stick.counts_per_rev != cfg.sensors.stick_counts_per_rev:
             out.append(f"its stick zero is in counts of {self.stick.counts_per_rev} per "
                        f"revolution; [sensors] stick_counts_per_rev = "
                        f"{cfg.sensors.stick_counts_per_rev}")
-        if missing := self.missing():
-            out.append("it has no " + ", ".join(missing) + " step yet")
         return out
 
     def units(self, cfg: RigConfig) -> Units:

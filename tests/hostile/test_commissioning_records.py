@@ -5,6 +5,7 @@ is damaged starts, refuses to arm, and names the file."""
 from __future__ import annotations
 
 import copy
+import dataclasses
 import hashlib
 import json
 import os
@@ -228,3 +229,74 @@ def test_a_damaged_current_record_leaves_the_daemon_up_and_arm_refused(rig_facto
     assert f"{path}: sha256: does not match the content" in reply["error"]
     assert "run `rtctl commission" in reply["error"]
     assert path.read_text().count('"zero_counts": 0') == 1  # the store is as it was
+
+
+def sim_cfg(**plant):
+    from rtctl.config import load_config
+
+    from ..conftest import ROOT
+
+    cfg = load_config(ROOT / "configs" / "sim.toml")
+    return dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, **plant))
+
+
+def test_a_record_whose_scale_disagrees_with_pitch_over_feed_is_refused_naming_both():
+    """Reproduces issue 27: a record made at pitch 0.02 m (4 um per count over the feed
+    constant 5000) was used silently with ballscrew_pitch_m_per_rev = 0.04 (8 um)."""
+    assert RECORD.config_problems(sim_cfg()) == []
+    problems = RECORD.config_problems(sim_cfg(ballscrew_pitch_m_per_rev=0.04))
+    assert problems == ["its cart.m_per_count is 4e-06 m, but [plant] ballscrew_pitch_m_per_rev"
+                        " = 0.04 m over the drive's feed constant 0x6092 (5000 counts) is "
+                        "8e-06 m per count"]
+    # Within the tolerance: the same float, give or take its last bits.
+    assert RECORD.config_problems(sim_cfg(ballscrew_pitch_m_per_rev=0.02 * (1 + 1e-9))) == []
+
+
+def test_a_record_of_another_rig_name_is_refused():
+    """Reproduces issue 27: a record's `rig` was never compared with the config's [rig]."""
+    cfg = sim_cfg()
+    other = dataclasses.replace(cfg, rig=dataclasses.replace(cfg.rig, name="bench-2"))
+    assert RECORD.config_problems(other) == ["it was measured on the rig 'sim'; [rig] name = "
+                                             "'bench-2'"]
+
+
+def test_commission_show_says_the_record_disagrees_with_the_pitch(tmp_path, capsys):
+    """Reproduces issue 27: `rtctl commission show` printed a record made at another pitch
+    as good (exit 0). It now prints the start-up check and exits 1."""
+    from rtctl.apps.cli import main
+
+    store = CommissioningStore(tmp_path / "state" / "commissioning")
+    store.add(RECORD)
+    config = tmp_path / "rig.toml"
+    config.write_text('[rig]\nname = "sim"\n[plant]\nballscrew_pitch_m_per_rev = 0.04\n')
+    status = main(["commission", "show", "--config", str(config),
+                   "--state-dir", str(tmp_path / "state")])
+    out = capsys.readouterr().out
+    assert status == 1, out
+    assert ("not for this config, the daemon will not use it: its cart.m_per_count is 4e-06 m,"
+            " but [plant] ballscrew_pitch_m_per_rev = 0.04 m over the drive's feed constant "
+            "0x6092 (5000 counts) is 8e-06 m per count") in out
+
+
+def test_the_daemon_refuses_a_record_made_at_another_pitch(rig_factory, tmp_path):
+    """Reproduces issue 27: a record of these very devices, made at pitch 0.02 m, was used
+    (and arm allowed) under ballscrew_pitch_m_per_rev = 0.04. Now arm is refused naming
+    both values; at 0.02 m the same record is used."""
+    first = rig_factory(commissioning={"required": True})
+    seen = first.daemon.devices.seen
+    first.close()
+    scale = 0.02 / float(seen.scaling.feed or 10000)  # configs/sim.toml's pitch and feed
+    record = dataclasses.replace(RECORD, drive=seen.drive, encoder=seen.encoder,
+                                 scaling=seen.scaling,
+                                 cart=dataclasses.replace(RECORD.cart, m_per_count=scale),
+                                 stick=dataclasses.replace(RECORD.stick, counts_per_rev=10000))
+    CommissioningStore(tmp_path / "state" / "commissioning").add(record)
+    rig = rig_factory(commissioning={"required": True}, plant={"ballscrew_pitch_m_per_rev": 0.04})
+    reply = rig.request("arm")
+    assert not reply["ok"]
+    assert (f"its cart.m_per_count is {scale:.6g} m, but [plant] ballscrew_pitch_m_per_rev = "
+            "0.04 m over") in reply["error"], reply["error"]
+    rig.close()
+    good = rig_factory(commissioning={"required": True})
+    assert good.daemon.commissioning_status.startswith("version 1: "), \
+        good.daemon.commissioning_status

@@ -79,7 +79,7 @@ def test_commission_measures_the_breakaway_within_20_percent_both_ways(commissio
 
 def test_after_commissioning_the_paper_scenario_balances(commissioned, rig_factory, tmp_path):
     shutil.copytree(commissioned[0], tmp_path / "state", symlinks=True)
-    rig = rig_factory(sim=WRONG, commissioning={"required": True})
+    rig = rig_factory(rig={"name": "sim-wrong"}, sim=WRONG, commissioning={"required": True})
     assert "version 1" in rig.daemon.commissioning_status
     reply = rig.request("arm")
     assert reply["ok"], reply
@@ -104,7 +104,8 @@ def test_without_commissioning_arm_is_refused_saying_what_to_run(rig_factory):
 def test_a_record_of_another_drive_is_not_taken(commissioned, channel, tmp_path):
     """The same model with another serial number: the record is not this rig's."""
     shutil.copytree(commissioned[0], tmp_path / "state", symlinks=True)
-    cfg = sim_config(channel, sim=WRONG, commissioning={"required": True})
+    cfg = sim_config(channel, rig={"name": "sim-wrong"}, sim=WRONG,
+                     commissioning={"required": True})
     sim = Simulator(cfg, can.Bus(interface="rtctl_local", channel=channel), lockstep=True)
     sim.drive.od_node.object_dictionary[0x1018][4].default = 0x2A
     sim.start()
