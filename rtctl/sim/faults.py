@@ -24,7 +24,8 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
-from rtctl.config import ConfigError
+from rtctl.config import MAX_CONFIG_BYTES, ConfigError
+from rtctl.files import read_bounded
 
 NODES = ("encoder", "drive")
 PARAMETERS = ("cart_mass_kg", "stick_mass_kg", "stick_half_length_m", "deadzone_Nm",
@@ -103,10 +104,12 @@ def make_step(at_s: Any, fault: Any, params: dict[str, Any], where: str) -> Step
 
 
 def load_scenario(path: str | Path) -> list[Step]:
+    raw = read_bounded(path, MAX_CONFIG_BYTES, "a scenario",
+                       lambda why: ConfigError(f"{path}: scenario: {why}"))
     try:
-        data = tomllib.loads(Path(path).read_text())
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read scenario: {exc.strerror}") from None
+        data = tomllib.loads(raw.decode())
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: a scenario is UTF-8 TOML text") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     unknown = sorted(set(data) - {"step"})

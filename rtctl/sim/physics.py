@@ -7,13 +7,14 @@ periods in lockstep, or to the wall clock in real time; nothing here reads a clo
 from __future__ import annotations
 
 import csv
+import io
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from rtctl.config import ConfigError, PlantParams, PlatformMotion
+from rtctl.config import MAX_PLATFORM_PROFILE_BYTES, ConfigError, PlantParams, PlatformMotion
 from rtctl.design.plant import (
     STICK_MPS,
     Derivative,
@@ -21,6 +22,7 @@ from rtctl.design.plant import (
     force_per_torque,
     rk4_step,
 )
+from rtctl.files import read_bounded
 
 FALLEN_RAD = math.pi / 2  # the stick lies on the cart
 # Met faster than this, an end stop is a crash; slower (homing), the cart just stops there.
@@ -56,13 +58,15 @@ class CsvProfile(PlatformProfile):
     """Any recorded motion: rows of t_s, x_p_m, z_p_m, differentiated twice."""
 
     def __init__(self, path: str | Path, scale: float = 1.0) -> None:
+        raw = read_bounded(path, MAX_PLATFORM_PROFILE_BYTES, "a platform profile",
+                           lambda why: ConfigError(f"{path}: platform profile: {why}"))
         try:
-            with open(path, newline="") as f:
-                rows = [r for r in csv.reader(f) if r and not r[0].lstrip().startswith("#")]
+            rows = [r for r in csv.reader(io.StringIO(raw.decode(), newline=""))
+                    if r and not r[0].lstrip().startswith("#")]
             if rows and not _is_float(rows[0][0]):
                 rows = rows[1:]  # header
             data = np.array([[float(v) for v in r[:3]] for r in rows])
-        except (OSError, ValueError, IndexError) as exc:
+        except (ValueError, IndexError) as exc:  # UnicodeDecodeError among them
             raise ConfigError(f"{path}: platform profile must be CSV rows t_s,x_p_m,z_p_m: "
                               f"{exc}") from None
         if data.ndim != 2 or len(data) < 3 or np.any(np.diff(data[:, 0]) <= 0):

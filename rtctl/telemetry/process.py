@@ -30,7 +30,8 @@ from typing import Any
 import numpy as np
 
 from rtctl import __version__
-from rtctl.config import RigConfig, load_config
+from rtctl.config import MAX_ZENOH_CONFIG_BYTES, ConfigError, RigConfig, load_config
+from rtctl.files import read_bounded
 from rtctl.journal import setup_logging
 from rtctl.runtime.realtime import ordinary
 from rtctl.telemetry import foxglove, keyspace, schema
@@ -354,7 +355,9 @@ def main(argv: list[str] | None = None) -> int:
     zenoh_text = None
     if args.zenoh_config is not None:
         text = str(args.zenoh_config)
-        zenoh_text = text if text.lstrip().startswith("{") else Path(text).read_text()
+        zenoh_text = text if text.lstrip().startswith("{") else read_bounded(
+            text, MAX_ZENOH_CONFIG_BYTES, "a Zenoh config",
+            lambda why: ConfigError(f"{text}: Zenoh config: {why}")).decode(errors="replace")
     tele = Telemetry(ring, args.rig, zenoh_text, args.record_dir, args.gains_dir,
                      args.state_batch, args.status_hz / args.slowdown,
                      int(args.rotate_mb * 2**20),

@@ -107,3 +107,16 @@ def test_a_recording_over_its_cap_is_refused_before_it_is_read(tmp_path, command
     r, _ = rtctl(*command, str(path), cwd=tmp_path)
     assert r.returncode == ExitStatus.BAD_INPUT, (r.returncode, r.stdout, r.stderr)
     assert f"rtctl: {path}: {says} a recording" in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_fault_scenario_is_bounded(tmp_path, kind):
+    """`rtctl sim --scenario` read the file blindly: a FIFO blocked the simulator before it
+    joined the bus. Now it is one line naming the scenario, exit 3."""
+    scenario = tmp_path / "faults.toml"
+    says = make(scenario, kind, MAX_CONFIG_BYTES)
+    r, took = rtctl("sim", "--interface", "rtctl_local", "--channel", f"bounded-{os.getpid()}",
+                    "--scenario", str(scenario), cwd=tmp_path)
+    assert r.returncode == ExitStatus.BAD_INPUT, r.stderr
+    assert f"{scenario}: scenario: {says}" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and took < TIMEOUT_S
