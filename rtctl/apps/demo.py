@@ -171,7 +171,10 @@ def balance(seconds: float, gains: Path | None, lockstep: bool = True, quiet: bo
         if excite is not None:
             loop.submit(CommandName.START_EXCITATION, timeout=10,
                         excitation=daemon.excitation(excite))
-        runner = threading.Thread(target=daemon.run, args=(stop, cycles + 400), daemon=True)
+        # The process is the demo's alone: on the clock every thread goes SCHED_FIFO (as under
+        # `rtctl run`), so no thread holding the GIL waits behind another process.
+        runner = threading.Thread(target=daemon.run, args=(stop, cycles + 400, True),
+                                  daemon=True)
         runner.start()
         say("arm: " + arm.wait(10).get("message", "refused"))
         tty = sys.stdout.isatty()

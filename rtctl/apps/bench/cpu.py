@@ -117,7 +117,7 @@ def measure(mode: str, seconds: float) -> dict[str, Any]:
 
         def run() -> None:
             c0 = time.thread_time()
-            daemon.run(stop, cycles)
+            daemon.run(stop, cycles, whole_process=True)  # as `rtctl run` and the demo
             loop_cpu.append(time.thread_time() - c0)
 
         runner = threading.Thread(target=run, name="rtctl-loop", daemon=True)

@@ -1,0 +1,89 @@
+"""`rtctl sim` and `rtctl run` as two processes on the host-local bus, as the README shows
+them: on the host's clock, the paper's scenario with the observer gains.
+
+Slowed 4x: at 1x this host's own wake-up latency (cyclictest p99 0.7 ms while the suite
+runs) makes late cycles an OVERRUN; what is tested here is the two processes' bus."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from rtctl.runtime import control
+from rtctl.sim.localbus import INTERFACE
+
+from ..conftest import ROOT
+
+pytestmark = pytest.mark.slow
+
+BALANCE_S = 10.0  # of plant time, after the arm
+SLOWDOWN = 4.0
+START_S = 60.0  # two Python start-ups, the daemon's checks, on a loaded 2-core host
+
+
+def test_on_the_host_clock_rtctl_sim_and_rtctl_run_as_two_processes_balance_slowed_4x(
+        tmp_path, host_clock):
+    channel = f"two-{os.getpid()}"
+    config = tmp_path / "local.toml"
+    config.write_text(f'[rig]\nname = "sim"\n[bus]\ninterface = "{INTERFACE}"\n'
+                      f'channel = "{channel}"\n[commissioning]\nrequired = false\n'
+                      "[telemetry]\nenabled = false\n")
+    env = {**os.environ, "RTCTL_CAN_DIR": str(tmp_path / "can")}
+    logs = {name: open(tmp_path / f"{name}.log", "w") for name in ("sim", "daemon")}  # noqa: SIM115
+    sim = subprocess.Popen([sys.executable, "-m", "rtctl", "sim", "--interface", INTERFACE,
+                            "--channel", channel, "--slowdown", str(SLOWDOWN)], cwd=ROOT,
+                           env=env, stdout=logs["sim"], stderr=subprocess.STDOUT)
+    daemon = None
+    sock = tmp_path / "c.sock"
+    try:
+        end = time.monotonic() + START_S
+        while not any((tmp_path / "can" / channel).glob(f"{sim.pid}-*")):
+            assert sim.poll() is None and time.monotonic() < end, (
+                f"rtctl sim did not join the channel: {(tmp_path / 'sim.log').read_text()}")
+            time.sleep(0.05)
+        daemon = subprocess.Popen(
+            [sys.executable, "-m", "rtctl", "run", "--config", str(config), "--gains",
+             str(ROOT / "configs/gains/paper-observer.json"), "--arm", "--slowdown",
+             str(SLOWDOWN), "--state-dir", str(tmp_path / "state"), "--socket", str(sock)],
+            cwd=ROOT, env=env,
+            stdout=logs["daemon"], stderr=subprocess.STDOUT)
+        status: dict = {}
+        running_at = None
+        while True:
+            assert daemon.poll() is None, (tmp_path / "daemon.log").read_text()[-3000:]
+            assert time.monotonic() < end + SLOWDOWN * BALANCE_S + 30, (
+                f"no balance in time: {status}")
+            if sock.exists():
+                try:
+                    status = control.call(sock, {"cmd": "status"}, timeout=5)
+                except (OSError, control.ControlError):
+                    status = {}
+            if status.get("mode") == "RUNNING" and running_at is None:
+                running_at = status["cycle"]
+            if status.get("mode") == "FAULT":
+                break
+            if running_at is not None and status["cycle"] - running_at >= BALANCE_S * 1000:
+                break
+            time.sleep(0.2)
+        loop = status.get("loop", {})
+        assert status.get("mode") == "RUNNING", (
+            f"{status.get('mode')} ({status.get('cause')}: {status.get('cause_text')}) after "
+            f"{status.get('cycle')} cycles; loop {loop}; host: {host_clock.figures()}")
+    finally:
+        for proc in (daemon, sim):
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+        for f in logs.values():
+            f.close()
+    assert daemon.returncode == 0, (tmp_path / "daemon.log").read_text()[-2000:]
+    left = tmp_path / "can" / channel
+    assert not left.exists() or not any(left.iterdir()), list(left.iterdir())  # both shut down
