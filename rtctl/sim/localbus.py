@@ -300,8 +300,12 @@ class LocalBus(can.BusABC):
                     continue
                 except OSError:
                     packet = b""
-                if not packet:
-                    self._drop(next(p for p in self._peers if p.sock is sock))
+                if not packet:  # the peer is gone (or was dropped by a send meanwhile)
+                    peer = next((p for p in self._peers if p.sock is sock), None)
+                    if peer is not None:
+                        self._drop(peer)
+                    elif sock in self._ready:
+                        self._ready.remove(sock)
                     continue
                 if packet[0] == KIND_FRAME and len(packet) >= FRAME.size:
                     _, stamp, can_id, flags = FRAME.unpack_from(packet)
@@ -315,7 +319,7 @@ class LocalBus(can.BusABC):
                 if packet[0] == KIND_HELLO:
                     peer = next((p for p in self._peers if p.sock is sock), None)
                     if peer is not None:
-                        with contextlib.suppress(struct.error, UnicodeError):
+                        with contextlib.suppress(struct.error):  # a malformed hello
                             self._hello(peer, packet[1:])
             left = None if deadline is None else deadline - time.monotonic()
             if left is not None and left < 0:

@@ -161,3 +161,26 @@ def test_a_channel_name_is_a_plain_name():
     for bad in ("", "a/b", "..", "."):
         with pytest.raises(ValueError, match="plain name"):
             bus_dir(bad)
+
+
+def test_malformed_packets_from_a_peer_are_ignored_and_its_next_frame_read(channel):
+    import socket
+    import struct
+
+    from rtctl.sim.localbus import FRAME, KIND_FRAME, KIND_HELLO
+    bus = LocalBus(channel)
+    raw = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    try:
+        raw.connect(bus.path)
+        for junk in (b"\xff", b"\x00", bytes([KIND_FRAME]) + b"\x01\x02",
+                     bytes([KIND_HELLO]) + struct.pack("<i", 2**31 - 1),
+                     bytes([KIND_HELLO]) + b"\x01"):
+            raw.send(junk)
+        raw.send(FRAME.pack(KIND_FRAME, 1.5, 0x181, 0) + b"\x01\x02")
+        got = bus.recv(timeout=2.0)
+        assert got is not None and got.arbitration_id == 0x181 and got.timestamp == 1.5
+        raw.close()  # a peer that goes away: dropped, nothing raised
+        assert bus.recv(timeout=0.1) is None
+    finally:
+        raw.close()
+        bus.shutdown()
