@@ -27,8 +27,9 @@ from rtctl.files import read_bounded
 FALLEN_RAD = math.pi / 2  # the stick lies on the cart
 # Met faster than this, an end stop is a crash; slower (homing), the cart just stops there.
 END_STOP_CRASH_MPS = 0.1
-# The longest RK4 step away from events: 3e-13 m from 64 substeps (tests/unit/test_physics.py
-# holds it within 1e-10 m); a step that meets an event takes [sim] rk4_substeps.
+# The RK4 step away from events: 3e-13 m from 64 substeps (tests/unit/test_physics.py holds
+# it within 1e-10 m), at most 1.5x longer on the clock; a step that meets an event takes
+# [sim] rk4_substeps.
 COARSE_STEP_S = 1e-3
 State = tuple[float, float, float, float]
 
@@ -136,7 +137,7 @@ class Physics:
     x: np.ndarray
     t_s: float = 0.0
     substeps: int = 10  # per step that meets an event
-    max_step_s: float = COARSE_STEP_S  # the longest step elsewhere
+    step_s: float = COARSE_STEP_S  # the step elsewhere (dt in round(dt / step_s) steps)
     # Coulomb friction at the motor (N*m), which a breakaway torque must overcome.
     friction_Nm: float = 0.0
     crashed: bool = False  # the cart hit an end stop
@@ -157,15 +158,16 @@ class Physics:
 
     def step(self, dt_s: float, tau_Nm: float) -> None:
         """Advance by dt_s with the drive's torque held at tau_Nm (through the band): RK4
-        steps of at most `max_step_s`, each taken again in `substeps` where it meets an
-        end stop, friction's sticking or a fall (`_eventful`)."""
+        steps of about `step_s` (a real-time SYNC's 1.02 ms is one step, not two), each
+        taken again in `substeps` where it meets an end stop, friction's sticking or a fall
+        (`_eventful`)."""
         self._tau, self._friction = self.band(tau_Nm), self.friction_N
         of = self._dynamics_of
         if of is None or of[0] is not self.plant or of[1] != self._friction:
             self._dynamics = cart_stick_dynamics(self.plant, self._friction)
             self._dynamics_of = (self.plant, self._friction)
         self._accel_t = math.nan  # the profile may have changed since the last step
-        n = max(1, math.ceil(dt_s / self.max_step_s - 1e-9))
+        n = max(1, round(dt_s / self.step_s))
         h = dt_s / n
         x, t = tuple(self.x.tolist()), self.t_s
         for _ in range(n):

@@ -184,7 +184,7 @@ def test_one_rk4_step_per_period_away_from_events_is_within_1e_10_of_64_substeps
     fast = Physics(cfg.plant, profile, ActuatorBand("deadzone", cfg.plant.deadzone_Nm),
                    x0.copy(), substeps=4)
     ref = Physics(cfg.plant, profile, ActuatorBand("deadzone", cfg.plant.deadzone_Nm),
-                  x0.copy(), substeps=1, max_step_s=COARSE_STEP_S / 64)
+                  x0.copy(), substeps=1, step_s=COARSE_STEP_S / 64)
     worst = np.zeros(4)
     for _ in range(5000):  # 5 s
         fast.step(1e-3, float(K @ fast.x))  # each its own loop: the stick is unstable
