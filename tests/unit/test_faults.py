@@ -70,5 +70,5 @@ def test_bad_scenario_file_is_named(tmp_path):
     path.write_text("[steps]\n")
     with pytest.raises(ConfigError, match="only \\[\\[step\\]\\] tables"):
         load_scenario(path)
-    with pytest.raises(ConfigError, match="cannot read scenario"):
+    with pytest.raises(ConfigError, match="scenario: cannot read"):
         load_scenario(tmp_path / "missing.toml")
