@@ -7,6 +7,15 @@ from collections.abc import Callable
 from typing import Any
 
 
+def _loop_figures(status: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+    """The status's loop counters; a status without them (the daemon gone, or its answer an
+    error) ends the wait with what the status said, not a KeyError."""
+    s = status()
+    if not s.get("ok") or "loop" not in s:
+        raise AssertionError(f"waiting for a steady loop, the daemon's status was not one: {s!r}")
+    return s["loop"]
+
+
 def wait_for_steady_loop(status: Callable[[], dict[str, Any]], window_s: float = 5.0,
                          late_fraction: float = 0.02, first_s: float = 15.0,
                          limit_s: float = 180.0) -> None:
@@ -17,11 +26,11 @@ def wait_for_steady_loop(status: Callable[[], dict[str, Any]], window_s: float =
     windows' figures."""
     end = time.monotonic() + limit_s
     time.sleep(first_s)
-    before = status()["loop"]
+    before = _loop_figures(status)
     windows = []
     while time.monotonic() < end:
         time.sleep(window_s)
-        now = status()["loop"]
+        now = _loop_figures(status)
         cycles = now["cycles"] - before["cycles"]
         off = sum(now[k] - before[k] for k in ("late", "drive_tpdo_missing",
                                                "encoder_tpdo_missing"))

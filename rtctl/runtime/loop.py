@@ -48,6 +48,9 @@ from rtctl_drivers.rig import CanRig, Reading
 
 LOCKSTEP_READ_TIMEOUT_S = 0.5
 STATS_WINDOW = 1 << 16
+# The watchdog is fed by a loop that has met this many deadlines in a row (10 ms at 1 kHz):
+# a loop starved of the CPU meets one now and then, and that is no sign of health.
+WATCHDOG_ON_TIME_CYCLES = 10
 
 
 @dataclass
@@ -163,9 +166,13 @@ class ControlLoop:
         self.on_mode_change: Callable[[Mode, Mode, Cause], None] | None = None
         # The systemd watchdog: called every `watchdog_every` cycles while the loop meets
         # its deadlines (no overrun streak), from the loop itself, so a stuck loop is silent.
+        # A ping falling due in a late cycle goes out once the loop is back on time, not a
+        # whole interval later (two such misses in a row would be a kill by WatchdogSec).
         self.watchdog: Callable[[ControlLoop], None] | None = None
         self.watchdog_every = 0
+        self._since_ping = 0
         self._late_streak = 0
+        self._on_time_streak = 0
         self._skipped_now = False
 
     @property
@@ -215,8 +222,12 @@ class ControlLoop:
         t_sent = time.monotonic()
         self._record(k, wake_error, t_sync, t_read, t_update, t_sent, r, torque_cmd, cw)
         self._take_commands()
-        if self.watchdog is not None and k % self.watchdog_every == 0 and not self._late_streak:
-            self.watchdog(self)
+        if self.watchdog is not None:
+            self._since_ping += 1
+            if (self._since_ping >= self.watchdog_every
+                    and self._on_time_streak >= WATCHDOG_ON_TIME_CYCLES):
+                self._since_ping = 0
+                self.watchdog(self)
         self.k = k + 1
 
     def _plant_time(self, t_monotonic: float) -> float:
@@ -303,8 +314,10 @@ class ControlLoop:
             st.late += 1
             flags |= FLAG_LATE
             self._late_streak += 1
+            self._on_time_streak = 0
         else:
             self._late_streak = 0
+            self._on_time_streak += 1
         s = self.slots
         if torque_cmd != s.u and self.sup.mode == Mode.RUNNING:
             flags |= FLAG_SATURATED

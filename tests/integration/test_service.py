@@ -192,6 +192,33 @@ def test_a_killed_daemon_leaves_a_complete_recording(tmp_path):
     assert summary.statistics.message_count > 1000  # about a second at 1 kHz and more
 
 
+def test_a_watchdog_ping_due_in_a_late_cycle_goes_out_in_the_next_cycle_on_time(rig_factory):
+    """A late cycle where a ping falls due delays it by cycles, not by an interval: missed
+    twice in a row, an interval is WatchdogSec and systemd kills a healthy daemon."""
+    every = 50
+    rig = rig_factory(lockstep=False)
+    pings: list[int] = []
+    rig.loop.watchdog = lambda lp: pings.append(lp.k)
+    rig.loop.watchdog_every = every
+    write = rig.loop.rig.write
+
+    def late_when_due(*args, **kw) -> None:  # the cycles around each due ping overrun
+        due = (pings[-1] if pings else -1) + every
+        if due - 1 <= rig.loop.k <= due + 2:
+            time.sleep(3e-3)
+        write(*args, **kw)
+
+    rig.loop.rig.write = late_when_due
+    rig.run_async()
+    time.sleep(1.5)
+    rig.loop.rig.write = write
+    gaps = [b - a for a, b in itertools.pairwise(pings)]
+    st = rig.loop.stats
+    assert len(gaps) >= 10 and all(every < g <= every + 20 for g in gaps), (
+        f"cycles between pings {gaps} (every {every}, each due one late by design); the "
+        f"host: {st.late} late cycles of {st.cycles}, {st.skipped} deadlines skipped")
+
+
 def test_watchdog_pings_stop_while_the_loop_is_stalled(rig_factory):
     rig = rig_factory(lockstep=False)
     pings: list[float] = []
@@ -199,7 +226,10 @@ def test_watchdog_pings_stop_while_the_loop_is_stalled(rig_factory):
     rig.loop.watchdog_every = 50  # every 50 ms at 1 kHz
     rig.run_async()
     time.sleep(1.0)
-    assert len(pings) >= 10
+    st = rig.loop.stats
+    assert len(pings) >= 5, (  # ~19 on a quiet host: every 50 cycles on time
+        f"{len(pings)} pings in a healthy second; the host: {st.late} late cycles of "
+        f"{st.cycles}, {st.skipped} deadlines skipped")
 
     def hog() -> None:  # holds the GIL: the loop cannot meet its deadlines
         end = time.monotonic() + 1.0

@@ -161,6 +161,11 @@ def service():
         out["journal"] = journal("rtctl.service")
         out["sim_journal"] = journal("rtctl-sim.service")
         out["drive_stopped"] = drive_word()
+    except AssertionError as exc:  # the journals in the error itself: CI shows its end
+        raise AssertionError(f"{exc}\n--- rtctl.service ---\n{journal('rtctl.service')[-3000:]}"
+                             f"\n--- rtctl-sim.service ---\n"
+                             f"{journal('rtctl-sim.service')[-1500:]}") from None
+    else:
         yield out
     finally:
         sh("systemctl", "stop", "rtctl.service", "rtctl-sim.service", check=False)
