@@ -29,7 +29,6 @@ ERR_REG_GENERIC, ERR_REG_CURRENT, ERR_REG_COMMUNICATION = 0x01, 0x02, 0x10
 
 
 class SimDrive(SimNode):
-    LIVE = frozenset((0x6041, 0x6064, 0x6077, 0x6061, 0x6071))
     def __init__(self, network: canopen.Network, node_id: int, master_id: int,
                  clock: Callable[[], float], position_counts: Callable[[], int]) -> None:
         super().__init__(network, node_id, "cia402_drive.eds", master_id, clock, "drive")
@@ -71,18 +70,12 @@ class SimDrive(SimNode):
                 sw |= SW_INTERNAL_LIMIT
         return sw
 
-    def live_value(self, index: int, sub: int) -> int | None:
-        if index == 0x6041:
-            return self.statusword()
-        if index == 0x6064:
-            return self.position_counts()
-        if index == 0x6077:
-            return round(self.torque_Nm() * 1000.0 / self.rated_Nm())
-        if index == 0x6061:
-            return self.get(0x6060)
-        if index == 0x6071:
-            return self._target_pm
-        return None
+    def live_objects(self) -> dict[int, Callable[[int], int]]:
+        return {0x6041: lambda _sub: self.statusword(),
+                0x6064: lambda _sub: self.position_counts(),
+                0x6077: lambda _sub: round(self.torque_Nm() * 1000.0 / self.rated_Nm()),
+                0x6061: lambda _sub: self.get(0x6060),
+                0x6071: lambda _sub: self._target_pm}
 
     def _set_power(self, state: PowerState, why: str) -> None:
         if state != self.power:

@@ -10,14 +10,12 @@ from rtctl.sim.node import SimNode
 
 
 class SimEncoder(SimNode):
-    LIVE = frozenset((0x6004,))
     def __init__(self, network: canopen.Network, node_id: int, master_id: int,
                  clock: Callable[[], float], position_counts: Callable[[int], int]) -> None:
         super().__init__(network, node_id, "cia406_encoder.eds", master_id, clock, "encoder")
         # Called with the device's own resolution 0x6001, so a master that changes it sees it.
         self.position_counts = position_counts
 
-    def live_value(self, index: int, sub: int) -> int | None:
-        if index == 0x6004:
-            return (self.position_counts(self.get(0x6001)) + self.get(0x6003)) % (1 << 32)
-        return None
+    def live_objects(self) -> dict[int, Callable[[int], int]]:
+        return {0x6004: lambda _sub: (self.position_counts(self.get(0x6001)) + self.get(0x6003))
+                % (1 << 32)}

@@ -76,16 +76,19 @@ class SimNode:
         self._vars: dict[tuple[int, int], object] = {}
         self._maps: dict[int, list[tuple[int, int]]] = {}
         self._layouts: dict[int, tuple[struct.Struct, list[tuple[int, int]]]] = {}
+        self._live = self.live_objects()
 
     # -- object dictionary ---------------------------------------------------------------
-    LIVE: frozenset[int] = frozenset()  # the indices `live_value` computes
+    def live_objects(self) -> dict[int, Callable[[int], int]]:
+        """The objects the device computes (statusword, positions) by index, each called
+        with the subindex; every other object reads what is stored."""
+        return {}
 
     def get(self, index: int, sub: int = 0) -> int:
         """Read an object as the device itself does (no SDO, so no NMT-state check)."""
-        if index in self.LIVE:
-            live = self.live_value(index, sub)
-            if live is not None:
-                return live
+        live = self._live.get(index)
+        if live is not None:
+            return live(sub)
         key = (index, sub)
         value = self._values.get(key)
         if value is None:
@@ -119,14 +122,11 @@ class SimNode:
             self._vars[key] = var
         return var
 
-    def live_value(self, index: int, sub: int) -> int | None:
-        """Values the device computes (statusword, positions); None: the stored value."""
-        return None
-
     def _on_sdo_read(self, index: int, subindex: int, od) -> int | None:
         if self.state == STATE_STOPPED:
             raise SdoAbortedError(0x08000022)  # SDO is not served in STOPPED
-        return self.live_value(index, subindex)
+        live = self._live.get(index)
+        return None if live is None else live(subindex)
 
     def _on_sdo_write(self, index: int, subindex: int, od, data: bytes) -> None:
         if self.state == STATE_STOPPED:
