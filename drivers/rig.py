@@ -40,6 +40,7 @@ class Reading:
     `got_encoder` say whether this cycle brought one (otherwise the fields hold the last)."""
 
     __slots__ = (
+        "cart_due_t",
         "cart_m",
         "cart_t",
         "discarded",
@@ -48,6 +49,7 @@ class Reading:
         "got_drive",
         "got_encoder",
         "statusword",
+        "stick_due_t",
         "stick_rad",
         "stick_t",
         "t_last",
@@ -59,6 +61,7 @@ class Reading:
         self.statusword = 0
         self.cart_m = self.stick_rad = self.torque_actual_Nm = 0.0
         self.cart_t = self.stick_t = 0.0  # plant time (s) of the SYNC each reply answers
+        self.cart_due_t = self.stick_due_t = 0.0  # and of its slot on the schedule
         # This cycle's: a reply used after its SYNC's cycle; replies never used.
         self.drive_crossed = self.encoder_crossed = False
         self.discarded = 0
@@ -93,11 +96,11 @@ class CanRig:
         self.sync_pending = False  # broadcast manager: the next SYNC came during a read
 
     # -- SYNC ------------------------------------------------------------------------------
-    def sync(self, plant_s: float) -> None:
-        """Send the cycle's SYNC, logged at `plant_s`. Frames carry wall-clock stamps
-        (python-can: time.time(); SocketCAN: the kernel's receive time), and replies are
-        paired with SYNCs by them."""
-        self.syncs.sent(time.time(), plant_s)
+    def sync(self, plant_s: float, due_s: float) -> None:
+        """Send the cycle's SYNC, logged at `plant_s` in the slot due at `due_s` (plant s).
+        Frames carry wall-clock stamps (python-can: time.time(); SocketCAN: the kernel's
+        receive time), and replies are paired with SYNCs by them."""
+        self.syncs.sent(time.time(), plant_s, due_s)
         self.bus.send(self._sync)
 
     def wait_for_sync(self, limit_s: float) -> None:
@@ -165,9 +168,10 @@ class CanRig:
         if r.got_drive:
             sw, pos, torque = cia402.TPDO.unpack_from(drive_data)
             r.statusword, r.cart_t = sw, self.syncs.plant_time(drive)
+            r.cart_due_t = self.syncs.due_time(drive)
             r.cart_m, r.torque_actual_Nm = self.units.cart_m(pos), self.units.torque_Nm(torque)
         if r.got_encoder:
-            r.stick_t = self.syncs.plant_time(encoder)
+            r.stick_t, r.stick_due_t = self.syncs.plant_time(encoder), self.syncs.due_time(encoder)
             r.stick_rad = self.units.stick_rad(cia406.TPDO.unpack_from(encoder_data)[0])
         return r
 

@@ -24,17 +24,22 @@ NONE = -1  # no SYNC: the reply answers none the loop still has (discarded)
 class SyncLog:
     """The last `size` SYNCs sent (or, with the broadcast manager, seen), numbered from 0."""
 
-    __slots__ = ("_plant", "_wall", "count", "size")
+    __slots__ = ("_due", "_plant", "_wall", "count", "size")
 
     def __init__(self, size: int) -> None:
         self.size = size
         self.count = 0
         self._wall = [0.0] * size
         self._plant = [0.0] * size
+        self._due = [0.0] * size
 
-    def sent(self, wall_s: float, plant_s: float) -> None:
+    def sent(self, wall_s: float, plant_s: float, due_s: float | None = None) -> None:
+        """A SYNC sent (or seen) at `wall_s`, sampled at plant time `plant_s`, in the
+        schedule's slot due at `due_s` (a late cycle's SYNC is sampled after its slot;
+        default: on time)."""
         i = self.count % self.size
         self._wall[i], self._plant[i] = wall_s, plant_s
+        self._due[i] = plant_s if due_s is None else due_s
         self.count += 1
 
     @property
@@ -44,6 +49,11 @@ class SyncLog:
     def plant_time(self, index: int) -> float:
         """The plant time (s) of SYNC `index`: the sample time of the replies to it."""
         return self._plant[index % self.size]
+
+    def due_time(self, index: int) -> float:
+        """The plant time (s) SYNC `index` was due on the schedule (a whole number of
+        periods from any other's, however late it went out)."""
+        return self._due[index % self.size]
 
     def newest_before(self, stamp_s: float) -> int:
         """The newest SYNC sent at or before a frame's stamp, NONE if none still logged."""

@@ -54,6 +54,28 @@ def _positive(unit: str, zero_ok: bool = False):
     return parse
 
 
+def _timing_fault(kind: str):
+    """`AT_S:N` for the demo's --master-stall (N periods) or --late-cycle (N: a fraction)."""
+    form = ("AT_S:PERIODS (plant s, then whole SYNC periods >= 1)" if kind == "stall"
+            else "AT_S:FRACTION (plant s, then a fraction of a period in (0, 1))")
+
+    def parse(text: str):
+        from rtctl.lockstep import LateCycle, MasterStall
+
+        at, _, n = text.partition(":")
+        try:
+            at_s, value = float(at), (int(n) if kind == "stall" else float(n))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {form}, got {text!r}") from None
+        if not math.isfinite(at_s) or at_s < 0:
+            raise argparse.ArgumentTypeError(f"AT_S must be a plant time >= 0 s, got {at!r}")
+        try:
+            return MasterStall(at_s, value) if kind == "stall" else LateCycle(at_s, value)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"{exc} (in {text!r})") from None
+    return parse
+
+
 def _install_timeout(text: str) -> float:
     """--timeout-s: > 0 and no further ahead than the daemon takes a deadline."""
     from rtctl.runtime.control import MAX_DEADLINE_S
@@ -346,8 +368,13 @@ def cmd_commission(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from rtctl.apps.demo import run_demo
 
+    timing = [*args.master_stall, *args.late_cycle]
+    if timing and args.realtime:
+        print("rtctl demo: --master-stall and --late-cycle replay the master's timing in "
+              "lockstep; on the clock the host makes its own", file=sys.stderr)
+        return ExitStatus.USAGE
     return run_demo(args.seconds, args.gains, args.realtime, quiet=args.quiet,
-                    encoder_noise_counts=args.encoder_noise_counts)
+                    encoder_noise_counts=args.encoder_noise_counts, timing=timing)
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -518,8 +545,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="F wall seconds per plant second, with `rtctl sim --slowdown F`: for "
                         "slow VMs (default: [loop] slowdown, 1)")
     r.add_argument("--embedded-sim", action="store_true",
-                   help="run the simulated rig in this process on a virtual bus (no rig, no "
-                        "vcan): for trying the daemon and for tests")
+                   help="run the simulated rig in this process on the host-local bus "
+                        "(rtctl_local; no rig, no vcan): for trying the daemon and for tests")
     r.set_defaults(func=cmd_run)
 
     co = sub.add_parser(
@@ -645,15 +672,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser(
         "demo", help="the simulated rig and the daemon in one process: the paper's scenario",
-        description="Runs the simulator and the daemon on python-can's virtual bus, arms, "
-                    "balances from the paper's x0 under the paper's platform motion, prints a "
-                    "live status line and a summary; exit status 0 only if it balanced without "
-                    "a fault, a fall or an end-stop hit. By default in lockstep (the simulator "
-                    "advances one period per SYNC): deterministic, and faster than real time. "
-                    "--realtime runs the 1 kHz loop on the clock; simulator and daemon then "
-                    "share one interpreter, and on a busy machine the supervisor may rightly "
-                    "stop the run for late or missing frames (the HIL suite runs them as "
-                    "separate processes).",
+        description="Runs the simulator and the daemon on the host-local CAN bus "
+                    "(rtctl_local), arms, balances from the paper's x0 under the paper's "
+                    "platform motion, prints a live status line and a summary; exit status 0 "
+                    "only if it balanced without a fault, a fall or an end-stop hit. By "
+                    "default in lockstep (the simulator advances one period per SYNC): "
+                    "deterministic, and faster than real time. --realtime runs the 1 kHz loop "
+                    "on the clock; simulator and daemon then share one interpreter, and on a "
+                    "busy machine the supervisor may rightly stop the run for late or missing "
+                    "frames (the HIL suite runs them as separate processes).",
     )
     d.add_argument("--seconds", type=float, default=20.0, help="plant time to run (default 20)")
     d.add_argument("--gains", type=Path, metavar="K.json",
@@ -666,6 +693,15 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--realtime", action="store_true",
                    help="the loop on the wall clock at the configured rate, not lockstep")
     d.add_argument("--quiet", action="store_true", help="no live status line")
+    d.add_argument("--master-stall", type=_timing_fault("stall"), action="append", default=[],
+                   metavar="AT_S:PERIODS",
+                   help="lockstep only, repeatable: the loop misses PERIODS SYNC periods from "
+                        "plant time AT_S s (a stalled process), the plant running on with the "
+                        "torque held, e.g. 2.0:3")
+    d.add_argument("--late-cycle", type=_timing_fault("late"), action="append", default=[],
+                   metavar="AT_S:FRACTION",
+                   help="lockstep only, repeatable: the SYNC due at AT_S s goes out FRACTION "
+                        "(0..1) of a period late, e.g. 2.0:0.6")
     d.set_defaults(func=cmd_demo)
 
     m = sub.add_parser(

@@ -120,7 +120,7 @@ class Bench:
             if delay > 0:
                 time.sleep(delay)
         t_sync = time.monotonic()
-        self.rig.sync(self.k * self.period_s)
+        self.rig.sync(self.k * self.period_s, self.k * self.period_s)  # plant time, its slot
         r = self.rig.read(t_sync, self.budget_s, self.lockstep)
         self._missing = 0 if r.got_drive and r.got_encoder else self._missing + 1
         if self._missing > MISSING_LIMIT:

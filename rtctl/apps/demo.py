@@ -14,6 +14,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +22,7 @@ import numpy as np
 
 from rtctl.config import configs_dir, load_config
 from rtctl.errors import ExitStatus
+from rtctl.lockstep import LockstepSchedule, TimingFault
 from rtctl.runtime.commands import CommandName
 from rtctl.runtime.daemon import Daemon
 from rtctl.runtime.loop import ControlLoop, stats_line
@@ -118,11 +120,11 @@ def summarize(sim: Simulator, loop: ControlLoop, daemon_events: list[str],
 
 
 def run_demo(seconds: float, gains: Path | None, realtime: bool, quiet: bool = False,
-             encoder_noise_counts: float = 0.0) -> int:
+             encoder_noise_counts: float = 0.0, timing: Iterable[TimingFault] = ()) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     logging.getLogger("canopen").setLevel(logging.ERROR)
     summary = balance(seconds, gains, lockstep=not realtime, quiet=quiet,
-                      encoder_noise_counts=encoder_noise_counts)
+                      encoder_noise_counts=encoder_noise_counts, timing=timing)
     ok = summary.balanced and summary.seconds >= 0.95 * seconds
     return ExitStatus.OK if ok else ExitStatus.FAILED
 
@@ -130,11 +132,13 @@ def run_demo(seconds: float, gains: Path | None, realtime: bool, quiet: bool = F
 def balance(seconds: float, gains: Path | None, lockstep: bool = True, quiet: bool = False,
             encoder_noise_counts: float = 0.0, record: bool = True,
             silent: bool = False, config: Path = SIM_CONFIG, record_dir: Path | None = None,
-            excite: dict | None = None, sim_changes: dict | None = None) -> Summary:
+            excite: dict | None = None, sim_changes: dict | None = None,
+            timing: Iterable[TimingFault] = ()) -> Summary:
     """One run of the paper's scenario on the embedded simulator: a live status line unless
     `quiet`, a summary unless `silent`; recorded to `record_dir` (./recordings) if `record`;
     `excite`: an excitation request (the control socket's "excite") from the first cycle;
-    `sim_changes`: [sim] keys other than the config's."""
+    `sim_changes`: [sim] keys other than the config's; `timing`: the master's stalls and
+    late cycles, replayed in lockstep."""
     cfg, bus = on_local_bus(load_config(config), "rtctl-demo")
     cfg = dataclasses.replace(cfg, sim=dataclasses.replace(
         cfg.sim, encoder_noise_counts=encoder_noise_counts, **(sim_changes or {})))
@@ -142,7 +146,8 @@ def balance(seconds: float, gains: Path | None, lockstep: bool = True, quiet: bo
     cycles = round(seconds * rate)
     # Real time: the simulator's own thread only keeps the devices' timers (10 ms); the
     # physics advances to each SYNC, so it does not compete with the loop for the GIL.
-    sim = Simulator(cfg, bus, lockstep=lockstep,
+    schedule = LockstepSchedule(1.0 / rate, timing) if lockstep else None
+    sim = Simulator(cfg, bus, lockstep=lockstep, schedule=schedule,
                     tick_s=0.01, truth_capacity=cycles + 2000)
     work = Path(tempfile.mkdtemp(prefix="rtctl-demo-"))
     # The recording outlives the demo: in the current directory's recordings/.
@@ -151,7 +156,7 @@ def balance(seconds: float, gains: Path | None, lockstep: bool = True, quiet: bo
     daemon = Daemon(cfg, config_path=config, gains_file=gains or DEMO_GAINS,
                     lockstep=lockstep, state_dir=work / "state",
                     control_socket=work / "control.sock", realtime=True,
-                    telemetry_log_level="WARNING")
+                    telemetry_log_level="WARNING", schedule=schedule)
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # as `rtctl run` at full speed
     stop = threading.Event()
     say = (lambda *a, **k: None) if silent else print
@@ -173,8 +178,10 @@ def balance(seconds: float, gains: Path | None, lockstep: bool = True, quiet: bo
                         excitation=daemon.excitation(excite))
         # The process is the demo's alone: on the clock every thread goes SCHED_FIFO (as under
         # `rtctl run`), so no thread holding the GIL waits behind another process.
-        runner = threading.Thread(target=daemon.run, args=(stop, cycles + 400, True),
-                                  daemon=True)
+        # In lockstep the controlled stop comes at the same cycle every run, so does the
+        # recording's end (identification reads it).
+        runner = threading.Thread(target=daemon.run, daemon=True, args=(
+            stop, cycles + 400, True, cycles if lockstep else None))
         runner.start()
         say("arm: " + arm.wait(10).get("message", "refused"))
         tty = sys.stdout.isatty()

@@ -39,6 +39,7 @@ from rtctl.design.workflow import (
     judge,
 )
 from rtctl.errors import ExitStatus, RtctlError
+from rtctl.lockstep import LockstepSchedule
 from rtctl.runtime.commands import LOOP_COMMANDS, CommandName
 from rtctl.runtime.commissioning import CommissioningStore, Record
 from rtctl.runtime.control import ControlServer
@@ -79,13 +80,15 @@ class Daemon:
                  gains_file: Path | None = None, lockstep: bool = False,
                  state_dir: Path | None = None, control_socket: Path | None = None,
                  realtime: bool = True, ring_capacity: int = 1 << 16,
-                 telemetry_log_level: str = "INFO") -> None:
+                 telemetry_log_level: str = "INFO",
+                 schedule: LockstepSchedule | None = None) -> None:
         # --state-dir and --socket in the config's place: the config logged is the one run.
         self.cfg = cfg = dataclasses.replace(cfg, paths=dataclasses.replace(
             cfg.paths, state_dir=str(state_dir or cfg.paths.state_dir),
             control_socket=str(control_socket or cfg.paths.control_socket)))
         self.config_path = config_path
         self.lockstep = lockstep
+        self.schedule = schedule  # lockstep's clock, when a simulator here shares it
         self.realtime_wanted = realtime and not lockstep
         self.state_dir = Path(cfg.paths.state_dir)
         self.socket_path = Path(cfg.paths.control_socket)
@@ -129,7 +132,8 @@ class Daemon:
         self.loop = ControlLoop(
             rig=rig, update=update, ring=RingWriter(self.ring), rate_hz=self.rate,
             heartbeat_ms=b.heartbeat_ms, read_budget_fraction=self.cfg.loop.read_budget_fraction,
-            spin_us=self.cfg.loop.spin_us, lockstep=self.lockstep, slowdown=slowdown)
+            spin_us=self.cfg.loop.spin_us, lockstep=self.lockstep, slowdown=slowdown,
+            schedule=self.schedule)
         self.loop.sup.arm_refusal = self.arm_refusal
         self.loop.watches = [DeviceWatch(devices.drive.node, self.loop.now),
                              DeviceWatch(devices.encoder.node, self.loop.now)]
@@ -260,9 +264,10 @@ class Daemon:
 
     # -- running ---------------------------------------------------------------------------
     def run(self, stop: threading.Event, cycles: int | None = None,
-            whole_process: bool = False) -> None:
-        """The loop in this thread until `stop`; whole_process: the process is the daemon's
-        alone (`rtctl run`), and all its threads run SCHED_FIFO (rtctl/runtime/realtime.py)."""
+            whole_process: bool = False, stop_at: int | None = None) -> None:
+        """The loop in this thread until `stop` (or cycle `stop_at`: `ControlLoop.run`);
+        whole_process: the process is the daemon's alone (`rtctl run`), and all its threads
+        run SCHED_FIFO (rtctl/runtime/realtime.py)."""
         assert self.loop is not None
         self.rt = enter_realtime(self.cfg.loop.realtime_priority, self.cfg.loop.cpu,
                                  self.realtime_wanted, whole_process)
@@ -273,7 +278,7 @@ class Daemon:
         self._event(f"loop at {self.rate:g} Hz ({clock}): {self.rt.summary()}")
         freeze_heap()
         try:
-            self.loop.run(stop, cycles)
+            self.loop.run(stop, cycles, stop_at)
         finally:
             self.rt.release()
         self._event(f"loop stopped after {self.loop.k} cycles in {self.loop.sup.mode.name}")

@@ -61,6 +61,9 @@ class Estimator:
     which is what certify checks.
     """
 
+    # Differences over the real time between samples: each reading's own plant time.
+    ON_SCHEDULE = False
+
     def __init__(self, kind: str, period_s: float, cutoff_hz: float = 50.0) -> None:
         linear_estimator(EstimatorSpec(kind, cutoff_hz), period_s)  # validates kind
         filtered = kind == EstimatorKind.FILTERED
@@ -112,7 +115,14 @@ class Observer:
     own times); then predict one period on with the torque the drive now applies (sent last
     cycle). A missing reading, or one answering an older SYNC, corrects nothing. On even
     SYNCs with no misses this is exactly `linear_estimator`.
+
+    Its times are the SYNCs' slots on the schedule, not their samples' own: a model
+    stepped once per period counts periods, and a late SYNC (sampled up to a period after
+    its slot, the next one on time) is still one period from each neighbour. Counted on the
+    sample times instead, such a pair looked like one SYNC and x̂ ran away.
     """
+
+    ON_SCHEDULE = True
 
     def __init__(self, gain: ObserverGain, period_s: float) -> None:
         if abs(gain.rate_hz * period_s - 1.0) > 1e-9:

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from rtctl.lockstep import LockstepSchedule
 from rtctl.runtime.commands import MODE_COMMANDS, CommandName
 from rtctl.runtime.estimator import Estimator, Observer
 from rtctl.runtime.excitation import Excitation
@@ -142,7 +143,8 @@ class ControlLoop:
 
     def __init__(self, *, rig: CanRig, update: Update, ring: RingWriter, rate_hz: float,
                  heartbeat_ms: int, read_budget_fraction: float = 0.6, spin_us: float = 200.0,
-                 lockstep: bool = False, slowdown: float = 1.0) -> None:
+                 lockstep: bool = False, slowdown: float = 1.0,
+                 schedule: LockstepSchedule | None = None) -> None:
         self.rig = rig
         self.update = update
         self.ring = ring
@@ -150,6 +152,8 @@ class ControlLoop:
         self.slowdown = slowdown
         self.wall_period = self.period * slowdown
         self.lockstep = lockstep
+        # Lockstep's clock, shared with a simulator in this process (its timing faults).
+        self.schedule = schedule or LockstepSchedule(self.period)
         self.budget = LOCKSTEP_READ_TIMEOUT_S if lockstep else (
             read_budget_fraction * self.wall_period)
         self.spin = spin_us * 1e-6
@@ -186,19 +190,22 @@ class ControlLoop:
 
     # -- clock -----------------------------------------------------------------------------
     def now(self) -> float:
-        """The loop's clock: k·T in lockstep, CLOCK_MONOTONIC otherwise."""
-        return self.k * self.period if self.lockstep else time.monotonic()
+        """The loop's clock: k·T (and the periods stalls took) in lockstep, CLOCK_MONOTONIC
+        otherwise."""
+        return self.schedule.cycle_s(self.k) if self.lockstep else time.monotonic()
 
     # -- running ---------------------------------------------------------------------------
-    def run(self, stop: threading.Event, cycles: int | None = None) -> None:
-        """Cycle until `stop` is set (then a controlled stop) or `cycles` have run."""
+    def run(self, stop: threading.Event, cycles: int | None = None,
+            stop_at: int | None = None) -> None:
+        """Cycle until `stop` is set or cycle `stop_at` comes (then a controlled stop), or
+        `cycles` have run. `stop_at` is lockstep's end: the same cycle every run."""
         self.stopped.clear()
         self.started.set()
         self.t0 = time.monotonic() - self.k * self.wall_period
         end = None if cycles is None else self.k + cycles
         stopping_since: int | None = None
         while end is None or self.k < end:
-            if stop.is_set() and stopping_since is None:
+            if (stop.is_set() or self.k == stop_at) and stopping_since is None:
                 stopping_since = self.k
                 self.sup.request(Request.STOP, self.slots)
             if stopping_since is not None and (
@@ -213,7 +220,7 @@ class ControlLoop:
         wake_error = self._wait(deadline)
         t_sync = time.monotonic()
         if not self.rig.bcm:
-            self.rig.sync(self._plant_time(t_sync))
+            self.rig.sync(self._plant_time(t_sync), self._due_time(k))
         r = self.rig.read(t_sync, self.budget, self.lockstep)
         t_read = time.monotonic()
         torque_cmd, cw = self._update(r)
@@ -230,12 +237,24 @@ class ControlLoop:
                 self.watchdog(self)
         self.k = k + 1
 
+    def _due_time(self, k: int) -> float:
+        """The plant time (s) cycle k's SYNC is due on the schedule (skipped deadlines
+        counted), however late it goes out."""
+        if self.lockstep:
+            return self.schedule.cycle_s(k)
+        return (self.t0 + k * self.wall_period) / self.slowdown
+
     def _plant_time(self, t_monotonic: float) -> float:
-        return self.k * self.period if self.lockstep else t_monotonic / self.slowdown
+        return self.schedule.sync_s() if self.lockstep else t_monotonic / self.slowdown
 
     def _wait(self, deadline: float) -> float:
         """Sleep, then spin, to the deadline; returns how late we woke (s)."""
         if self.lockstep:
+            missed = self.schedule.begin_cycle(self.k)
+            if missed:  # the master's stall, replayed: as a stall on the clock is counted
+                self.stats.skipped += missed
+                self._late_streak += missed
+                self._skipped_now = True
             return 0.0
         if self.rig.bcm:
             self.rig.wait_for_sync(deadline + self.wall_period)

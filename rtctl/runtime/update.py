@@ -91,9 +91,12 @@ class Update:
             self.estimator.reset()
             self._primed = self._last_cart is not None and self._last_stick is not None
         # The supervisor's torque is still last cycle's: the command sent then.
-        x = self.estimator.update(r.cart_m if r.got_drive else None,
-                                  r.stick_rad if r.got_encoder else None, r.cart_t, r.stick_t,
-                                  self.sup.torque_Nm)
+        est = self.estimator
+        t_cart, t_stick = ((r.cart_due_t, r.stick_due_t) if est.ON_SCHEDULE
+                           else (r.cart_t, r.stick_t))
+        x = est.update(r.cart_m if r.got_drive else None,
+                       r.stick_rad if r.got_encoder else None, t_cart, t_stick,
+                       self.sup.torque_Nm)
         K, P = self.gains.K, self.gains.P
         xPx = 0.0
         for i in range(4):

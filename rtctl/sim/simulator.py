@@ -1,9 +1,10 @@
 """The simulated rig on a python-can bus: physics + the CiA 402 drive + the CiA 406 encoder.
 
 Two ways to keep time:
-- lockstep: every SYNC on the bus advances the plant by exactly one loop period and
-  nothing reads the wall clock, so a closed-loop run is deterministic and as fast as the
-  two sides can exchange frames;
+- lockstep: every SYNC on the bus advances the plant to its plant time (one loop period
+  after the last, or what a `LockstepSchedule` shared with the loop says: the master's
+  stalls and late cycles) and nothing reads the wall clock, so a closed-loop run is
+  deterministic and as fast as the two sides can exchange frames;
 - real time: the physics follows the wall clock (stretched by `slowdown` for slow VMs, and
   stopped while the simulator itself was held off the CPUs: `PlantClock`), a thread
   advances it between SYNCs, and each SYNC samples it at the moment it arrives.
@@ -29,6 +30,7 @@ import canopen
 import numpy as np
 
 from rtctl.config import PlantParams, RigConfig
+from rtctl.lockstep import LockstepSchedule
 from rtctl.sim.clock import PlantClock
 from rtctl.sim.drive import SimDrive
 from rtctl.sim.encoder import SimEncoder
@@ -107,7 +109,8 @@ class Simulator:
     """The rig without hardware: the paper's nonlinear cart and stick (`Physics`) behind a
     simulated CiA 402 drive and CiA 406 encoder on a python-can bus.
 
-    In lockstep each SYNC advances the plant one period (1 / rate_hz s); in real time the
+    In lockstep each SYNC advances the plant one period (1 / rate_hz s), or to the shared
+    `schedule`'s plant time; in real time the
     plant follows the wall clock, slowed `slowdown` times, sampled at each SYNC's timestamp.
     Faults (`Step`s of a scenario, or `inject`) act on the devices and the readings.
     """
@@ -115,7 +118,8 @@ class Simulator:
     def __init__(self, cfg: RigConfig, bus: can.BusABC, *, lockstep: bool = False,
                  rate_hz: float | None = None, scenario: Iterable[Step] = (),
                  slowdown: float = 1.0, x0: Iterable[float] | None = None,
-                 tick_s: float | None = None, truth_capacity: int = 0) -> None:
+                 tick_s: float | None = None, truth_capacity: int = 0,
+                 schedule: LockstepSchedule | None = None) -> None:
         self.cfg = cfg
         self.lockstep = lockstep
         self.period_s = 1.0 / (rate_hz or cfg.control.rate_hz)
@@ -138,6 +142,10 @@ class Simulator:
         self.encoder_noise_counts = cfg.sim.encoder_noise_counts
         self.sync_count = 0
         self._t_lockstep = 0.0
+        # Lockstep: the plant time of the last SYNC, in periods (None: none yet), and the
+        # schedule that says when the next one is (None: one period on).
+        self.schedule = schedule
+        self._sync_periods: float | None = None
         self._last_sync_t = -math.inf
         self._timed_ends: list[tuple[float, str]] = []
         self._stop = threading.Event()
@@ -317,7 +325,9 @@ class Simulator:
     # -- SYNC: sample, send, advance -------------------------------------------------------
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         self.sync_count += 1
-        if not self.lockstep:
+        if self.lockstep:
+            self._advance_lockstep()
+        else:
             # A device samples at the SYNC edge, not when this thread gets to it: the
             # frame's timestamp, so the samples are as evenly spaced as the SYNCs are.
             t = min(self.now(), self.clock.at_stamp(timestamp))
@@ -335,11 +345,27 @@ class Simulator:
             self.truth[self.truth_count] = (self.physics.t_s, *self.physics.x,
                                             self._motor_torque())
             self.truth_count += 1
-        if self.lockstep:
-            if not self._holding(self._t_lockstep):
-                self.physics.step(self.period_s, self._motor_torque())
-                self._take_physics_events()
-            self._t_lockstep += self.period_s
+
+    def _advance_lockstep(self) -> None:
+        """To this SYNC's plant time: one period after the last, or the shared schedule's
+        (a master's stall: period by period, the devices' timers between, the torque held;
+        a late SYNC: the fraction more, and as much less to the next)."""
+        if self._sync_periods is None:  # the first SYNC samples where the plant starts
+            self._sync_periods = self.schedule.sync_periods if self.schedule else 0.0
+            return
+        target = self.schedule.sync_periods if self.schedule else self._sync_periods + 1.0
+        while target - self._sync_periods > 1.0:
+            self._step_lockstep(1.0)
+            self._housekeeping()
+        self._step_lockstep(target - self._sync_periods)
+
+    def _step_lockstep(self, periods: float) -> None:
+        dt = self.period_s if periods == 1.0 else periods * self.period_s
+        if dt > 0 and not self._holding(self._t_lockstep):
+            self.physics.step(dt, self._motor_torque())
+            self._take_physics_events()
+        self._t_lockstep += dt
+        self._sync_periods += periods
 
     def _emit(self, key: str, node, cob: int, payload: bytes) -> None:
         ch = self.channels[key]

@@ -110,9 +110,9 @@ def rig_factory(channel, tmp_path, host_clock):
 
     made = []
 
-    def make(gains=PAPER_GAINS, lockstep=True, faults=(), x0=None, **tables):
+    def make(gains=PAPER_GAINS, lockstep=True, faults=(), x0=None, timing=(), **tables):
         rig = Rig(sim_config(channel, **tables), tmp_path, gains, lockstep=lockstep,
-                  faults=faults, x0=x0, clock=host_clock)
+                  faults=faults, x0=x0, clock=host_clock, timing=timing)
         made.append(rig)
         return rig
 

@@ -11,6 +11,7 @@ import can
 import numpy as np
 
 from rtctl.config import RigConfig, load_config
+from rtctl.lockstep import LockstepSchedule, TimingFault
 from rtctl.runtime.daemon import Daemon
 from rtctl.runtime.service import GIL_SWITCH_INTERVAL_S
 from rtctl.sim.faults import parse_step
@@ -38,9 +39,10 @@ def sim_config(channel: str, **tables) -> RigConfig:
 
 class Rig:
     def __init__(self, cfg: RigConfig, work: Path, gains: Path, *, lockstep: bool = True,
-                 faults: tuple[str, ...] = (), x0=None, clock: HostClock | None = None
-                 ) -> None:
-        """clock: the session's cyclictest, for host_figures (the tests on the host's clock)."""
+                 faults: tuple[str, ...] = (), x0=None, clock: HostClock | None = None,
+                 timing: tuple[TimingFault, ...] = ()) -> None:
+        """clock: the session's cyclictest, for host_figures (the tests on the host's clock);
+        timing: the master's stalls and late cycles, replayed in lockstep."""
         self.cfg = cfg
         self.clock = clock
         rate = cfg.control.rate_hz
@@ -49,14 +51,16 @@ class Rig:
         self._switch_interval = sys.getswitchinterval()
         if not lockstep:
             sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+        assert lockstep or not timing, "the master's timing faults replay in lockstep"
+        schedule = LockstepSchedule(1.0 / rate, timing) if lockstep else None
         self.sim = Simulator(cfg, can.Bus(interface="rtctl_local", channel=cfg.bus.channel),
                              lockstep=lockstep, scenario=[parse_step(f) for f in faults],
                              x0=x0, tick_s=0.002, truth_capacity=int(40 * rate),
-                             slowdown=cfg.loop.slowdown)
+                             slowdown=cfg.loop.slowdown, schedule=schedule)
         self.sim.start()
         self.daemon = Daemon(cfg, config_path=None, gains_file=gains, lockstep=lockstep,
                              state_dir=work / "state", control_socket=work / "control.sock",
-                             realtime=not lockstep)
+                             realtime=not lockstep, schedule=schedule)
         self.daemon.start()
         self.loop = self.daemon.loop
         self.reader = RingReader(self.daemon.ring)

@@ -28,3 +28,28 @@ def test_demo_with_a_gain_that_cannot_balance_exits_non_zero(tmp_path):
                        timeout=180)
     assert r.returncode != 0
     assert "Traceback" not in r.stderr
+
+
+def demo(tmp_path, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rtctl.apps.cli", "demo", "--quiet", *args],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=180)
+
+
+def test_the_demo_replays_the_master_s_stalls_and_late_cycles(tmp_path):
+    """A stall of 3 periods and a SYNC 0.6 of a period late are held; a stall of 5 periods
+    (the overrun streak) is stopped by OVERRUN, and the exit status says so."""
+    held = demo(tmp_path, "--seconds", "3", "--master-stall", "1.5:3", "--late-cycle", "2:0.6")
+    assert held.returncode == 0 and "BALANCED" in held.stdout, held.stdout + held.stderr
+    tripped = demo(tmp_path, "--seconds", "3", "--master-stall", "1.5:5")
+    assert tripped.returncode == 1 and "OVERRUN" in tripped.stdout, tripped.stdout
+
+
+def test_the_demo_refuses_timing_faults_it_cannot_replay(tmp_path):
+    for args, said in ((["--master-stall", "2.0"], "expected AT_S:PERIODS"),
+                       (["--master-stall", "2:0"], "at least 1 period"),
+                       (["--late-cycle", "2:1.5"], "fraction of a period in (0, 1)"),
+                       (["--late-cycle", "2:0.5", "--realtime"], "lockstep")):
+        r = demo(tmp_path, *args)
+        assert r.returncode == 2 and said in r.stderr, (args, r.stderr)
+        assert "Traceback" not in r.stderr
+    assert not (tmp_path / "recordings").exists(), "a refused demo records nothing"

@@ -21,7 +21,7 @@ def test_paper_K_star_keeps_the_cart_on_the_track_for_30_s(cfg, channel, sim_fac
         master.close()
     wall = time.perf_counter() - t0
     record_property("wall_s_for_30_s_plant", round(wall, 2))
-    assert sim.now() == 30.0 or abs(sim.now() - 30.0) < 1e-6
+    assert abs(sim.now() - 29.999) < 1e-6  # the last SYNC's: 29 999 periods after the first
     assert not sim.crashed and not sim.fallen, sim.events
     assert np.max(np.abs(states[:, 0])) < 0.15  # from x0 = -0.117 m
     assert np.max(np.abs(states[:, 2])) < 0.05
