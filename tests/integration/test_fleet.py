@@ -197,9 +197,13 @@ def test_what_other_clients_put_under_rtctl_does_not_stop_the_view(procs):
                 {**good, "cycles": "many"}).encode(), b"null", b"[" * 100_000):
             s.put("rtctl/evil/status", payload)
             s.put("rtctl/evil/events", payload)
-        s.put("rtctl/ok/status", json.dumps(good).encode())
+        # Behind 200 kB of junk a message may meet a full queue, which zenoh's default drops:
+        # what is asserted is that the view goes on, so the good ones are sent to arrive.
+        block = zenoh.CongestionControl.BLOCK
+        s.put("rtctl/ok/status", json.dumps(good).encode(), congestion_control=block)
         s.put("rtctl/ok/events", json.dumps({"t_s": 2.0, "kind": "mode",
-                                             "text": "\x1b[2Jcleared"}).encode())
+                                             "text": "\x1b[2Jcleared"}).encode(),
+              congestion_control=block)
         watched.wait_for(r"^ok: event t=2\.000 s mode: \?\[2Jcleared$", 30)
         watched.wait_for(r"^ok +IDLE +x_c \+0\.0000 m .*cycles 7 dropped 0", 30)
         token.undeclare()
