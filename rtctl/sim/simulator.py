@@ -144,7 +144,7 @@ class Simulator:
         self._t_lockstep = 0.0
         # Lockstep: the plant time of the last SYNC, in periods (None: none yet), and the
         # schedule that says when the next one is (None: one period on).
-        self.schedule = schedule
+        self.lockstep_schedule = schedule
         self._sync_periods: float | None = None
         self._last_sync_t = -math.inf
         self._timed_ends: list[tuple[float, str]] = []
@@ -350,10 +350,11 @@ class Simulator:
         """To this SYNC's plant time: one period after the last, or the shared schedule's
         (a master's stall: period by period, the devices' timers between, the torque held;
         a late SYNC: the fraction more, and as much less to the next)."""
+        shared = self.lockstep_schedule
         if self._sync_periods is None:  # the first SYNC samples where the plant starts
-            self._sync_periods = self.schedule.sync_periods if self.schedule else 0.0
+            self._sync_periods = shared.sync_periods if shared else 0.0
             return
-        target = self.schedule.sync_periods if self.schedule else self._sync_periods + 1.0
+        target = shared.sync_periods if shared else self._sync_periods + 1.0
         while target - self._sync_periods > 1.0:
             self._step_lockstep(1.0)
             self._housekeeping()

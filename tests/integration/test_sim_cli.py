@@ -63,3 +63,16 @@ def test_sim_takes_the_configs_slowdown_and_refuses_a_bad_one(tmp_path):
     out, _ = p.communicate(timeout=30)
     assert p.returncode == ExitStatus.BAD_INPUT
     assert "[loop] slowdown must be >= 1" in out and "Traceback" not in out
+
+
+def test_faults_typed_on_stdin_are_injected_now():
+    """`--faults-from-stdin`, as the HIL suite drives the simulator: each line a step due now;
+    a bad line is named and the simulator goes on."""
+    p = subprocess.Popen([sys.executable, "-m", "rtctl.apps.cli", "sim", "--interface",
+                          "virtual", "--channel", "cli-stdin", "--seconds", "3",
+                          "--faults-from-stdin"], cwd=ROOT, text=True, stdin=subprocess.PIPE,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    out, _ = p.communicate("nonsense\nplatform_scale:scale=2\n", timeout=60)
+    assert p.returncode == 0, out
+    assert "inject platform_scale(scale=2.0)" in out, out
+    assert "nonsense" in out and "Traceback" not in out, out
