@@ -122,7 +122,7 @@ class Daemon:
         own_estimator = stored.gain.estimator is not None
         if line := defaults_line(self.cfg, ("estimator",) if own_estimator else ()):
             log.info("%s", line)
-        self.devices = devices = Devices(self.cfg)
+        self.devices = devices = Devices(self.cfg, lockstep=self.lockstep)
         rig = devices.rig(self._units(devices))
         b, c = self.cfg.bus, self.cfg.control
         period, slowdown = 1.0 / self.rate, self.cfg.loop.slowdown

@@ -15,6 +15,7 @@ import canopen
 from rtctl.config import RigConfig, device_eds, drive_setup, driver_units, encoder_setup
 from rtctl.errors import RtctlError
 from rtctl.runtime.commissioning import DeviceId, SeenRig
+from rtctl.sim.localbus import LocalBus, canopen_handler
 from rtctl_drivers import cia402, cia406
 from rtctl_drivers.bus import open_bus
 from rtctl_drivers.canopen_ids import (
@@ -39,7 +40,8 @@ class Devices:
     """The drive and the encoder, configured (PRE-OPERATIONAL until `start`), and the
     loop's socket. `torque_limit_Nm` replaces [control]'s in 0x6072 (commissioning's)."""
 
-    def __init__(self, cfg: RigConfig, torque_limit_Nm: float | None = None) -> None:
+    def __init__(self, cfg: RigConfig, torque_limit_Nm: float | None = None,
+                 lockstep: bool = False) -> None:
         self.cfg = cfg
         b = cfg.bus
         self.loop_bus: can.BusABC | None = None
@@ -48,6 +50,11 @@ class Devices:
             *map(sdo_tx_id, nodes), *map(heartbeat_id, nodes), *map(emcy_id, nodes)]))
         self.network.NOTIFIER_CYCLE = 0.1
         self.network.connect()
+        if lockstep and isinstance(self.network.bus, LocalBus):
+            # The simulator's heartbeats and EMCYs are taken in the cycle that sent them, in
+            # the loop's thread: their age in plant time must not depend on when canopen's
+            # notifier thread got the GIL (a busy host made it 300 plant ms late).
+            self.network.bus.handle_in_sender(canopen_handler(self.network, "daemon"))
         try:
             # A slowed VM's simulated devices answer slowdown times later.
             sdo_s = SDO_TIMEOUT_S * cfg.loop.slowdown

@@ -22,6 +22,7 @@ import collections
 import contextlib
 import errno
 import itertools
+import logging
 import os
 import select
 import socket
@@ -35,6 +36,7 @@ from typing import Any
 
 import can
 
+log = logging.getLogger("rtctl.localbus")
 INTERFACE = "rtctl_local"
 DIR_VARIABLE = "RTCTL_CAN_DIR"  # where the channels' directories are made
 # A frame: kind, stamp (time.time()), id, flags, then the data bytes.
@@ -49,6 +51,19 @@ _serial = itertools.count()
 # This process's buses by socket path: whose frames can be handed over in the sender's thread.
 _HERE: dict[str, LocalBus] = {}
 _HERE_LOCK = threading.Lock()
+
+
+def canopen_handler(network: Any, label: str) -> Callable[[can.Message], None]:
+    """A `handle_in_sender` handler that gives each frame to canopen `network`'s listeners,
+    as its notifier thread would, but in the sender's thread; `label` names it in the log."""
+    def handle(msg: can.Message) -> None:
+        if msg.is_error_frame or msg.is_remote_frame:  # as canopen's MessageListener
+            return
+        try:
+            network.notify(msg.arbitration_id, msg.data, msg.timestamp)
+        except Exception:  # a listener's failure: never raised in the sender's thread
+            log.exception("%s: frame 0x%03X not handled", label, msg.arbitration_id)
+    return handle
 
 
 def bus_dir(channel: str) -> Path:

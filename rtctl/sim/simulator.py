@@ -35,7 +35,7 @@ from rtctl.sim.clock import PlantClock
 from rtctl.sim.drive import SimDrive
 from rtctl.sim.encoder import SimEncoder
 from rtctl.sim.faults import Fault, Step
-from rtctl.sim.localbus import INTERFACE, LocalBus
+from rtctl.sim.localbus import INTERFACE, LocalBus, canopen_handler
 from rtctl.sim.physics import ActuatorBand, Physics, platform_profile
 from rtctl_drivers.canopen_ids import SYNC_ID
 from rtctl_drivers.cia402 import PowerState
@@ -164,6 +164,7 @@ class Simulator:
         self._late: list[tuple[int, bytes, object]] = []  # delayed frames, lockstep
 
         self.network = _LockedNetwork(bus, self.lock)
+        self.handle_frame = canopen_handler(self.network, "simulator")  # for handle_in_sender
         b = cfg.bus
         self.drive = SimDrive(self.network, b.drive_node_id, b.master_node_id, self.now,
                               self._cart_counts)
@@ -241,20 +242,12 @@ class Simulator:
         self.network.connect()
         if isinstance(self.network.bus, LocalBus):
             # The loop's SYNC is answered before its send returns: no thread hand-off.
-            self.network.bus.handle_in_sender(self._in_sender)
+            self.network.bus.handle_in_sender(self.handle_frame)
         if not self.lockstep:
             self._thread = threading.Thread(target=self._run_real_time, name="rtctl-sim",
                                             daemon=True)
             self._thread.start()
         return self
-
-    def _in_sender(self, msg: can.Message) -> None:
-        if msg.is_error_frame or msg.is_remote_frame:  # as canopen's MessageListener
-            return
-        try:
-            self.network.notify(msg.arbitration_id, msg.data, msg.timestamp)
-        except Exception:  # the simulator's own failure: never raised in the sender's thread
-            log.exception("simulator: frame 0x%03X not handled", msg.arbitration_id)
 
     def stop(self) -> None:
         if isinstance(self.network.bus, LocalBus):

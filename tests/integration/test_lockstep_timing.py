@@ -107,3 +107,17 @@ def test_each_estimator_holds_syncs_late_by_half_to_nine_tenths_of_a_period(rig_
         f"{len(pattern)} late SYNCs from 1 s: {rig.daemon.events[-3:]}")
     estimate_error = np.abs(records["x_c_m"] - records["x_c_measured_m"])[running]
     assert estimate_error.max() < 5e-3, "x̂ stays with the cart it estimates"
+
+
+def test_heartbeats_in_lockstep_are_taken_in_the_cycle_not_by_canopens_thread(rig_factory):
+    """The devices' heartbeats reach the daemon's watch in the loop's own thread: their age
+    in plant time cannot depend on when canopen's notifier thread runs. With that thread
+    stopped, the loop still sees every heartbeat (once it took 300 plant ms to get the GIL
+    on a busy host, and a healthy rig faulted HEARTBEAT_LOST)."""
+    rig = armed(rig_factory)
+    rig.daemon.devices.network.notifier.stop()
+    rig.run(2000)
+    assert rig.loop.sup.mode == Mode.RUNNING, rig.daemon.events
+    heartbeat_s = load_config(SIM_CONFIG).bus.heartbeat_ms / 1000
+    for watch in rig.loop.watches:
+        assert rig.loop.now() - watch.last_heartbeat <= heartbeat_s + 1e-9

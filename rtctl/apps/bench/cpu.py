@@ -64,7 +64,7 @@ class _TimedHandler:
 
     def __call__(self, msg: Any) -> None:
         t0 = time.thread_time()
-        self.sim._in_sender(msg)
+        self.sim.handle_frame(msg)
         self.cpu_s += time.thread_time() - t0
 
 
