@@ -315,6 +315,9 @@ class SupervisorParams:
     max_stick_rate_radps: float = 30.0
     overrun_streak: int = 5
     heartbeat_timeout_ms: int = 300
+    # stale_cycles and overrun_streak looser than the gains' timing certificate allows run
+    # only with this set (uncertified, warned at start-up); left out, both follow it.
+    waive_timing_certificate: bool = False
 
     def __post_init__(self) -> None:
         _require_positive(self, "supervisor")
@@ -629,6 +632,14 @@ def defaults_line(cfg: RigConfig, unused: Collection[str] = ()) -> str:
         if table not in unused and getattr(params, key) == default:
             shown.append(_with_unit(table, key, default))
     return f"config {cfg.source}: defaults used for {', '.join(shown)}" if shown else ""
+
+
+def set_in_file(cfg: RigConfig, table: str, key: str) -> bool:
+    """Whether `[table] key` holds a value of its own: the file's, or one replaced since
+    (--slowdown, a test's), not the default of a key the file left out."""
+    params = getattr(cfg, table)
+    default = _default(next(f for f in dataclasses.fields(params) if f.name == key))
+    return (table, key) not in cfg.defaulted or getattr(params, key) != default
 
 
 def check_config(cfg: RigConfig) -> list[str]:

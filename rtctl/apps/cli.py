@@ -54,6 +54,20 @@ def _positive(unit: str, zero_ok: bool = False):
     return parse
 
 
+def _positive_int(unit: str, top: int = 100_000):
+    """An argparse type: a whole number 1..top of `unit`."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number of {unit}, got "
+                                             f"{text!r}") from None
+        if not 1 <= value <= top:
+            raise argparse.ArgumentTypeError(f"must be 1..{top} {unit}, got {text!r}")
+        return value
+    return parse
+
+
 def _timing_fault(kind: str):
     """`AT_S:N` for the demo's --master-stall (N periods) or --late-cycle (N: a fraction)."""
     form = ("AT_S:PERIODS (plant s, then whole SYNC periods >= 1)" if kind == "stall"
@@ -192,6 +206,7 @@ def cmd_gains_verify(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"passed": j.report.passed,
                           "failed": [c.name for c in j.report.failed()],
+                          "timing_holds": j.timing_holds,
                           "min_stable_rate_hz": j.report.min_stable_rate_hz,
                           "report": format_judgement(j)}))
         return ExitStatus.OK if j.report.passed else ExitStatus.FAILED
@@ -224,6 +239,32 @@ def cmd_gains_estimator(args: argparse.Namespace) -> int:
         print(f"rtctl gains estimator: {new.name} fails with this estimator; {args.output} "
               "not written", file=sys.stderr)
         return ExitStatus.FAILED
+    sha = gains.save(new, args.output)
+    print(f"wrote {args.output} ({new.name}, sha256 {sha[:12]})")
+    return ExitStatus.OK
+
+
+def cmd_gains_timing(args: argparse.Namespace) -> int:
+    from rtctl.design import gains, timing
+    from rtctl.design.plant import rig_polytope
+    from rtctl.design.workflow import check_shape, with_timing
+
+    cfg = load_config(args.config)
+    model = rig_polytope(cfg)
+    gain = gains.load(args.file)
+    check_shape(model, gain.K, str(args.file))
+    limit = args.spacing_limit or timing.SPACING_LIMIT_CYCLES
+    new, cert = with_timing(cfg, model, gain, limit)
+    if cert is None:
+        print(f"rtctl gains timing: {gain.id}: not even one lost reply or a one-period stall "
+              f"is certified with events {limit} cycles apart at "
+              f"{cfg.control.rate_hz:g} Hz; {args.output} not written", file=sys.stderr)
+        return ExitStatus.FAILED
+    limits = timing.supervisor_limits(cert)
+    print(f"timing faults certified: {cert.describe()}")
+    print(f"  events at least {1000 * timing.spacing_s(cert):g} ms apart; the supervisor's "
+          f"limits: stale_cycles {limits['stale_cycles']}, overrun_streak "
+          f"{limits['overrun_streak']}")
     sha = gains.save(new, args.output)
     print(f"wrote {args.output} ({new.name}, sha256 {sha[:12]})")
     return ExitStatus.OK
@@ -467,6 +508,23 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--rate", type=_positive("Hz"), metavar="HZ",
                    help="loop rate to design and certify the estimator for (default: config)")
     e.set_defaults(func=cmd_gains_estimator)
+
+    t = gsub.add_parser(
+        "timing", help="certify a K.json's tolerance of master stalls and lost replies",
+        description="Search the longest master stall (periods) and the most replies lost in "
+                    "a row that the sampled loop, with the file's estimator, still recovers "
+                    "from, and the fewest normal cycles between such events (a dwell-time "
+                    "LMI, cvxpy/Clarabel; re-checked in numpy). Writes the file with the "
+                    "result; `rtctl gains verify` re-checks it and the supervisor's "
+                    "stale_cycles and overrun_streak follow it.",
+    )
+    _add_config(t)
+    t.add_argument("file", type=Path, metavar="K.json", help="a gain file")
+    t.add_argument("-o", "--output", type=Path, required=True, metavar="OUT.json")
+    t.add_argument("--spacing-limit", type=_positive_int("cycles"), metavar="CYCLES",
+                   help="the most normal cycles between events a tolerance may need "
+                        "(default 100)")
+    t.set_defaults(func=cmd_gains_timing)
 
     v = gsub.add_parser(
         "verify", help="check a K.json: LMI certificate, discrete loop at the rate, track",

@@ -31,13 +31,17 @@ from rtctl.design.certify import Certificate
 from rtctl.design.estimator_model import EstimatorSpec, ObserverGain
 from rtctl.design.gain_text import MAX_FILE_BYTES, GainFileError, read_text
 from rtctl.design.plant import INPUT_NAMES, INPUT_UNITS, STATE_NAMES, STATE_UNITS
+from rtctl.design.timing import TimingCertificate
 from rtctl.files import write_atomically
 
 SCHEMA = "rtctl.gains/1"
 TOP_LEVEL_KEYS = {
     "schema", "name", "description", "state", "input", "K", "certificate", "estimator",
-    "design", "solver", "checks", "sha256",
+    "design", "solver", "checks", "timing", "sha256",
 }
+TIMING_KEYS = {"rate_hz", "max_stall_periods", "max_lost_replies", "min_spacing_cycles", "P"}
+MAX_TIMING_EVENT = 100  # periods stalled, replies lost in a row: beyond any drive's deadline
+MAX_SPACING_CYCLES = 1_000_000
 CERTIFICATE_KEYS = {"P", "tau_inv", "eps", "gamma0", "rounding"}
 ESTIMATOR_KEYS = {
     EstimatorKind.FINITE_DIFFERENCE: {"kind"},
@@ -72,6 +76,7 @@ class GainFile:
     design: dict[str, Any] = field(default_factory=dict)
     solver: dict[str, Any] = field(default_factory=dict)
     checks: dict[str, Any] = field(default_factory=dict)
+    timing: TimingCertificate | None = None  # the loop's tolerance of timing faults
     sha256: str = ""
 
     @property
@@ -115,6 +120,11 @@ def to_document(gain: GainFile) -> dict[str, Any]:
     for key in ("design", "solver", "checks"):
         if getattr(gain, key):
             doc[key] = getattr(gain, key)
+    if gain.timing is not None:
+        t = gain.timing
+        doc["timing"] = {"rate_hz": t.rate_hz, "max_stall_periods": t.max_stall_periods,
+                         "max_lost_replies": t.max_lost_replies,
+                         "min_spacing_cycles": t.min_spacing_cycles, "P": t.P.tolist()}
     doc["sha256"] = canonical_hash(doc)
     return doc
 
@@ -217,6 +227,9 @@ def _parse_document(doc: dict[str, Any], source: str) -> GainFile:
     estimator = None
     if doc.get("estimator") is not None:
         estimator = _estimator(doc["estimator"], source, len(state), len(inputs))
+    timing = None
+    if doc.get("timing") is not None:
+        timing = _timing(doc["timing"], source)
     for key in ("design", "solver", "checks"):
         if not isinstance(doc.get(key, {}), dict):
             raise GainFileError(source, key, "must be an object")
@@ -240,7 +253,8 @@ def _parse_document(doc: dict[str, Any], source: str) -> GainFile:
         K=K, cert=cert, name=doc.get("name", ""), description=doc.get("description", ""),
         state=state, input=inputs, rounding=rounding, estimator=estimator,
         design=doc.get("design", {}),
-        solver=doc.get("solver", {}), checks=doc.get("checks", {}), sha256=doc["sha256"],
+        solver=doc.get("solver", {}), checks=doc.get("checks", {}), timing=timing,
+        sha256=doc["sha256"],
     )
 
 
@@ -328,6 +342,38 @@ def _certificate(value: Any, source: str, K: np.ndarray
         rounding = _rounding(value["rounding"], source, {"K": K, "P": P, "tau_inv": cert.tau_inv,
                                                          "eps": cert.eps})
     return cert, rounding
+
+
+def _timing(value: Any, source: str) -> TimingCertificate:
+    """The timing certificate: its tolerance as counts, its P square and symmetric (whether
+    P holds for this K and estimator is `gains verify`'s check, not the parser's)."""
+    where = "timing"
+    if not isinstance(value, dict):
+        raise GainFileError(source, where, "must be an object")
+    unknown = sorted(set(value) - TIMING_KEYS)
+    if unknown:
+        raise GainFileError(source, f"{where}.{unknown[0]}",
+                            f"unknown key; known: {sorted(TIMING_KEYS)}")
+    for key in sorted(TIMING_KEYS):
+        if key not in value:
+            raise GainFileError(source, f"{where}.{key}", "missing")
+    counts = {}
+    for key, top in (("max_stall_periods", MAX_TIMING_EVENT),
+                     ("max_lost_replies", MAX_TIMING_EVENT),
+                     ("min_spacing_cycles", MAX_SPACING_CYCLES)):
+        v = value[key]
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= top:
+            raise GainFileError(source, f"{where}.{key}", f"must be a whole number 0..{top}")
+        counts[key] = v
+    rate = _number(value["rate_hz"], source, f"{where}.rate_hz", MAX_RATE_HZ)
+    if rate <= 0:
+        raise GainFileError(source, f"{where}.rate_hz", "must be a positive rate (Hz)")
+    P = _matrix(value["P"], source, f"{where}.P")
+    if P.shape[0] != P.shape[1]:
+        raise GainFileError(source, f"{where}.P", f"shape {P.shape} is not square")
+    if not np.allclose(P, P.T, rtol=SYMMETRY_RTOL, atol=0.0):
+        raise GainFileError(source, f"{where}.P", "not symmetric")
+    return TimingCertificate(rate_hz=rate, P=P, **counts)
 
 
 def _estimator(value: Any, source: str, n: int, m: int) -> EstimatorSpec:

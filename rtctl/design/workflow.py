@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rtctl.config import EstimatorKind, RigConfig, driver_units
-from rtctl.design import certify
+from rtctl.design import certify, timing
 from rtctl.design.estimator_model import EstimatorSpec
 from rtctl.design.gains import GainFile
 from rtctl.design.observer import design_observer, redesign_at, sensor_sigma
@@ -45,6 +45,8 @@ class Judgement:
     searched_certificate: bool
     alpha: float | None
     alpha_note: str
+    timing_note: str = ""  # the timing certificate's verdict in a line
+    timing_holds: bool = False
 
 
 class GainShapeError(RtctlError):
@@ -92,6 +94,7 @@ def with_estimator(cfg: RigConfig, model: Polytope, gain: GainFile, kind: str,
                              "`rtctl gains verify`, then give it an estimator")
     new = dataclasses.replace(gain, estimator=design_estimator(cfg, model, kind),
                               name=name or f"{gain.name}-{kind}"[:100], checks={}, sha256="",
+                              timing=None,  # certified with the old estimator
                               description=f"{gain.description}; with the {kind} estimator of "
                                           "`rtctl gains estimator`")
     j = judge(model, new, cfg.control.rate_hz, cfg.control.torque_limit_Nm,
@@ -119,6 +122,7 @@ def judge(model: Polytope, gain: GainFile, rate_hz: float, torque_limit_Nm: floa
     half = (0.5 * counts[0], 0.5 * counts[1]) if with_margin and counts else None
     report = certify.verify(model, gain.K, cert, rate_hz, torque_limit_Nm, tol, gain.rounding,
                             est, redesign_at(model, est), half, min_rate=min_rate)
+    timing_note, timing_holds = _timing_verdict(model, gain, rate_hz, est)
     alpha, note = None, ""
     if with_margin:
         try:
@@ -127,7 +131,43 @@ def judge(model: Polytope, gain: GainFile, rate_hz: float, torque_limit_Nm: floa
             note = str(exc)
         except Exception as exc:  # a solver that cannot say is reported, not fatal
             note = f"not computed: {exc}"
-    return Judgement(report, cert, searched, alpha, note)
+    return Judgement(report, cert, searched, alpha, note, timing_note, timing_holds)
+
+
+def _timing_verdict(model: Polytope, gain: GainFile, rate_hz: float, est: EstimatorSpec
+                    ) -> tuple[str, bool]:
+    """Whether the file's timing certificate holds on this rig at this rate, in a line.
+    Not one of the gain's checks: K is certified without it; a daemon only takes its
+    supervisor limits from a timing certificate that holds."""
+    t = gain.timing
+    if t is None:
+        return ("not certified: the file has no timing certificate (`rtctl gains timing` "
+                "searches one)"), False
+    if t.rate_hz != rate_hz:
+        return (f"not certified at {rate_hz:g} Hz: the file's timing certificate is for "
+                f"{t.rate_hz:g} Hz"), False
+    failed = [c for c in timing.check(model, gain.K, est, t) if not c.passed]
+    if failed:
+        return (f"the file's timing certificate does not hold on this rig: {failed[0].name} "
+                f"{failed[0].detail} ({len(failed)} check(s) failed)"), False
+    limits = timing.supervisor_limits(t)
+    return (f"{t.describe()}; the supervisor's limits: stale_cycles {limits['stale_cycles']}, "
+            f"overrun_streak {limits['overrun_streak']}"), True
+
+
+def with_timing(cfg: RigConfig, model: Polytope, gain: GainFile, spacing_limit_cycles: int
+                ) -> tuple[GainFile, timing.TimingCertificate | None]:
+    """The same file with the timing certificate searched for its K and estimator at the
+    config's rate (None: not even one lost reply or a one-period stall is certified)."""
+    load_synth()  # the LMIs need cvxpy: say so before any work
+    rate = cfg.control.rate_hz
+    est = estimator_for(gain, cfg)
+    if est.observer is not None and est.observer.rate_hz != rate:
+        raise GainShapeError(f"{gain.name or 'gain'}: its observer is designed for "
+                             f"{est.observer.rate_hz:g} Hz; the config's loop runs at {rate:g} "
+                             "Hz (`rtctl gains estimator --rate` gives K one for it)")
+    cert = timing.search(model, gain.K, est, rate, spacing_limit_cycles)
+    return dataclasses.replace(gain, timing=cert, sha256=""), cert
 
 
 def design_record(cfg: RigConfig, model: Polytope, problem: str, opts: object,
@@ -207,6 +247,8 @@ def format_judgement(j: Judgement) -> str:
         verdict = f" (torque limit {limit:g} N*m: {fits})"
     lines.append(f"max |Kx| on the certified set x'Px <= 1: {sat} N*m{verdict}")
     lines.append(f"ultimate bound: x'Px <= tau_inv = {j.cert.tau_inv:.4g}")
+    if j.timing_note:
+        lines.append(f"timing faults: {j.timing_note}")
     if j.alpha is not None:
         lines.append(f"disturbance margin: alpha = {j.alpha:.3f} (the design bounds times alpha"
                      " are still certified for this K)")

@@ -26,11 +26,12 @@ from typing import Any
 import can
 import numpy as np
 
-from rtctl.config import RigConfig, defaults_line, driver_units
+from rtctl.config import RigConfig, defaults_line, driver_units, set_in_file
 from rtctl.design import gains as gainfile
 from rtctl.design.certify import Certificate
 from rtctl.design.gains import GainFile
 from rtctl.design.plant import rig_polytope
+from rtctl.design.timing import supervisor_limits
 from rtctl.design.workflow import (
     check_shape,
     encoder_counts,
@@ -54,7 +55,16 @@ from rtctl.runtime.excitation import (
 from rtctl.runtime.gain_store import GainStore, StoredGain
 from rtctl.runtime.loop import ControlLoop
 from rtctl.runtime.realtime import RealtimeState, enter_realtime, freeze_heap, ordinary
-from rtctl.runtime.supervisor import DESCRIPTIONS, Cause, Mode, Supervisor
+from rtctl.runtime.supervisor import (
+    DESCRIPTIONS,
+    TIMING_KEYS,
+    Cause,
+    Mode,
+    Supervisor,
+    TimingLimits,
+    TimingLimitsError,
+    timing_limits,
+)
 from rtctl.runtime.update import ActiveGains, Update
 from rtctl.telemetry.process import TelemetryProcess
 from rtctl.telemetry.ring import Ring, RingWriter
@@ -117,17 +127,22 @@ class Daemon:
         # The socket path first: a bad --socket is refused before the store or the bus is
         # touched.
         self.server = ControlServer(self.socket_path, self.handle).bind()
-        stored = self._initial_gains()
+        stored, timing_holds = self._initial_gains()
+        limits = self._timing_limits(stored.gain, timing_holds)
+        log.info("timing interlocks: stale_cycles %d, overrun_streak %d (%s)",
+                 limits.stale_cycles, limits.overrun_streak, limits.source)
+        if limits.waived:
+            log.warning("timing interlocks not certified: %s", limits.waived)
         # A gain file that carries its estimator runs it: [estimator] is then not in effect.
         own_estimator = stored.gain.estimator is not None
         if line := defaults_line(self.cfg, ("estimator",) if own_estimator else ()):
             log.info("%s", line)
         self.devices = devices = Devices(self.cfg, lockstep=self.lockstep)
-        rig = devices.rig(self._units(devices))
+        rig = devices.rig(self._units(devices), max_lag=limits.stale_cycles)
         b, c = self.cfg.bus, self.cfg.control
         period, slowdown = 1.0 / self.rate, self.cfg.loop.slowdown
         update = Update(
-            units=rig.units, period_s=period, gains=self._active(stored),
+            units=rig.units, period_s=period, gains=self._active(stored, limits),
             supervisor=Supervisor(self.cfg.supervisor, period, c.torque_limit_Nm))
         self.loop = ControlLoop(
             rig=rig, update=update, ring=RingWriter(self.ring), rate_hz=self.rate,
@@ -223,23 +238,32 @@ class Daemon:
                         fields="event=recording state=off")
         return proc
 
-    def _initial_gains(self) -> StoredGain:
+    def _initial_gains(self) -> tuple[StoredGain, bool]:
+        """The gains to start with, verified; and whether their timing certificate holds."""
         current = self.store.current()
         if self.gains_file is not None:
             gain = gainfile.load(self.gains_file)
-            self._verify_in_process(gain)
+            holds = self._verify_in_process(gain)
             self._certificate(gain)
+            self._timing_limits(gain, holds)  # refused before the store changes
             if current is not None and current.gain.sha256 == gain.sha256:
-                return current
-            return self.store.activate(self.store.add(gain))
+                return current, holds
+            return self.store.activate(self.store.add(gain)), holds
         if current is None:
             raise RtctlError(f"no gains installed in {self.store.root}: install some first "
                              "with `rtctl gains install --offline K.json`, or pass --gains")
-        self._verify_in_process(current.gain)
-        return current
+        return current, self._verify_in_process(current.gain)
 
-    def _verify_in_process(self, gain: gainfile.GainFile) -> None:
-        """Start-up only (no loop yet): the same checks the install subprocess runs."""
+    def _timing_limits(self, gain: GainFile, timing_holds: bool) -> TimingLimits:
+        """The timing interlocks with these gains: their timing certificate's (where it
+        holds here, as the verification found), within what the config sets."""
+        certified = supervisor_limits(gain.timing) if timing_holds and gain.timing else None
+        given = [k for k in TIMING_KEYS if set_in_file(self.cfg, "supervisor", k)]
+        return timing_limits(self.cfg.supervisor, given, certified, gain.id)
+
+    def _verify_in_process(self, gain: gainfile.GainFile) -> bool:
+        """Start-up only (no loop yet): the same checks the install subprocess runs; whether
+        the gains' timing certificate holds."""
         check_shape(self.model, gain.K, gain.name or "gain")
         j = judge(self.model, gain, self.rate, self.cfg.control.torque_limit_Nm,
                   self.cfg.design.check_tol, with_margin=False, min_rate=False,
@@ -248,6 +272,7 @@ class Daemon:
             raise GainsRefusedError(f"gains {gain.id} refused at {self.rate:g} Hz: "
                                + "; ".join(c.name for c in j.report.failed())
                                + "\n" + format_judgement(j))
+        return j.timing_holds
 
     @staticmethod
     def _certificate(gain: GainFile) -> Certificate:
@@ -256,11 +281,11 @@ class Daemon:
                                     "verify` on the bare K and install the file it certifies")
         return gain.cert
 
-    def _active(self, stored: StoredGain) -> ActiveGains:
+    def _active(self, stored: StoredGain, limits: TimingLimits) -> ActiveGains:
         g = stored.gain
         cert = self._certificate(g)
         return ActiveGains.of(g.K, cert.P, cert.tau_inv, stored.version, g.id,
-                              estimator_for(g, self.cfg))
+                              estimator_for(g, self.cfg), limits)
 
     # -- running ---------------------------------------------------------------------------
     def run(self, stop: threading.Event, cycles: int | None = None,
@@ -424,6 +449,12 @@ class Daemon:
             self._event(f"gains {gain.id} refused: {failed}", level=logging.WARNING)
             return {"ok": False, "error": f"refused at {self.rate:g} Hz: {failed}",
                     "report": verdict["report"]}
+        try:
+            limits = self._timing_limits(gain, bool(verdict.get("timing_holds")))
+        except TimingLimitsError as exc:
+            self._event(f"gains {gain.id} refused: {exc}", level=logging.WARNING)
+            return {"ok": False, "error": f"refused: {exc}; nothing changed",
+                    "report": verdict["report"]}
         added = version is None
         if version is None:
             version = self.store.add(gain)  # a file only: `current` and history unchanged
@@ -431,7 +462,8 @@ class Daemon:
         reply = ({"ok": False, "error": f"the request's deadline passed {-left:.3f} s ago "
                                         "during the verification; not swapped"} if left <= 0
                  else self.loop.request(CommandName.SWAP_GAINS, timeout=left,
-                                        gains=self._active(self.store.load(version))))
+                                        gains=self._active(self.store.load(version),
+                                                           limits)))
         if not reply.get("ok"):
             if added:
                 self.store.discard(version)
@@ -441,7 +473,9 @@ class Daemon:
             self.store.activate(version)
         else:
             self.store.rollback()
-        self._event(f"gains swapped: {reply['message']}")
+        self._event(f"gains swapped: {reply['message']}; timing interlocks: stale_cycles "
+                    f"{limits.stale_cycles}, overrun_streak {limits.overrun_streak} "
+                    f"({limits.source})")
         return {**reply, "version": version, "report": verdict["report"]}
 
     def _verify_subprocess(self, gain: GainFile, deadline: float) -> dict[str, Any]:

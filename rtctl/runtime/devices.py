@@ -81,13 +81,14 @@ class Devices:
             self.close()
             raise
 
-    def rig(self, units: Units | None = None) -> CanRig:
-        """The loop's view of the two devices, on the loop's socket."""
+    def rig(self, units: Units | None = None, max_lag: int | None = None) -> CanRig:
+        """The loop's view of the two devices, on the loop's socket; `max_lag`: how many
+        SYNCs back a reply may answer (default [supervisor] stale_cycles)."""
         assert self.loop_bus is not None
         b, slowdown = self.cfg.bus, self.cfg.loop.slowdown
         return CanRig(self.loop_bus, RigIds(b.drive_node_id, b.encoder_node_id, b.master_node_id),
                       units or driver_units(self.cfg.sensors, self.cfg.plant),
-                      max_lag=self.cfg.supervisor.stale_cycles,
+                      max_lag=max_lag or self.cfg.supervisor.stale_cycles,
                       plant_now=lambda: time.monotonic() / slowdown,
                       bcm=self.cfg.loop.sync_source == "bcm")
 

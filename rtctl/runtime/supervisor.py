@@ -9,10 +9,12 @@ decides the torque and the drive's target for the RPDO of the same cycle.
 
 from __future__ import annotations
 
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 from enum import IntEnum
 
 from rtctl.config import SupervisorParams
+from rtctl.errors import RtctlError
 from rtctl_drivers import cia402
 from rtctl_drivers.cia402 import PowerState
 
@@ -100,6 +102,54 @@ class Slots:
     late_streak: int = 0
 
 
+class TimingLimitsError(RtctlError):
+    """The config sets a timing interlock looser than the gains' timing certificate."""
+
+
+@dataclass(frozen=True)
+class TimingLimits:
+    """The timing interlocks in effect with one gain file, and where they come from."""
+
+    stale_cycles: int
+    overrun_streak: int
+    source: str  # a line for the start-up log and the swap's event
+    waived: str = ""  # what runs looser than certified ([supervisor] waive_timing_certificate)
+
+
+TIMING_KEYS = ("stale_cycles", "overrun_streak")
+
+
+def timing_limits(params: SupervisorParams, given: Collection[str],
+                  certified: Mapping[str, int] | None, gains_id: str) -> TimingLimits:
+    """stale_cycles and overrun_streak: a key the config leaves out takes the certificate's
+    limit (`certified`: None when the gains have none that holds here; then the config's
+    values, defaults included, as they are); a key it sets is kept if no looser, and a looser
+    one is refused unless waived."""
+    if certified is None:
+        return TimingLimits(params.stale_cycles, params.overrun_streak,
+                            f"the config's ({gains_id} has no timing certificate that holds "
+                            "here)")
+    out, from_cert, loose = {}, [], []
+    for key in TIMING_KEYS:
+        value, allowed = getattr(params, key), certified[key]
+        if key not in given:
+            out[key] = allowed
+            from_cert.append(key)
+        else:
+            out[key] = value
+            if value > allowed:
+                loose.append(f"[supervisor] {key} = {value} is looser than {allowed}, the "
+                             f"most the timing certificate of {gains_id} allows")
+    if loose and not params.waive_timing_certificate:
+        raise TimingLimitsError("; ".join(loose) + ": set it no looser, or [supervisor] "
+                                "waive_timing_certificate = true to run uncertified")
+    source = (f"{', '.join(from_cert)} from the timing certificate of {gains_id}"
+              if from_cert else "the config's")
+    waived = ("; ".join(loose) + " (waived: [supervisor] waive_timing_certificate = true)"
+              if loose else "")
+    return TimingLimits(out["stale_cycles"], out["overrun_streak"], source, waived)
+
+
 class Supervisor:
     """The mode machine and the interlocks (DESIGN.md §5), updated once a cycle by the loop.
 
@@ -114,6 +164,8 @@ class Supervisor:
     def __init__(self, params: SupervisorParams, period_s: float, torque_limit_Nm: float
                  ) -> None:
         self.p = params
+        # The timing interlocks: the config's, or the running gains' timing certificate's.
+        self.stale_cycles, self.overrun_streak = params.stale_cycles, params.overrun_streak
         self.period_s = period_s
         self.torque_limit_Nm = torque_limit_Nm
         self.mode = Mode.IDLE
@@ -216,9 +268,9 @@ class Supervisor:
     def _interlock(self, s: Slots) -> Cause:
         p = self.p
         # First: a loop that is behind also misses frames; the overrun is the root cause.
-        if s.late_streak >= p.overrun_streak:
+        if s.late_streak >= self.overrun_streak:
             return Cause.OVERRUN
-        if s.drive_missing >= p.stale_cycles or s.encoder_missing >= p.stale_cycles:
+        if s.drive_missing >= self.stale_cycles or s.encoder_missing >= self.stale_cycles:
             return Cause.ENCODER_STALE
         if (s.cart_speed_mps > p.max_cart_speed_mps
                 or s.stick_rate_radps > p.max_stick_rate_radps):

@@ -15,7 +15,7 @@ import numpy as np
 from rtctl.design.estimator_model import PAPER_ESTIMATOR, EstimatorSpec
 from rtctl.runtime.estimator import Estimator, Observer, make_estimator
 from rtctl.runtime.excitation import Excitation
-from rtctl.runtime.supervisor import Mode, Slots, Supervisor
+from rtctl.runtime.supervisor import Mode, Slots, Supervisor, TimingLimits
 from rtctl_drivers import cia402
 from rtctl_drivers.rig import Reading
 from rtctl_drivers.units import Units
@@ -32,12 +32,15 @@ class ActiveGains:
     version: int
     id: str
     estimator: EstimatorSpec = PAPER_ESTIMATOR
+    # The supervisor's stale_cycles and overrun_streak with these gains (None: its own).
+    limits: TimingLimits | None = None
 
     @classmethod
     def of(cls, K: np.ndarray, P: np.ndarray, tau_inv: float, version: int, gid: str,
-           estimator: EstimatorSpec = PAPER_ESTIMATOR) -> ActiveGains:
+           estimator: EstimatorSpec = PAPER_ESTIMATOR, limits: TimingLimits | None = None
+           ) -> ActiveGains:
         return cls(tuple(float(v) for v in np.ravel(K)), tuple(float(v) for v in np.ravel(P)),
-                   float(tau_inv), version, gid, estimator)
+                   float(tau_inv), version, gid, estimator, limits)
 
 
 # Two SYNCs can come close together after a late cycle: one count over 20 µs would look
@@ -60,6 +63,7 @@ class Update:
         self._gains = gains
         self.estimator: Estimator | Observer = make_estimator(gains.estimator, period_s)
         self.sup = supervisor
+        self._apply_limits(gains)
         self.slots = Slots()
         self.excitation: Excitation | None = None  # `rtctl identify --excite`'s PRBS
         self._primed = False  # both devices have answered at least once
@@ -77,7 +81,13 @@ class Update:
             old, self.estimator = self.estimator, make_estimator(new.estimator, self.period)
             if self._primed:
                 self.estimator.seed(*old.handover())
+        self._apply_limits(new)
         self._gains = new
+
+    def _apply_limits(self, gains: ActiveGains) -> None:
+        if gains.limits is not None:
+            self.sup.stale_cycles = gains.limits.stale_cycles
+            self.sup.overrun_streak = gains.limits.overrun_streak
 
     def __call__(self, r: Reading, heartbeat_age_s: float, emcy_count: int,
                  late_streak: int) -> tuple[float, int]:

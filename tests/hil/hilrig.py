@@ -83,7 +83,9 @@ def for_a_slow_guest(sim_toml: str, x0: tuple[float, float, float, float] | None
         # calls it an overrun or a stale encoder. The drive's own deadlines are unchanged.
         # 25 was too few: a CI run's guest ran 25 late in a row after 8.6 s of the balance
         # (174 of 9570 late, its cyclictest's worst 34 ms); late here is 1 ms of plant time.
-        sim_toml += "\n[supervisor]\noverrun_streak = 100\nstale_cycles = 10\n"
+        # Looser than the gains' timing certificate: waived, as a slowed guest needs.
+        sim_toml += ("\n[supervisor]\noverrun_streak = 100\nstale_cycles = 10\n"
+                     "waive_timing_certificate = true\n")
     return sim_toml
 
 

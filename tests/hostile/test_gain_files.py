@@ -335,3 +335,41 @@ def test_rounding_claims_beyond_the_printed_digits_are_refused(claim_key, factor
     if math.isfinite(claim):
         err = refusal(sealed(doc))
         assert err.field == f"certificate.rounding.{claim_key}"
+
+
+def _timing_edit(key, value):
+    return lambda d: d["timing"].update({key: value})
+
+
+@pytest.mark.parametrize(("edit", "field", "words"), [
+    (lambda d: d.update(timing=[1, 2]), "timing", "must be an object"),
+    (lambda d: d["timing"].update(spare=1), "timing.spare", "unknown key"),
+    (lambda d: d["timing"].pop("P"), "timing.P", "missing"),
+    (_timing_edit("max_stall_periods", -1), "timing.max_stall_periods", "whole number 0..100"),
+    (_timing_edit("max_lost_replies", 2.5), "timing.max_lost_replies", "whole number"),
+    (_timing_edit("min_spacing_cycles", True), "timing.min_spacing_cycles", "whole number"),
+    (_timing_edit("rate_hz", 0), "timing.rate_hz", "positive rate (Hz)"),
+    (_timing_edit("P", [[1.0, 0.0]]), "timing.P", "not square"),
+    (_timing_edit("P", [[1.0, 2.0], [0.0, 1.0]]), "timing.P", "not symmetric"),
+])
+def test_bad_timing_objects_are_refused_naming_the_field(edit, field, words):
+    doc = paper_doc()
+    edit(doc)
+    err = refusal(sealed(doc))
+    assert err.field == field and words in str(err), str(err)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(mutated(PAPER, under="timing"))
+def test_mutated_timing_certificates_hold_or_are_reported_not_holding(model, doc):
+    """Whatever timing object a file holds: refused with its field named, or judged; and a
+    verdict that it holds is true: the stored P decays through every certified event."""
+    from rtctl.design import timing
+
+    gain, j = _verdict(model, json.dumps(doc))
+    if isinstance(gain, gains.GainFileError):
+        assert str(gain).startswith("mutant.json: ") and gain.field
+    if j is not None and j.timing_holds:
+        assert all(c.passed for c in timing.check(model, gain.K, certify.PAPER_ESTIMATOR,
+                                                  gain.timing))
+        assert gain.timing.rate_hz == 1000.0

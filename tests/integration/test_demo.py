@@ -36,11 +36,12 @@ def demo(tmp_path, *args: str) -> subprocess.CompletedProcess:
 
 
 def test_the_demo_replays_the_master_s_stalls_and_late_cycles(tmp_path):
-    """A stall of 3 periods and a SYNC 0.6 of a period late are held; a stall of 5 periods
-    (the overrun streak) is stopped by OVERRUN, and the exit status says so."""
+    """A stall of 3 periods and a SYNC 0.6 of a period late are held; a stall of 9 periods
+    (one past the gains' timing certificate) is stopped by OVERRUN, and the exit status
+    says so."""
     held = demo(tmp_path, "--seconds", "3", "--master-stall", "1.5:3", "--late-cycle", "2:0.6")
     assert held.returncode == 0 and "BALANCED" in held.stdout, held.stdout + held.stderr
-    tripped = demo(tmp_path, "--seconds", "3", "--master-stall", "1.5:5")
+    tripped = demo(tmp_path, "--seconds", "3", "--master-stall", "1.5:9")
     assert tripped.returncode == 1 and "OVERRUN" in tripped.stdout, tripped.stdout
 
 

@@ -86,7 +86,9 @@ def test_a_burst_of_missing_encoder_tpdos_zeroes_the_torque_and_keeps_the_balanc
     # tolerance). Fed back, a fresh cart with a frozen stick is a loop of the cart alone,
     # which K makes unstable: the cart ran away to the soft limit within 12 misses. No
     # fresh state, no torque: the stick hardly moves in 15 ms.
-    rig = rig_factory(faults=("drop@0.3:count=15",), supervisor={"stale_cycles": 20})
+    # 15 lost in a row is past the timing certificate: waived, to see the rule alone.
+    rig = rig_factory(faults=("drop@0.3:count=15",),
+                      supervisor={"stale_cycles": 20, "waive_timing_certificate": True})
     records = running(rig, 600)
     assert (records["mode"][-300:] == Mode.RUNNING).all()
     missing = np.nonzero(records["flags"] & FLAG_ENCODER_MISSING)[0]
@@ -96,11 +98,13 @@ def test_a_burst_of_missing_encoder_tpdos_zeroes_the_torque_and_keeps_the_balanc
 
 
 def test_encoder_stale_quick_stops_and_reset_works_once_it_is_back(rig_factory):
-    rig = rig_factory(faults=("drop@0.1:count=5",))
+    rig = rig_factory(faults=("drop@0.1:count=12",))
+    stale = rig.loop.sup.stale_cycles  # the gains' timing certificate's: 9
     running(rig, 90)
     records = rig.run(30)
     i = assert_reaction(records, Cause.ENCODER_STALE, QUICK_STOP)
-    assert (records["flags"][i - 2:i + 1] & 2).all()  # three misses in a row
+    assert (records["flags"][i - stale + 1:i + 1] & 2).all()  # stale_cycles misses in a row
+    assert not records["flags"][i - stale] & 2
     records = rig.run(20)  # the encoder answers again
     assert rig.request("reset")["ok"]
     records = rig.run(5)

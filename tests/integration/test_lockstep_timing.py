@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from rtctl.config import load_config
+from rtctl.design import gains as gains_file
 from rtctl.lockstep import LateCycle, MasterStall
 from rtctl.runtime.commands import CommandName
 from rtctl.runtime.supervisor import Cause, Mode
@@ -17,10 +18,11 @@ from ..conftest import PAPER_GAINS
 
 OBSERVER_GAINS = PAPER_GAINS.parent / "paper-observer.json"
 T = 1e-3  # configs/sim.toml's 1 kHz
+NEAR_UPRIGHT = np.array([0.01, 0.0, 0.01, 0.0])
 
 
-def armed(rig_factory, gains=PAPER_GAINS, timing=()):
-    rig = rig_factory(gains=gains, timing=tuple(timing))
+def armed(rig_factory, gains=PAPER_GAINS, timing=(), x0=None):
+    rig = rig_factory(gains=gains, timing=tuple(timing), x0=x0)
     rig.loop.submit(CommandName.ARM, timeout=10)
     return rig
 
@@ -50,11 +52,39 @@ def test_a_master_stall_runs_the_plant_on_with_the_torque_held(rig_factory):
     assert rig.loop.schedule.sync_s() == pytest.approx(rig.sim.now(), abs=1e-9)
 
 
-def test_a_stall_of_overrun_streak_periods_trips_overrun(rig_factory):
-    streak = load_config(SIM_CONFIG).supervisor.overrun_streak
-    rig = armed(rig_factory, timing=[MasterStall(1.0, streak)])
+@pytest.mark.parametrize("gains", [PAPER_GAINS, OBSERVER_GAINS],
+                         ids=["finite differences", "observer"])
+def test_the_certified_stall_holds_and_one_period_more_trips_overrun(rig_factory, gains):
+    """The supervisor's overrun_streak comes from the gains' timing certificate (the sim
+    config leaves it out): its longest stall runs on, one period longer is an OVERRUN. From
+    near the upright: the certificate is the loop's decay, not the track (from the paper's
+    x0 the cart passes 0.12 m, and an 8-period stall there trips SOFT_TRACK)."""
+    k = gains_file.load(gains).timing.max_stall_periods
+    rig = armed(rig_factory, gains=gains, timing=[MasterStall(1.0, k)], x0=NEAR_UPRIGHT)
+    assert rig.loop.sup.overrun_streak == k + 2
+    rig.run(1500)
+    assert rig.loop.sup.mode == Mode.RUNNING, rig.daemon.events
+    rig.close()
+    rig = armed(rig_factory, gains=gains, timing=[MasterStall(1.0, k + 1)], x0=NEAR_UPRIGHT)
     rig.run(1100)
     assert rig.loop.sup.cause == Cause.OVERRUN, rig.daemon.events
+
+
+@pytest.mark.parametrize("node", ["encoder", "drive"])
+def test_the_certified_lost_replies_hold_and_one_more_trips_encoder_stale(rig_factory, node):
+    n = gains_file.load(OBSERVER_GAINS).timing.max_lost_replies
+    rig = rig_factory(gains=OBSERVER_GAINS, faults=(f"drop@1.0:node={node},count={n}",),
+                      x0=NEAR_UPRIGHT)
+    rig.loop.submit(CommandName.ARM, timeout=10)
+    assert rig.loop.sup.stale_cycles == n + 1
+    rig.run(1500)
+    assert rig.loop.sup.mode == Mode.RUNNING, rig.daemon.events
+    rig.close()
+    rig = rig_factory(gains=OBSERVER_GAINS, faults=(f"drop@1.0:node={node},count={n + 1}",),
+                      x0=NEAR_UPRIGHT)
+    rig.loop.submit(CommandName.ARM, timeout=10)
+    rig.run(1500)
+    assert rig.loop.sup.cause == Cause.ENCODER_STALE, rig.daemon.events
 
 
 def test_a_late_cycle_samples_the_plant_late_and_the_next_sync_is_on_schedule(rig_factory):

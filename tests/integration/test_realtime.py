@@ -42,7 +42,8 @@ def test_on_the_host_clock_a_1_kHz_run_slowed_8x_balances_for_20_s(rig_factory, 
     # process, up to 96 ms seen: the plant stands still through that (`PlantClock`), the
     # loop skips 12 deadlines, under its overrun streak of 100.
     rig = rig_factory(lockstep=False, x0=CENTRED_X0, loop={"slowdown": 8.0},
-                      supervisor={"stale_cycles": 10, "overrun_streak": 100},
+                      supervisor={"stale_cycles": 10, "overrun_streak": 100,
+                                  "waive_timing_certificate": True},
                       bus={"rpdo_timeout_ms": 100})
     rig.run_async(20_400)
     assert rig.loop.request("arm", timeout=10)["ok"]
@@ -66,7 +67,8 @@ def test_on_the_host_clock_the_plant_stands_still_while_this_process_is_stopped(
     loop through them, and the loop, which skips 31 deadlines each time, balances on."""
     stall_s, stops = 0.25, 4
     rig = rig_factory(lockstep=False, x0=CENTRED_X0, loop={"slowdown": 8.0},
-                      supervisor={"stale_cycles": 10, "overrun_streak": 100},
+                      supervisor={"stale_cycles": 10, "overrun_streak": 100,
+                                  "waive_timing_certificate": True},
                       bus={"rpdo_timeout_ms": 100})
     rig.run_async(4000)
     assert rig.loop.request("arm", timeout=10)["ok"], rig.host_figures()
@@ -107,7 +109,8 @@ def test_on_the_host_clock_a_slowed_loop_keeps_plant_time(rig_factory):
     8x small."""
     rig = rig_factory(lockstep=False, loop={"slowdown": 8.0},
                       bus={"rpdo_timeout_ms": 100},
-                      supervisor={"stale_cycles": 10, "overrun_streak": 50})
+                      supervisor={"stale_cycles": 10, "overrun_streak": 50,
+                                  "waive_timing_certificate": True})
     rig.run_async(1000)
     assert rig.loop.request("arm", timeout=10)["ok"]
     rig._thread.join(timeout=60)
@@ -128,7 +131,8 @@ def test_on_the_host_clock_a_stalled_loop_trips_the_overrun_interlock(rig_factor
     # above: at 1 kHz the host once ran 20 cycles late in a row while IDLE (CI, stop 20),
     # and tripped OVERRUN before the arm. An overrun streak of 20, well under the stall's 50.
     rig = rig_factory(lockstep=False, x0=CENTRED_X0, loop={"slowdown": 3.0},
-                      supervisor={"stale_cycles": 10, "overrun_streak": 20},
+                      supervisor={"stale_cycles": 10, "overrun_streak": 20,
+                                  "waive_timing_certificate": True},
                       bus={"rpdo_timeout_ms": 100})
     stalled_at: list[int] = []
 

@@ -86,7 +86,8 @@ def test_stop_under_load_is_answered_and_acted_on_within_100_ms_unless_the_host_
         # process (`PlantClock`).
         measure_stop_under_load(rig_factory(
             gains=PAPER_GAINS, lockstep=False, x0=np.zeros(4), bus={"rpdo_timeout_ms": 100},
-            supervisor={"stale_cycles": 100, "overrun_streak": 1000}), observer)
+            supervisor={"stale_cycles": 100, "overrun_streak": 1000,
+                        "waive_timing_certificate": True}), observer)
     finally:
         sys.setswitchinterval(switch)
 

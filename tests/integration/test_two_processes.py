@@ -37,8 +37,10 @@ def test_on_the_host_clock_rtctl_sim_and_rtctl_run_as_two_processes_balance_slow
                       "[telemetry]\nenabled = false\n"
                       # As the slowed HIL guest (tests/hil/hilrig.py): this host stalls a
                       # process for ms now and then, in bursts; streaks of 100 late or 10
-                      # missing cycles, not 5 and 3, before an OVERRUN or a stale encoder.
-                      "[supervisor]\noverrun_streak = 100\nstale_cycles = 10\n")
+                      # missing cycles, not 5 and 3, before an OVERRUN or a stale encoder:
+                      # looser than the gains' timing certificate, so waived.
+                      "[supervisor]\noverrun_streak = 100\nstale_cycles = 10\n"
+                      "waive_timing_certificate = true\n")
     env = {**os.environ, "RTCTL_CAN_DIR": str(tmp_path / "can")}
     logs = {name: open(tmp_path / f"{name}.log", "w") for name in ("sim", "daemon")}  # noqa: SIM115
     sim = subprocess.Popen([sys.executable, "-m", "rtctl", "sim", "--interface", INTERFACE,

@@ -138,3 +138,28 @@ def test_plot_without_matplotlib_says_how_to_get_it(tmp_path):
     assert r.returncode == ExitStatus.UNAVAILABLE, r.stderr
     assert "pip install 'rtctl[plot]'" in r.stderr, r.stderr
     assert "Traceback" not in r.stderr
+
+
+@pytest.mark.slow
+def test_gains_timing_reproduces_the_shipped_certificate_and_verify_prints_it(tmp_path):
+    """`rtctl gains timing` on K* with finite differences finds what the shipped file
+    stores; `verify` re-checks it and prints the tolerance and the supervisor's limits; a
+    file given another estimator loses it (it was certified with the old one)."""
+    out = tmp_path / "K-timed.json"
+    r = rtctl("gains", "timing", str(PAPER_GAINS), "-o", str(out))
+    assert r.returncode == 0, r.stdout + r.stderr
+    stored = json.loads(PAPER_GAINS.read_text())["timing"]
+    found = json.loads(out.read_text())["timing"]
+    for key in ("rate_hz", "max_stall_periods", "max_lost_replies", "min_spacing_cycles"):
+        assert found[key] == stored[key], key
+    assert "stale_cycles 9, overrun_streak 10" in r.stdout, r.stdout
+    v = rtctl("gains", "verify", str(out), "--no-margin", "--no-min-rate")
+    assert v.returncode == 0, v.stdout + v.stderr
+    assert ("timing faults: master stalls up to 8 period(s) and up to 8 lost replies in a "
+            "row, each at least 9 cycle(s) after the last (at 1000 Hz)") in v.stdout, v.stdout
+    v = rtctl("gains", "verify", str(out), "--rate", "2000", "--no-margin", "--no-min-rate")
+    assert "timing faults: not certified at 2000 Hz" in v.stdout, v.stdout
+    e = rtctl("gains", "estimator", str(out), "--estimator", "filtered", "-o",
+              str(tmp_path / "K-filtered.json"))
+    assert e.returncode == 0, e.stdout + e.stderr
+    assert "timing" not in json.loads((tmp_path / "K-filtered.json").read_text())

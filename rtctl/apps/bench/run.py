@@ -48,7 +48,8 @@ def bench_config(rate_hz: float, telemetry: bool) -> tuple[RigConfig, can.BusABC
                                       record=telemetry),
         # A bench measures timing; it must not stop itself on a timing interlock.
         supervisor=dataclasses.replace(cfg.supervisor, stale_cycles=1_000_000,
-                                       overrun_streak=1_000_000)), bus
+                                       overrun_streak=1_000_000,
+                                       waive_timing_certificate=True)), bus
 
 
 def run_loop(seconds: float, rate_hz: float = 1000.0, telemetry: bool = False,
