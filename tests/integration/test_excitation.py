@@ -103,7 +103,9 @@ def test_the_control_socket_request_starts_one_or_refuses_with_the_allowance(rig
 
     rig = rig_factory(sim={"platform_scale": 0.0}, x0=UPRIGHT)
     assert rig.request("arm")["ok"]
-    runner = rig.run_async(cycles=4000)
+    # Until stopped, not for a number of cycles: lockstep may run 4000 before the two
+    # requests below are handled (it did once, at about 10 kHz).
+    runner = rig.run_async()
     deadline = time.monotonic() + 60
     too_much = rig.daemon.handle({"cmd": "excite", "seconds": 1.0, "amplitude_Nm": 1.0,
                                   "deadline_s": deadline})
@@ -112,6 +114,10 @@ def test_the_control_socket_request_starts_one_or_refuses_with_the_allowance(rig
     reply = rig.daemon.handle({"cmd": "excite", "seconds": 1.0, "deadline_s": deadline})
     assert reply["ok"], reply
     assert "PRBS for 1000 cycles" in reply["message"]
+    while time.monotonic() < deadline and not rig.loop.update.excitation.status()["ended"]:
+        time.sleep(0.05)
+    rig.stop.set()
     runner.join(timeout=120)
-    assert rig.loop.status()["excitation"]["ended"] == "done: 1000 cycles"
+    assert rig.loop.status()["excitation"]["ended"] == "done: 1000 cycles", (
+        "not done within 60 s of wall time", rig.loop.status()["excitation"])
     assert any(e.startswith("excitation: ") for e in rig.daemon.events)
