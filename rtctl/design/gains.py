@@ -19,6 +19,7 @@ import json
 import math
 import re
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from decimal import Decimal
 from pathlib import Path
@@ -307,18 +308,25 @@ def _signal_list(value: Any, source: str, name: str, names: tuple[str, ...],
     return value
 
 
+def _keyed_object(value: Any, source: str, where: str, known: set[str],
+                  required: Sequence[str]) -> None:
+    """`where` is an object of `known` keys with every one of `required` (the first
+    missing one, in that order, is named)."""
+    if not isinstance(value, dict):
+        raise GainFileError(source, where, "must be an object")
+    unknown = sorted(set(value) - known)
+    if unknown:
+        raise GainFileError(source, f"{where}.{unknown[0]}",
+                            f"unknown key; known: {sorted(known)}")
+    for key in required:
+        if key not in value:
+            raise GainFileError(source, f"{where}.{key}", "missing")
+
+
 def _certificate(value: Any, source: str, K: np.ndarray
                  ) -> tuple[Certificate, dict[str, float] | None]:
     where = "certificate"
-    if not isinstance(value, dict):
-        raise GainFileError(source, where, "must be an object")
-    unknown = sorted(set(value) - CERTIFICATE_KEYS)
-    if unknown:
-        raise GainFileError(source, f"{where}.{unknown[0]}",
-                            f"unknown key; known: {sorted(CERTIFICATE_KEYS)}")
-    for key in ("P", "tau_inv", "eps", "gamma0"):
-        if key not in value:
-            raise GainFileError(source, f"{where}.{key}", "missing")
+    _keyed_object(value, source, where, CERTIFICATE_KEYS, ("P", "tau_inv", "eps", "gamma0"))
     P = _matrix(value["P"], source, f"{where}.P")
     n = K.shape[1]
     if P.shape != (n, n):
@@ -348,15 +356,7 @@ def _timing(value: Any, source: str) -> TimingCertificate:
     """The timing certificate: its tolerance as counts, its P square and symmetric (whether
     P holds for this K and estimator is `gains verify`'s check, not the parser's)."""
     where = "timing"
-    if not isinstance(value, dict):
-        raise GainFileError(source, where, "must be an object")
-    unknown = sorted(set(value) - TIMING_KEYS)
-    if unknown:
-        raise GainFileError(source, f"{where}.{unknown[0]}",
-                            f"unknown key; known: {sorted(TIMING_KEYS)}")
-    for key in sorted(TIMING_KEYS):
-        if key not in value:
-            raise GainFileError(source, f"{where}.{key}", "missing")
+    _keyed_object(value, source, where, TIMING_KEYS, sorted(TIMING_KEYS))
     counts = {}
     for key, top in (("max_stall_periods", MAX_TIMING_EVENT),
                      ("max_lost_replies", MAX_TIMING_EVENT),

@@ -294,7 +294,8 @@ def search(model: Polytope, K: np.ndarray, est: EstimatorSpec, rate_hz: float,
     assert P is not None
     cert = TimingCertificate(rate_hz, stall, lost, hi, P)
     if not all(c.passed for c in check(model, K, est, cert)):
-        # The solver's P does not hold to the margins in numpy: one spacing step back off.
+        # The solver's P does not hold to the margins in numpy: the next larger spacing
+        # whose P does.
         return _first_checked(model, K, est, cert, feasible, chosen(stall, lost),
                               spacing_limit_cycles)
     return cert
@@ -322,4 +323,4 @@ def supervisor_limits(cert: TimingCertificate) -> dict[str, int]:
 
 
 def spacing_s(cert: TimingCertificate) -> float:
-    return cert.min_spacing_cycles / cert.rate_hz if cert.rate_hz > 0 else math.inf
+    return cert.min_spacing_cycles / cert.rate_hz

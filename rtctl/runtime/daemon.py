@@ -127,8 +127,7 @@ class Daemon:
         # The socket path first: a bad --socket is refused before the store or the bus is
         # touched.
         self.server = ControlServer(self.socket_path, self.handle).bind()
-        stored, timing_holds = self._initial_gains()
-        limits = self._timing_limits(stored.gain, timing_holds)
+        stored, limits = self._initial_gains()
         log.info("timing interlocks: stale_cycles %d, overrun_streak %d (%s)",
                  limits.stale_cycles, limits.overrun_streak, limits.source)
         if limits.waived:
@@ -238,21 +237,22 @@ class Daemon:
                         fields="event=recording state=off")
         return proc
 
-    def _initial_gains(self) -> tuple[StoredGain, bool]:
-        """The gains to start with, verified; and whether their timing certificate holds."""
+    def _initial_gains(self) -> tuple[StoredGain, TimingLimits]:
+        """The gains to start with, verified, and the timing interlocks they run with."""
         current = self.store.current()
         if self.gains_file is not None:
             gain = gainfile.load(self.gains_file)
             holds = self._verify_in_process(gain)
             self._certificate(gain)
-            self._timing_limits(gain, holds)  # refused before the store changes
+            limits = self._timing_limits(gain, holds)  # refused before the store changes
             if current is not None and current.gain.sha256 == gain.sha256:
-                return current, holds
-            return self.store.activate(self.store.add(gain)), holds
+                return current, limits
+            return self.store.activate(self.store.add(gain)), limits
         if current is None:
             raise RtctlError(f"no gains installed in {self.store.root}: install some first "
                              "with `rtctl gains install --offline K.json`, or pass --gains")
-        return current, self._verify_in_process(current.gain)
+        holds = self._verify_in_process(current.gain)
+        return current, self._timing_limits(current.gain, holds)
 
     def _timing_limits(self, gain: GainFile, timing_holds: bool) -> TimingLimits:
         """The timing interlocks with these gains: their timing certificate's (where it
