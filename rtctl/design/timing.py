@@ -147,8 +147,8 @@ def _event_map(Ad: np.ndarray, Bd: np.ndarray, K: np.ndarray, est: EstimatorSpec
         # The drive holds u_prev through the stall; the SYNC after it latches u.
         held = sum(np.linalg.matrix_power(Ad, i) for i in range(s + 1)) @ Bd
         x = np.linalg.matrix_power(Ad, s + 1) @ x + held @ u_prev
-        # The observer predicts through the skipped SYNCs with the torque it sent last.
-        u_next = K @ cycle(C @ x, True, True, u, skipped=s, u_skipped=u)
+        # The observer predicts through the skipped SYNCs with the torque the drive held.
+        u_next = K @ cycle(C @ x, True, True, u, skipped=s, u_skipped=u_prev)
         x = Ad @ x + Bd @ u
     else:
         drive_in, encoder_in = event.kind == LOST_ENCODER, event.kind == LOST_DRIVE

@@ -112,14 +112,16 @@ class Observer:
     x̂ is the prediction for the next SYNC, when this cycle's command takes effect. Each
     cycle: correct the prediction with each reading that answers a newer SYNC than the last
     one used (first predicting through any SYNCs skipped in between, counted on the SYNCs'
-    own times); then predict one period on with the torque the drive now applies (sent last
-    cycle). A missing reading, or one answering an older SYNC, corrects nothing. On even
-    SYNCs with no misses this is exactly `linear_estimator`.
+    own times, with the torque the drive held through them); then predict one period on
+    with the torque the drive now applies (sent last cycle). A missing reading, or one
+    answering an older SYNC, corrects nothing. On even SYNCs with no misses this is exactly
+    `linear_estimator`.
 
     Its times are the SYNCs' slots on the schedule, not their samples' own: a model
     stepped once per period counts periods, and a late SYNC (sampled up to a period after
     its slot, the next one on time) is still one period from each neighbour. Counted on the
-    sample times instead, such a pair looked like one SYNC and x̂ ran away.
+    sample times instead, such a pair looked like one SYNC and x̂ ran away. The loop never
+    sends a SYNC more than a period after its slot (`ControlLoop._wait`).
     """
 
     ON_SCHEDULE = True
@@ -163,7 +165,8 @@ class Observer:
         """This cycle's readings (None: missing) at the plant times (s) of the SYNCs they
         answer, and the torque (N*m) sent last cycle, which the drive applies now."""
         x, T = self.x, self.period
-        self._u_applied = u_sent_Nm
+        # Through SYNCs that never went out the drive held what it latched at the last one.
+        held, self._u_applied = self._u_applied, u_sent_Nm
         if not self._started:
             if xc is None or th is None:
                 return x
@@ -176,7 +179,7 @@ class Observer:
         if new_c or new_s:
             newest = max(t_cart if new_c else newer, t_stick if new_s else newer)
             for _ in range(round((newest - self._anchor) / T) - self._steps):
-                self._predict(u_sent_Nm)  # SYNCs skipped since the last prediction
+                self._predict(held)  # SYNCs skipped since the last prediction
             self._anchor, self._steps = newest, 0
             # Only readings of that SYNC; both innovations against the prediction:
             # x̂ = x̂⁻ + L (y − C x̂⁻).

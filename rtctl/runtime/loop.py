@@ -260,20 +260,24 @@ class ControlLoop:
             self.rig.wait_for_sync(deadline + self.wall_period)
             return time.monotonic() - deadline
         now, period = time.monotonic(), self.wall_period
-        if now - deadline > period:
-            # Stalled past whole periods: those SYNCs are lost. Do not replay them back to
-            # back (the drive would see a burst); count them, and go on from the next one.
-            missed = int((now - deadline) / period)
+        while True:
+            if deadline - now > self.spin:
+                time.sleep(deadline - now - self.spin)
+            while (now := time.monotonic()) < deadline:
+                pass
+            if now - deadline <= period:
+                return now - deadline
+            # Held off past whole periods (mostly as the sleep ends, where a stolen CPU
+            # lands): those SYNCs are lost. Not replayed back to back (the drive would see
+            # a burst) nor sent periods late on their own slot (a late sample passed off
+            # as on time): counted, and the next slot still ahead is waited for, so the
+            # devices keep sampling on the period grid.
+            missed = int((now - deadline) / period) + 1
             self.t0 += missed * period
             self.stats.skipped += missed
             self._late_streak += missed
             self._skipped_now = True  # this cycle is late, although its new deadline is not
             deadline += missed * period
-        if deadline - now > self.spin:
-            time.sleep(deadline - now - self.spin)
-        while (now := time.monotonic()) < deadline:
-            pass
-        return now - deadline
 
     # -- update ----------------------------------------------------------------------------
     def _update(self, r: Reading) -> tuple[float, int]:

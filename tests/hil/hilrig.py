@@ -28,7 +28,8 @@ from ..host_clock import HostClock
 from ..steady_loop import wait_for_steady_loop
 
 ROOT = Path(__file__).resolve().parent.parent.parent
-PAPER_GAINS = ROOT / "configs" / "gains" / "paper.json"
+# The gains the rig starts with: the paper's K* with the observer, the default estimator.
+PAPER_GAINS = ROOT / "configs" / "gains" / "paper-observer.json"
 SLOWDOWN = float(os.environ.get("RTCTL_HIL_SLOWDOWN", "1"))
 # Under TCG a process needs ~30 s to import numpy, scipy, canopen and zenoh.
 START_S = 300.0

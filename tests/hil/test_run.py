@@ -89,13 +89,9 @@ def run(tmp_path_factory, host_clock) -> Run:
     work = tmp_path_factory.mktemp("run")
     port = free_port()
     dump = Candump(work / "candump.log")
-    # The good file comes from our own synthesis, made while the rig starts up, with the
-    # running gains' estimator: the observer's loop rings under this guest's late cycles
-    # (3 CI runs ended 2-3 s after a swap to it; on the host, stolen CPU faults it within
-    # 1.5 s where finite differences balance 20 s). The swap across estimators is tested
-    # in lockstep (test_gains_install) and its handover in tests/unit/test_observer.py.
-    synth = subprocess.Popen(rtctl("gains", "synth", "--estimator", "finite_difference", "-o",
-                                   str(work / "K.json")), cwd=ROOT,
+    # The good file comes from our own synthesis (its default estimator, the observer),
+    # made while the rig starts up.
+    synth = subprocess.Popen(rtctl("gains", "synth", "-o", str(work / "K.json")), cwd=ROOT,
                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     rig = HilRig(work, telemetry=zenoh_json5(port), clock=host_clock)
     listener = subprocess.Popen([sys.executable, str(LISTENER), f"tcp/127.0.0.1:{port}",

@@ -209,3 +209,33 @@ def test_the_status_line_gives_the_worst_wake_up_since_the_previous_line():
     first, second = stats_line(loop), stats_line(loop)
     assert f"wake max={worst:6.0f} us" in first, first
     assert f"wake max={0.0:6.0f} us" in second, second
+
+
+def test_a_wake_up_later_than_a_period_skips_the_syncs_it_missed(monkeypatch):
+    """The host holds the loop off the CPU as its sleep ends (most of a cycle is that
+    sleep). Its SYNC then goes out on the newest slot, the ones it missed counted as
+    skipped: sent on its own old slot, a sample taken 3.5 periods late would be read as
+    on time, and the observer, which counts periods on the slots, runs off (issue 25)."""
+    ring = Ring.create(capacity=1 << 10)
+    loop = make_loop(f"scripted-{uuid.uuid4().hex[:8]}", ring)
+    real_sleep, sleeps, loop_thread = time.sleep, itertools.count(), threading.get_ident()
+
+    def held_off(seconds: float) -> None:
+        late = 3.5 * T if threading.get_ident() == loop_thread and next(sleeps) % 10 == 5 else 0
+        real_sleep(seconds + late)
+
+    sent: list[tuple[float, float]] = []  # (plant time sent, the slot's due time) per SYNC
+    rig_sync = loop.rig.sync
+    monkeypatch.setattr(loop.rig, "sync", lambda t, due: (sent.append((t, due)),
+                                                          rig_sync(t, due))[-1])
+    monkeypatch.setattr(time, "sleep", held_off)
+    try:
+        loop.t0 = time.monotonic()
+        for _ in range(30):
+            loop.cycle()
+    finally:
+        loop.rig.bus.shutdown()
+        ring.close()
+    lag = [t - due for t, due in sent]
+    assert max(lag) < T, f"a SYNC went out {max(lag) / T:.2f} periods after its slot"
+    assert loop.stats.skipped >= 3 * 3, f"skipped {loop.stats.skipped} deadlines"

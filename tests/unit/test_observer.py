@@ -153,3 +153,27 @@ def test_a_swap_of_estimators_goes_on_from_the_state(observed, first, second):
     for k in range(400, 410):
         x = new.update(0.0, round(0.5 * k * T / q) * q, k * T, k * T, 0.0)
         assert x[3] == pytest.approx(0.5, abs=q / T), (k, x)
+
+
+
+@pytest.mark.parametrize("stalled", [1, 3, 8], ids=lambda s: f"{s} SYNCs skipped")
+def test_through_a_master_stall_the_prediction_uses_the_torque_the_drive_held(observed,
+                                                                              stalled):
+    """The master skips SYNCs: the drive goes on applying the torque it latched at the last
+    SYNC that went out, and the command sent before the stall takes effect only at the late
+    SYNC. On a plant that is the observer's own model, read exactly, x̂ then stays exact."""
+    o = observed.estimator.observer
+    A, B = o.A_matrix, o.B_matrix[:, 0]
+    obs = Observer(o, T)
+    x, pending = np.zeros(4), 0.0
+    slots = [*range(100), *range(100 + stalled, 140)]  # the SYNCs that go out
+    worst = 0.0
+    for k, slot in enumerate(slots):
+        applied = pending  # latched at this SYNC, held until the next one goes out
+        xhat = obs.update(float(x[0]), float(x[2]), slot * T, slot * T, applied)
+        x_next = A @ x + B * applied  # what x̂ predicts: the plant one period on
+        worst = max(worst, float(np.max(np.abs(np.array(xhat) - x_next))))
+        pending = 0.3 * math.sin(0.1 * k)  # this cycle's command
+        for _ in range((slots[k + 1] if k + 1 < len(slots) else slot + 1) - slot):
+            x = A @ x + B * applied
+    assert worst < 1e-12, f"x̂ off the plant by {worst:.3g} after {stalled} skipped SYNC(s)"
