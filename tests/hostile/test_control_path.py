@@ -29,6 +29,8 @@ from rtctl.runtime.supervisor import Mode
 from ..conftest import PAPER_GAINS, ROOT
 from .conftest import make_rig
 
+pytestmark = pytest.mark.realtime  # on the host's clock
+
 ANSWER_TIMEOUT_S = 10.0  # bounded waits: a test that hits one fails and says so
 
 

@@ -70,6 +70,7 @@ def unwritable_dir(where: Path) -> Iterator[Path]:
             where.chmod(0o700)
 
 
+@pytest.mark.realtime
 def test_unwritable_recordings_directory_still_starts_ready_and_stops_on_sigterm(tmp_path):
     with unwritable_dir(tmp_path / "ro") as ro:
         config = tmp_path / "sim.toml"

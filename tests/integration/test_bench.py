@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
 SECONDS = 1.0
 PERCENTILES = {"p50", "p99", "p99.9", "max", "n"}

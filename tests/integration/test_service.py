@@ -77,6 +77,7 @@ def test_install_puts_everything_in_place_and_uninstall_removes_it(tmp_path):
     assert (root / "etc/rtctl/rig.toml").exists()  # configs are the user's: kept
 
 
+@pytest.mark.realtime
 def test_ready_watchdog_stopping_and_a_safe_drive(tmp_path):
     config = tmp_path / "sim.toml"
     config.write_text((ROOT / "configs/sim.toml").read_text()
@@ -149,6 +150,7 @@ def test_the_start_up_log_gives_the_defaults_in_effect_once(tmp_path):
     assert "with the observer estimator (the gain file's)" in ready, ready
 
 
+@pytest.mark.realtime
 def test_a_killed_daemon_leaves_a_complete_recording(tmp_path):
     """SIGKILL: no controlled stop, no goodbye. The telemetry process notices it is
     orphaned, drains the ring, writes the MCAP footer and summary, and exits."""
@@ -192,6 +194,7 @@ def test_a_killed_daemon_leaves_a_complete_recording(tmp_path):
     assert summary.statistics.message_count > 1000  # about a second at 1 kHz and more
 
 
+@pytest.mark.realtime
 def test_a_watchdog_ping_due_in_a_late_cycle_goes_out_in_the_next_cycle_on_time(rig_factory):
     """A late cycle where a ping falls due delays it by cycles, not by an interval: missed
     twice in a row, an interval is WatchdogSec and systemd kills a healthy daemon."""
@@ -221,6 +224,7 @@ def test_a_watchdog_ping_due_in_a_late_cycle_goes_out_in_the_next_cycle_on_time(
         f"host: {st.late} late cycles of {st.cycles}, {st.skipped} deadlines skipped")
 
 
+@pytest.mark.realtime
 def test_watchdog_pings_stop_while_the_loop_is_stalled(rig_factory):
     rig = rig_factory(lockstep=False)
     pings: list[float] = []

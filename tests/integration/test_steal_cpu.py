@@ -14,6 +14,7 @@ import pytest
 
 from ..conftest import PAPER_GAINS, ROOT
 
+pytestmark = pytest.mark.realtime  # on the host's clock
 STEAL = ROOT / "tools" / "steal-cpu"
 OBSERVER_GAINS = PAPER_GAINS.parent / "paper-observer.json"
 PROBE = """

@@ -18,6 +18,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
 from rtctl.runtime import control
 from rtctl.runtime.service import GIL_SWITCH_INTERVAL_S
@@ -27,6 +28,7 @@ from rtctl_drivers import cia402
 
 from ..conftest import PAPER_GAINS, ROOT
 
+pytestmark = pytest.mark.realtime  # on the host's clock
 STOP_BUDGET_S = 0.100
 SLOW_CLIENT_EVERY_S = 3.0
 SPINNER = ["nice", "-n", "10", sys.executable, "-c", "while True: pass"]
