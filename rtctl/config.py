@@ -454,15 +454,17 @@ class SimParams:
     cart_zero_offset_m: float = 0.0
     coulomb_friction_Nm: float = 0.0
     feed_constant_counts_per_rev: int = 0
-    # A plant other than [plant] says, for `rtctl identify` to find out: its masses and
-    # deadzone times these, and viscous friction at the cart.
+    # A plant other than [plant] says, for `rtctl identify` to find out: its masses, the
+    # stick's half-length and the deadzone times these, and viscous friction at the cart.
     cart_mass_scale: float = 1.0
     stick_mass_scale: float = 1.0
+    stick_half_length_scale: float = 1.0
     deadzone_scale: float = 1.0
     viscous_friction_N_per_mps: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("cart_mass_scale", "stick_mass_scale", "deadzone_scale"):
+        for name in ("cart_mass_scale", "stick_mass_scale", "stick_half_length_scale",
+                     "deadzone_scale"):
             if not 0.1 <= getattr(self, name) <= 10:
                 raise ConfigError(f"[sim] {name} must be in 0.1..10, got {getattr(self, name)}")
         if not 0 <= self.viscous_friction_N_per_mps <= 1000:

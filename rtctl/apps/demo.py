@@ -130,18 +130,22 @@ def run_demo(seconds: float, gains: Path | None, realtime: bool, quiet: bool = F
 
 
 def balance(seconds: float, gains: Path | None, lockstep: bool = True, quiet: bool = False,
-            encoder_noise_counts: float = 0.0, record: bool = True,
+            encoder_noise_counts: float | None = None, record: bool = True,
             silent: bool = False, config: Path = SIM_CONFIG, record_dir: Path | None = None,
             excite: dict | None = None, sim_changes: dict | None = None,
             timing: Iterable[TimingFault] = ()) -> Summary:
     """One run of the paper's scenario on the embedded simulator: a live status line unless
     `quiet`, a summary unless `silent`; recorded to `record_dir` (./recordings) if `record`;
     `excite`: an excitation request (the control socket's "excite") from the first cycle;
-    `sim_changes`: [sim] keys other than the config's; `timing`: the master's stalls and
-    late cycles, replayed in lockstep."""
+    `sim_changes`: [sim] keys other than the config's (`encoder_noise_counts` one of them,
+    None: the config's); `timing`: the master's stalls and late cycles, replayed in
+    lockstep."""
     cfg, bus = on_local_bus(load_config(config), "rtctl-demo")
-    cfg = dataclasses.replace(cfg, sim=dataclasses.replace(
-        cfg.sim, encoder_noise_counts=encoder_noise_counts, **(sim_changes or {})))
+    changes = dict(sim_changes or {})
+    if encoder_noise_counts is not None:
+        changes["encoder_noise_counts"] = encoder_noise_counts
+    cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, **changes))
+    encoder_noise_counts = cfg.sim.encoder_noise_counts
     rate = cfg.control.rate_hz
     cycles = round(seconds * rate)
     # Real time: the simulator's own thread only keeps the devices' timers (10 ms); the

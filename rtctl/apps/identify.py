@@ -228,8 +228,9 @@ def run(args: argparse.Namespace) -> int:
     if args.round_trip:
         from rtctl.apps.round_trip import round_trip
 
-        return round_trip(args.config, args.out_dir or Path("identify-round-trip"),
+        done = round_trip(args.config, args.out_dir or Path("identify-round-trip"),
                           args.seconds or 60.0)
+        return ExitStatus.OK if done.ok else ExitStatus.FAILED
     if args.excite:
         return excite(args, cfg)
     if not args.recordings:

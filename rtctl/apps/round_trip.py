@@ -9,11 +9,12 @@ balancing the simulated plant for 20 s from the paper's x0, the platform moving.
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from rtctl.apps.demo import balance
-from rtctl.config import configs_dir, load_config
-from rtctl.design.identify import PARAMETERS, IdentificationError
+from rtctl.config import PlantParams, configs_dir, load_config
+from rtctl.design.identify import PARAMETERS, Identification, IdentificationError
 from rtctl.errors import ExitStatus
 from rtctl.sim.simulator import true_plant
 
@@ -22,7 +23,27 @@ SETTLE_S = 3.0  # the release from x0 before the excitation starts
 BALANCE_S = 20.0
 
 
-def round_trip(config: Path | None, out_dir: Path, seconds: float) -> int:
+@dataclass
+class RoundTrip:
+    """What one round trip found, step by step (a step not reached stays False or None)."""
+
+    truth: PlantParams
+    recorded: bool = False
+    identification: Identification | None = None
+    refused: str = ""  # identification's reason, when it refused
+    missed: list[str] = field(default_factory=list)  # estimates whose interval misses the truth
+    synthesized: bool = False
+    verified: bool = False
+    balanced: bool = False
+
+    @property
+    def ok(self) -> bool:
+        return self.balanced and not self.missed
+
+
+def round_trip(config: Path | None, out_dir: Path, seconds: float) -> RoundTrip:
+    """Record, identify, synth, verify, balance on the embedded simulator of `config`,
+    printing each step; stops at the first step that fails."""
     from rtctl.apps import cli
     from rtctl.apps.identify import identify_files
 
@@ -31,6 +52,7 @@ def round_trip(config: Path | None, out_dir: Path, seconds: float) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     identified, gain, png = (out_dir / "identified.toml", out_dir / "K-identified.json",
                              out_dir / "identified.png")
+    result = RoundTrip(truth=true_plant(cfg))
 
     print(f"== 1/5 record: {seconds:g} s of excitation on the simulated {cfg.rig.name} rig "
           f"({config}), balanced by the paper's K*")
@@ -41,22 +63,24 @@ def round_trip(config: Path | None, out_dir: Path, seconds: float) -> int:
     if not (run.balanced and run.recording and run.excitation
             and run.excitation["ended"].startswith("done")):
         print(f"round trip: the recording run failed ({run.excitation}); stopped")
-        return ExitStatus.FAILED
+        return result
+    result.recorded = True
     print(f"recording: {run.recording}")
 
     print("== 2/5 identify")
     try:
         ident = identify_files([Path(run.recording)], cfg, identified, png)
     except IdentificationError as exc:
+        result.refused = str(exc)
         print(f"round trip: {exc}")
-        return ExitStatus.FAILED
-    truth = true_plant(cfg)
+        return result
+    result.identification = ident
     print("against the simulator's truth:")
-    covered = True
     for name, e in ident.estimates.items():
-        true = getattr(truth, name)
+        true = getattr(result.truth, name)
         inside = e.held or e.low <= true <= e.high
-        covered &= inside
+        if not inside:
+            result.missed.append(name)
         err = f"{(e.value - true) / true:+.2%}" if true else f"{e.value - true:+.3g}"
         print(f"  {name:<27} true {true:<9.5g} {PARAMETERS[name][0]:<8} estimate off by {err}"
               + (" (held)" if e.held else "" if inside else "  OUTSIDE its interval"))
@@ -66,18 +90,21 @@ def round_trip(config: Path | None, out_dir: Path, seconds: float) -> int:
     if cli.main(["gains", "synth", "--config", str(identified), "-o", str(gain),
                  "--name", "identified", "--torque-limit",
                  repr(cfg.control.torque_limit_Nm)]) != ExitStatus.OK:
-        return ExitStatus.FAILED
+        return result
+    result.synthesized = True
 
     print(f"== 4/5 verify {gain} against {identified}")
     if cli.main(["gains", "verify", str(gain), "--config", str(identified)]) != ExitStatus.OK:
-        return ExitStatus.FAILED
+        return result
+    result.verified = True
 
     print(f"== 5/5 balance: {gain} on the simulated plant, {BALANCE_S:g} s from the paper's x0,"
           " the platform moving")
     final = balance(BALANCE_S, gain, quiet=True, silent=True, config=config, record=False,
                     sim_changes={"platform_scale": 1.0})
     print("\n".join(final.lines(final.tau_inv)[:4] + final.lines(final.tau_inv)[-1:]))
-    ok = final.balanced and final.seconds >= 0.95 * BALANCE_S
-    print("round trip: " + ("BALANCED" if ok else "NOT BALANCED")
-          + ("" if covered else " (an interval missed the truth)"))
-    return ExitStatus.OK if ok and covered else ExitStatus.FAILED
+    result.balanced = final.balanced and final.seconds >= 0.95 * BALANCE_S
+    print("round trip: " + ("BALANCED" if result.balanced else "NOT BALANCED")
+          + (f" ({', '.join(result.missed)}: the interval missed the truth)"
+             if result.missed else ""))
+    return result

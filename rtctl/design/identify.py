@@ -18,7 +18,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import optimize, signal
+from scipy import ndimage, optimize, signal
 from scipy.linalg import expm
 
 from rtctl.config import PlantParams
@@ -61,6 +61,21 @@ MIN_HALF_WIDTH = 0.002
 SIGMAS = 3.0  # the intervals' half-width: 99.7 % for a normal estimate
 MAX_LAG_CYCLES = 5
 LAGS = (0, -1, 1, 2, 3)  # cycles from 0x6077 to the motion it causes, tried in turn
+# A fit: the cart's residual at most this many times what its encoder's noise leaves.
+# Measured over seeded rigs (tools/identify_family.py): 2-10 where every interval held the
+# truth, 60 and more where friction the fit did not model made intervals miss it.
+ADEQUATE = 20.0
+NOISE_ABOVE_HZ = 100.0
+# Slower than this (filtered) the cart may be at rest, held by Coulomb friction; the fit
+# leaves such samples out with this much on either side, the low-pass's reach.
+MOVING_MPS = 0.02
+REST_GUARD_S = 0.1
+# Where the data show each parameter, for a refusal to say what is missing.
+SHOWS_IN = {"cart_mass_kg": "the cart accelerated by torque beyond the deadzone",
+            "stick_mass_kg": "the stick's lean pushing on the cart, 3/4 m_s g theta: a "
+                             "larger swing of the stick",
+            "stick_half_length_m": "the stick's swing against the cart's motion",
+            "ballscrew_efficiency": "a weighed cart against the torque"}
 # The data determine a parameter when its interval is within this of the estimate.
 WELL_DETERMINED = {"cart_mass_kg": 0.1, "stick_mass_kg": 0.1, "stick_half_length_m": 0.1,
                    "ballscrew_efficiency": 0.1}
@@ -111,6 +126,8 @@ class Identification:
     command_delay_cycles: float  # the drive: 0x6071 commanded → 0x6077 reported
     residual_rms: tuple[float, float]  # m/s^2, rad/s^2
     signal_rms: tuple[float, float]  # the filtered measured accelerations
+    at_rest_left_out: bool = False  # fitted to the cart's motion alone (Coulomb friction)
+    noise_floor: float = 0.0  # m/s^2: what the cart encoder's noise leaves in the fit
     prediction_rms: tuple[float, float] = (math.nan, math.nan)  # m, rad, over PREDICTION_S
     fit_wall_s: float = 0.0
 
@@ -132,8 +149,11 @@ class Identification:
                    "cycle(s) after it is sent")
         ra, rt = self.residual_rms
         sa, st = self.signal_rms
-        out.append(f"fit residual RMS: cart {ra:.4g} m/s^2 of {sa:.4g} ({ra / sa:.1%}), stick "
-                   f"{rt:.4g} rad/s^2 of {st:.4g} ({rt / st:.1%}), below {LOWPASS_HZ:g} Hz")
+        out.append(f"fit residual RMS: cart {ra:.4g} m/s^2 of {sa:.4g} ({ra / sa:.1%}; "
+                   f"{ra / self.noise_floor:.1f} times the encoder noise's), stick "
+                   f"{rt:.4g} rad/s^2 of {st:.4g} ({rt / st:.1%}), below {LOWPASS_HZ:g} Hz"
+                   + ("; the cart at rest left out (Coulomb friction holds it there)"
+                      if self.at_rest_left_out else ""))
         if not math.isnan(self.prediction_rms[0]):
             out.append(f"prediction over {PREDICTION_S:g} s from the measured state: RMS error "
                        f"x_c {self.prediction_rms[0] * 1000:.3f} mm, theta "
@@ -162,8 +182,10 @@ def _lowpass(rate_hz: float):
     return lambda x: signal.sosfiltfilt(sos, x, axis=-1)
 
 
-def _prepare(seg: Segment, lag: int, rate_hz: float) -> _Prepared:
-    """The segment with its torque `lag` cycles later than its positions (earlier if < 0)."""
+def _prepare(seg: Segment, lag: int, rate_hz: float, without_rest: bool = False
+             ) -> _Prepared:
+    """The segment with its torque `lag` cycles later than its positions (earlier if < 0);
+    `without_rest`: the samples the filter mixes with the cart at rest or turning left out."""
     dt = 1.0 / rate_hz
     lp = _lowpass(rate_hz)
     n = seg.cycles - abs(lag)
@@ -175,8 +197,12 @@ def _prepare(seg: Segment, lag: int, rate_hz: float) -> _Prepared:
     keep = np.zeros(n - 2, dtype=bool)
     keep[edge:-edge] = True
     xc_dot = np.diff(xc) / dt
+    xc_dot_filtered = lp(xc_dot)
+    if without_rest:
+        slow = np.abs(0.5 * (xc_dot_filtered[1:] + xc_dot_filtered[:-1])) < MOVING_MPS
+        keep &= ~ndimage.binary_dilation(slow, iterations=max(1, round(REST_GUARD_S * rate_hz)))
     return _Prepared(theta=0.5 * (th[1:] + th[:-1]), thetadot_filtered=lp(np.diff(th) / dt),
-                     xc_dot=xc_dot, xc_dot_filtered=lp(xc_dot), torque=tau[:-1],
+                     xc_dot=xc_dot, xc_dot_filtered=xc_dot_filtered, torque=tau[:-1],
                      measured=measured, keep=keep)
 
 
@@ -229,47 +255,98 @@ def identify(segments: list[Segment], base: PlantParams, rate_hz: float,
             else {"cart_mass_kg": cart_mass_kg})
     start = dataclasses.replace(base, **held)
     free = [n for n in PARAMETERS if n not in held]
-    lp = _lowpass(rate_hz)
-    # Weights: each channel by its residual at no lag, so that the precise cart equation is
-    # not drowned by the stick's rounding (10000 counts/rev: 0.2 rad/s^2 of noise here).
-    first = [_prepare(s, 0, rate_hz) for s in segments]
-    scale = _residual_rms(first, _fit(first, start, free, lp, _measured_rms(first)), start,
-                          free, lp)
-    fits = []
-    for lag in LAGS:
-        preps = first if lag == 0 else [_prepare(s, lag, rate_hz) for s in segments]
-        fits.append((_fit(preps, start, free, lp, scale), lag, preps))
-    result, lag, preps = min(fits, key=lambda f: f[0].cost)
-    plant = dataclasses.replace(start, **dict(zip(free, map(float, result.x), strict=True)))
-    x = result.x
-    jac = _jacobian(lambda v: _residuals(v, preps, start, free, lp, scale), x, free)
-    cov = _sandwich(jac, result.fun, preps, rate_hz)
-    estimates = {}
-    for name in PARAMETERS:
-        if name in held:
-            estimates[name] = Estimate(name, held[name], held[name], held[name], held=True)
-            continue
-        i = free.index(name)
-        v, half = float(x[i]), SIGMAS * math.sqrt(max(float(cov[i, i]), 0.0))  # inf: unknown
-        estimates[name] = _estimate(name, v, half)
+    floor = cart_noise_floor(segments, rate_hz)
+    fit = _fit_lags(segments, start, free, rate_hz, without_rest=False)
+    if fit.residual_rms[0] > ADEQUATE * floor:
+        # A cart at rest is held by whatever friction it takes, which no model of its
+        # motion predicts: fitted again to the motion alone.
+        fit = _fit_lags(segments, start, free, rate_hz, without_rest=True)
+        if fit.residual_rms[0] > ADEQUATE * floor:
+            raise IdentificationError(
+                f"the model does not explain the cart's motion: the fit leaves "
+                f"{fit.residual_rms[0]:.3g} m/s^2 RMS of its acceleration (below "
+                f"{LOWPASS_HZ:g} Hz), {fit.residual_rms[0] / floor:.0f} times what the "
+                f"encoders' noise accounts for ({floor:.3g} m/s^2; at most {ADEQUATE:g} "
+                "times is taken as a fit), with the cart at rest left out. Something it "
+                "lacks acts on the cart (friction other than Coulomb and viscous, backlash, "
+                "a platform that moves), or the recording is of another rig")
+    estimates = {name: Estimate(name, v, v, v, held=True) for name, v in held.items()}
+    for i, name in enumerate(free):
+        v, half = float(fit.x[i]), SIGMAS * math.sqrt(max(float(fit.cov[i, i]), 0.0))
+        estimates[name] = _estimate(name, v, half)  # half inf: the data do not move it
     # The length again, from the angle itself: 10x tighter than from θ's second difference.
     ls, sigma, allowance = stick_length(segments, rate_hz, base.gravity_mps2,
                                         stick_rad_per_count)
     estimates["stick_half_length_m"] = _estimate("stick_half_length_m", ls,
                                                  SIGMAS * sigma + allowance)
-    plant = dataclasses.replace(plant, stick_half_length_m=ls)
-    measured = np.hstack([p.measured[:, p.keep] for p in preps])
-    residual = np.hstack([(_predicted(p, plant, lp) - p.measured)[:, p.keep] for p in preps])
-    rms = lambda a: float(np.sqrt(np.mean(a**2)))  # noqa: E731
     ident = Identification(
-        estimates=estimates, plant=plant, seconds=seconds, segments=len(segments),
-        sources=sorted({s.source for s in segments}), lag_cycles=lag,
-        command_delay_cycles=command_delay_cycles(segments),
-        residual_rms=(rms(residual[0]), rms(residual[1])),
-        signal_rms=(rms(measured[0]), rms(measured[1])),
+        estimates={name: estimates[name] for name in PARAMETERS},
+        plant=dataclasses.replace(fit.plant, stick_half_length_m=ls), seconds=seconds,
+        segments=len(segments), sources=sorted({s.source for s in segments}),
+        lag_cycles=fit.lag, command_delay_cycles=command_delay_cycles(segments),
+        residual_rms=fit.residual_rms, signal_rms=fit.signal_rms,
+        at_rest_left_out=fit.without_rest, noise_floor=floor,
         fit_wall_s=time.perf_counter() - t0)
     _check_determined(ident, segments)
     return ident
+
+
+@dataclass(frozen=True)
+class _Fit:
+    x: np.ndarray  # the free parameters
+    cov: np.ndarray
+    plant: PlantParams
+    lag: int
+    residual_rms: tuple[float, float]  # m/s^2, rad/s^2, the length as fitted here
+    signal_rms: tuple[float, float]
+    without_rest: bool
+
+
+def _fit_lags(segments: list[Segment], start: PlantParams, free: list[str], rate_hz: float,
+              without_rest: bool) -> _Fit:
+    """The fit at the torque's lag (of LAGS) that fits best, with its covariance."""
+    lp = _lowpass(rate_hz)
+    # Weights: each channel by its residual at no lag, so that the precise cart equation is
+    # not drowned by the stick's rounding (10000 counts/rev: 0.2 rad/s^2 of noise here).
+    first = [_prepare(s, 0, rate_hz, without_rest) for s in segments]
+    scale = _residual_rms(first, _fit(first, start, free, lp, _measured_rms(first)), start,
+                          free, lp)
+    fits = []
+    for lag in LAGS:
+        preps = first if lag == 0 else [_prepare(s, lag, rate_hz, without_rest)
+                                        for s in segments]
+        fits.append((_fit(preps, start, free, lp, scale), lag, preps))
+    result, lag, preps = min(fits, key=lambda f: f[0].cost)
+    x = result.x
+    plant = dataclasses.replace(start, **dict(zip(free, map(float, x), strict=True)))
+    jac = _jacobian(lambda v: _residuals(v, preps, start, free, lp, scale), x, free)
+    measured = np.hstack([p.measured[:, p.keep] for p in preps])
+    residual = np.hstack([(_predicted(p, plant, lp) - p.measured)[:, p.keep] for p in preps])
+    rms = lambda a: float(np.sqrt(np.mean(a**2)))  # noqa: E731
+    return _Fit(x, _sandwich(jac, result.fun, preps, rate_hz), plant, lag,
+                (rms(residual[0]), rms(residual[1])), (rms(measured[0]), rms(measured[1])),
+                without_rest)
+
+
+def cart_noise_floor(segments: list[Segment], rate_hz: float) -> float:
+    """What the cart encoder's noise and rounding alone leave in the fit's filtered
+    acceleration (m/s^2 RMS): their size from the second difference above 100 Hz (where the
+    cart's motion has no power left), through the second difference and the fit's low-pass."""
+    hp = signal.butter(4, NOISE_ABOVE_HZ, fs=rate_hz, btype="high", output="sos")
+    d2 = np.concatenate([signal.sosfiltfilt(hp, np.diff(s.x_c_m, 2)) for s in segments])
+    # Δ² of white noise of σ has variance 6σ²; the high-pass keeps that share of it.
+    sigma_m = float(np.std(d2)) / math.sqrt(6.0 * _kept_share(hp, rate_hz))
+    impulse = np.zeros(int(4 * rate_hz) + 1)
+    impulse[len(impulse) // 2] = 1.0
+    response = _lowpass(rate_hz)(np.diff(impulse, 2)) * rate_hz**2
+    return max(sigma_m * float(np.sqrt(np.sum(response**2))), 1e-12)
+
+
+def _kept_share(sos: np.ndarray, rate_hz: float) -> float:
+    """The share of a second difference of white noise that `sos` (zero-phase) keeps."""
+    w, h = signal.sosfreqz(sos, worN=4096, fs=rate_hz)
+    power = (2 * np.sin(np.pi * w / rate_hz)) ** 4  # |1 - e^{-jw}|^4
+    return float(np.sum(power * np.abs(h) ** 4) / np.sum(power))
 
 
 def stick_length(segments: list[Segment], rate_hz: float, gravity_mps2: float,
@@ -408,16 +485,22 @@ def _check_determined(ident: Identification, segments: list[Segment]) -> None:
             continue
         spread = (e.high - e.low) / 2 / max(abs(e.value), 1e-12)
         if not spread <= limit:
-            loose.append(f"{name} +/-{spread:.0%}" if math.isfinite(spread)
-                         else f"{name} (not at all)")
+            how = f"+/-{spread:.0%}" if math.isfinite(spread) else "not at all"
+            loose.append(f"{name} {how} ({SHOWS_IN[name]})")
     if loose:
         torque = np.concatenate([s.torque_actual_Nm for s in segments])
+        theta = np.concatenate([s.theta_rad for s in segments])
+        rest = ("; the cart at rest left out, Coulomb friction holding it there"
+                if ident.at_rest_left_out else "")
         raise IdentificationError(
-            "the recordings do not determine " + ", ".join(loose)
-            + f" (+/-{SIGMAS:g} sigma; {limit:.0%} or better needed): too little excitation, the "
-            f"torque's RMS is {float(np.sqrt(np.mean(torque**2))):.4f} N*m against a deadzone "
-            f"of about {ident.plant.deadzone_Nm:.4f} N*m. Record a run with `rtctl identify "
-            "--excite` (a small PRBS torque while balancing), or a longer one")
+            "the recordings do not determine " + "; ".join(loose)
+            + f" (+/-{SIGMAS:g} sigma; {limit:.0%} or better needed): too little excitation "
+            f"for it, the torque's RMS {float(np.sqrt(np.mean(torque**2))):.4f} N*m against a "
+            f"deadzone of about {ident.plant.deadzone_Nm:.4f} N*m, the stick's angle RMS "
+            f"{float(np.sqrt(np.mean(theta**2))):.4f} rad over {ident.seconds:.0f} s{rest}. "
+            "Record a longer run with `rtctl identify --excite` (a PRBS torque while "
+            "balancing), or one with more room: gains designed for this rig's measured band "
+            "leave a larger excitation")
 
 
 def predict(seg: Segment, ident: Identification, rate_hz: float,

@@ -391,11 +391,12 @@ class Daemon:
 
     def excitation(self, request: dict[str, Any]) -> Excitation:
         """{"seconds": S, "amplitude_Nm": A (default 0.8 of what the gain allows),
-        "delay_s": D, "seed": N} → the bounded excitation; ExcitationError names what is
-        wrong or too much."""
+        "delay_s": D, "seed": N, "bit_s": B (each PRBS level held, default BIT_S)} → the
+        bounded excitation; ExcitationError names what is wrong or too much."""
         assert self.loop is not None
         seconds = _number(request, "seconds", 1.0, 600.0)
         delay_s = _number(request, "delay_s", 0.0, 60.0, default=0.0)
+        bit_s = _number(request, "bit_s", 0.005, 10.0, default=BIT_S)
         seed = request.get("seed", 0)
         if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
             raise ExcitationError("\"seed\" must be an integer 0..2^32-1")
@@ -413,7 +414,7 @@ class Daemon:
                 f"{self.cfg.supervisor.soft_track_m:g} m on top of the design's disturbance "
                 "bounds (the sampled loop's disturbance margin)")
         return Excitation(amplitude, round(seconds * self.rate), round(delay_s * self.rate), seed,
-                          max(1, round(BIT_S * self.rate)))
+                          max(1, round(bit_s * self.rate)))
 
     def _excite(self, request: dict[str, Any], deadline: float) -> dict[str, Any]:
         """The control socket's "excite": a PRBS torque while balancing (`excitation`)."""

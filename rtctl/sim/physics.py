@@ -19,7 +19,6 @@ from rtctl.design.plant import (
     STICK_MPS,
     Derivative,
     cart_stick_dynamics,
-    force_per_torque,
     rk4_step,
 )
 from rtctl.files import read_bounded
@@ -138,8 +137,6 @@ class Physics:
     t_s: float = 0.0
     substeps: int = 10  # per step that meets an event
     step_s: float = COARSE_STEP_S  # the step elsewhere (dt in round(dt / step_s) steps)
-    # Coulomb friction at the motor (N*m), which a breakaway torque must overcome.
-    friction_Nm: float = 0.0
     crashed: bool = False  # the cart hit an end stop
     at_end_stop: bool = False  # the cart rests against one
     fallen: bool = False  # the stick fell over
@@ -153,8 +150,8 @@ class Physics:
 
     @property
     def friction_N(self) -> float:
-        """Coulomb friction at the cart: the motor's, through the ballscrew, and the cart's."""
-        return self.friction_Nm * force_per_torque(self.plant) + self.plant.coulomb_friction_N
+        """Coulomb friction at the cart, which a breakaway torque must overcome."""
+        return self.plant.coulomb_friction_N
 
     def step(self, dt_s: float, tau_Nm: float) -> None:
         """Advance by dt_s with the drive's torque held at tau_Nm (through the band): RK4

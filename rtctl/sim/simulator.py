@@ -30,6 +30,7 @@ import canopen
 import numpy as np
 
 from rtctl.config import PlantParams, RigConfig
+from rtctl.design.plant import force_per_torque
 from rtctl.lockstep import LockstepSchedule
 from rtctl.sim.clock import PlantClock
 from rtctl.sim.drive import SimDrive
@@ -84,12 +85,16 @@ class _Channel:
 
 
 def true_plant(cfg: RigConfig) -> PlantParams:
-    """The plant the simulator runs: [plant], unless [sim] makes it other than it says."""
+    """The plant the simulator runs: [plant], unless [sim] makes it other than it says. The
+    motor's Coulomb friction acts at the cart through the ballscrew, as the cart's own does:
+    one rigid drive train, one friction in coulomb_friction_N."""
     p, s = cfg.plant, cfg.sim
     return dataclasses.replace(
         p, cart_mass_kg=p.cart_mass_kg * s.cart_mass_scale,
         stick_mass_kg=p.stick_mass_kg * s.stick_mass_scale,
+        stick_half_length_m=p.stick_half_length_m * s.stick_half_length_scale,
         deadzone_Nm=p.deadzone_Nm * s.deadzone_scale,
+        coulomb_friction_N=p.coulomb_friction_N + s.coulomb_friction_Nm * force_per_torque(p),
         viscous_friction_N_per_mps=s.viscous_friction_N_per_mps or p.viscous_friction_N_per_mps)
 
 
@@ -134,7 +139,6 @@ class Simulator:
             band=ActuatorBand(s.actuator_band, plant.deadzone_Nm),
             x=np.array(tuple(x0) if x0 is not None else s.x0, float),
             substeps=s.rk4_substeps,
-            friction_Nm=s.coulomb_friction_Nm,
         )
         self.scenario = sorted(scenario, key=lambda st: st.at_s)
         self.events: list[tuple[float, str]] = []

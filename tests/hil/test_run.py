@@ -1,6 +1,10 @@
-"""One run on vcan0, watched from outside: the paper's x0 and platform motion for 20 s of
+"""One run on vcan0, watched from outside: the paper's x0 and platform motion for 8 s of
 plant time; a good and a bad `rtctl gains install` while it balances; a Zenoh subscriber
 in a third process; candump on the bus; then the daemon SIGKILLed.
+
+8 s holds the transient (x'Px is inside tau_inv by 2 s, |x_c| peaks before 4 s) at a
+fifth of the guest's time; the 20 s run of two processes on the clock is
+tests/integration/test_two_processes.py's, on the host-local bus.
 
 The run happens once (module fixture); each test asserts one thing about it.
 """
@@ -37,7 +41,7 @@ from .hilrig import (
 )
 
 pytestmark = pytest.mark.hil
-BALANCE_S = 20.0
+BALANCE_S = 8.0
 LISTENER = ROOT / "tests" / "integration" / "zenoh_listener.py"
 
 
@@ -134,7 +138,7 @@ def run(tmp_path_factory, host_clock) -> Run:
         rig.close()
 
 
-def test_on_the_guest_clock_balances_20_s_from_x0_inside_the_track_and_the_ellipsoid(run):
+def test_on_the_guest_clock_balances_8_s_from_x0_inside_the_track_and_the_ellipsoid(run):
     """The guest's timing can end it early (OVERRUN, a stale device): the failure says so."""
     assert run.running["mode"] == "RUNNING", run.log
     assert run.end["mode"] == "RUNNING", (

@@ -27,6 +27,8 @@ def test_the_allowance_is_the_sampled_margin_left_above_the_band_and_more_is_ref
     with pytest.raises(ExcitationError, match=r"more than gains paper-K-star@\w+ allow: \+/-0\.1"):
         rig.daemon.excitation({"seconds": 5.0, "amplitude_Nm": limit * 1.01})
     assert rig.daemon.excitation({"seconds": 5.0}).amplitude_Nm == pytest.approx(0.8 * limit)
+    assert rig.daemon.excitation({"seconds": 5.0}).bit_cycles == 100  # 0.1 s at 1 kHz
+    assert rig.daemon.excitation({"seconds": 5.0, "bit_s": 0.25}).bit_cycles == 250
     assert rig.loop.update.excitation is None
 
 
@@ -36,6 +38,7 @@ def test_the_allowance_is_the_sampled_margin_left_above_the_band_and_more_is_ref
     ({"seconds": 5, "amplitude_Nm": True}, "amplitude_Nm"),
     ({"seconds": 5, "delay_s": 1e9}, "delay_s"), ({"seconds": 5, "seed": -1}, "seed"),
     ({"seconds": 5, "seed": 1.5}, "seed"), ({"seconds": float("nan")}, "seconds"),
+    ({"seconds": 5, "bit_s": 0.0}, "bit_s"), ({"seconds": 5, "bit_s": "0.3"}, "bit_s"),
 ])
 def test_a_bad_excitation_request_names_its_key_and_starts_nothing(rig_factory, request_, key):
     rig = rig_factory()

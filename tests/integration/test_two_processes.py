@@ -1,6 +1,6 @@
 """`rtctl sim` and `rtctl run` as two processes on the host-local bus, as the README shows
-them: on the host's clock, the paper's scenario with K* and finite differences (the
-observer's trouble with late cycles is issue 25's).
+them: on the host's clock, the paper's whole 20 s scenario with K* and finite differences
+(the HIL guest, 40x slower, runs its first 8 s on SocketCAN).
 
 Slowed 4x: at 1x this host's own wake-up latency (cyclictest p99 0.7 ms while the suite
 runs) makes late cycles an OVERRUN; what is tested here is the two processes' bus."""
@@ -23,7 +23,7 @@ from ..steady_loop import wait_for_steady_loop
 
 pytestmark = pytest.mark.slow
 
-BALANCE_S = 10.0  # of plant time, after the arm
+BALANCE_S = 20.0  # of plant time, after the arm: the paper's whole scenario
 SLOWDOWN = 4.0
 START_S = 60.0  # two Python start-ups, the daemon's checks, on a loaded 2-core host
 
@@ -80,6 +80,7 @@ def test_on_the_host_clock_rtctl_sim_and_rtctl_run_as_two_processes_balance_slow
         assert now["mode"] == "RUNNING", (
             f"{now['mode']} ({now['cause']}: {now['cause_text']}) {now['cycle'] - armed_at} "
             f"cycles after the arm; loop {now['loop']}; host: {host_clock.figures()}")
+        assert now["xPx"] <= 1.0, f"x'Px {now['xPx']:.3f} at the end: outside the ellipsoid"
     finally:
         for proc in (daemon, sim):
             if proc is not None and proc.poll() is None:

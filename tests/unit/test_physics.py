@@ -10,7 +10,7 @@ import pytest
 from scipy.linalg import expm
 
 from rtctl.config import PlantParams, PlatformMotion
-from rtctl.design.plant import state_matrix
+from rtctl.design.plant import force_per_torque, state_matrix
 from rtctl.sim.physics import ActuatorBand, CsvProfile, Physics, PlatformProfile, Sinusoid
 
 
@@ -110,10 +110,15 @@ def test_an_end_stop_met_slowly_stops_the_cart_without_a_crash():
     assert [text for _, text in p.events if "met the end stop" in text]
 
 
+def at_the_cart(plant: PlantParams, friction_Nm: float) -> PlantParams:
+    """The plant with Coulomb friction of friction_Nm at the motor, as the cart feels it."""
+    return dataclasses.replace(plant, coulomb_friction_N=friction_Nm * force_per_torque(plant))
+
+
 def held_cart(tau_Nm: float, friction_Nm: float, seconds: float = 0.5) -> Physics:
     """From rest, upright, on a still platform: nothing but the torque moves the cart."""
     p = physics([0.0, 0.0, 0.0, 0.0], band="deadzone", substeps=4)
-    p.friction_Nm = friction_Nm
+    p.plant = at_the_cart(p.plant, friction_Nm)
     for _ in range(round(seconds / 1e-3)):
         p.step(1e-3, tau_Nm)
     return p
@@ -126,7 +131,7 @@ def test_coulomb_friction_holds_the_cart_until_the_torque_exceeds_deadzone_plus_
     assert moving.x[0] > 0 and moving.x[1] > 0
     # Once moving, it slows at the friction's rate and comes to rest, exactly.
     p = physics([0.0, 0.05, 0.0, 0.0], substeps=4)
-    p.friction_Nm = 0.05
+    p.plant = at_the_cart(p.plant, 0.05)
     for _ in range(200):
         p.step(1e-3, 0.0)
     assert p.x[1] == 0.0 and 0 < p.x[0] < 0.002

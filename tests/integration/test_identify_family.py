@@ -1,0 +1,90 @@
+"""Identification over a family of simulated rigs (rtctl/sim/family.py), not the one the
+round trip was tuned on: for every draw each interval holds its truth, or identification
+refuses and names what the data lack. A confident interval that misses the truth fails.
+
+A few fixed seeds here (hypothesis, derandomized); tools/identify_family.py runs many,
+with the design and balance after each."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from rtctl.apps.demo import balance
+from rtctl.apps.identify import load_segments
+from rtctl.apps.round_trip import SETTLE_S
+from rtctl.config import load_config
+from rtctl.design.identify import PARAMETERS, IdentificationError, identify
+from rtctl.design.plant import force_per_torque
+from rtctl.design.workflow import encoder_counts
+from rtctl.sim.family import RANGES, Rig, draw
+from rtctl.sim.simulator import true_plant
+
+EXCITE_S = 30.0
+# What a refusal must name: a parameter the data do not pin down, or the motion the model
+# does not explain.
+REFUSAL = re.compile(r"do not determine (" + "|".join(PARAMETERS) + r")|does not explain")
+
+
+def noisy_rig() -> Rig:
+    """A draw, with 1.5 counts of encoder noise (its own is next to none)."""
+    return Rig(7, {**draw(7).sim, "encoder_noise_counts": 1.5})
+
+
+def test_a_drawn_rig_is_the_simulator_s_truth(tmp_path):
+    assert all(lo <= draw(7).sim[k] <= hi for k, (lo, hi) in RANGES.items())
+    rig = noisy_rig()
+    cfg = load_config(rig.write_config(tmp_path / "rig.toml"))
+    truth, p, s = true_plant(cfg), cfg.plant, cfg.sim
+    assert truth.stick_half_length_m == pytest.approx(p.stick_half_length_m
+                                                      * s.stick_half_length_scale)
+    # The motor's Coulomb friction is the cart's, through the ballscrew.
+    assert truth.coulomb_friction_N == pytest.approx(s.coulomb_friction_Nm
+                                                     * force_per_torque(p))
+    assert s.encoder_noise_counts == rig.sim["encoder_noise_counts"] > 0
+
+
+def test_the_config_s_encoder_noise_reaches_the_recording(tmp_path):
+    rig = noisy_rig()
+    config = rig.write_config(tmp_path / "rig.toml")
+    quiet = balance(2.0, None, quiet=True, silent=True, config=config, record_dir=tmp_path / "a",
+                    sim_changes={"encoder_noise_counts": 0.0})
+    noisy = balance(2.0, None, quiet=True, silent=True, config=config, record_dir=tmp_path / "b")
+    rough = [_roughness(Path(r.recording), cfg=load_config(config)) for r in (quiet, noisy)]
+    assert rough[1] > 3 * rough[0], rough  # 1.5 counts against rounding alone
+
+
+def _roughness(mcap: Path, cfg) -> float:
+    import numpy as np
+
+    (seg, *_) = load_segments([mcap], cfg.control.rate_hz)
+    return float(np.std(np.diff(seg.theta_rad, 2)))
+
+
+@pytest.mark.slow
+@settings(max_examples=3, derandomize=True, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**16))
+def test_on_any_rig_of_the_family_every_interval_holds_the_truth_or_it_refuses(tmp_path, seed):
+    rig = draw(seed)
+    where = tmp_path / f"seed-{seed}"
+    cfg = load_config(rig.write_config(where.with_suffix(".toml")))
+    run = balance(SETTLE_S + EXCITE_S + 0.5, None, quiet=True, silent=True,
+                  config=Path(cfg.source), record_dir=where,
+                  excite={"seconds": EXCITE_S, "delay_s": SETTLE_S})
+    assert run.balanced and run.recording, f"{rig.describe()}: the recording run failed"
+    segments = load_segments([Path(run.recording)], cfg.control.rate_hz)
+    truth = true_plant(cfg)
+    try:
+        ident = identify(segments, cfg.plant, cfg.control.rate_hz, encoder_counts(cfg)[1])
+    except IdentificationError as exc:
+        assert REFUSAL.search(str(exc)), f"{rig.describe()}: a refusal that names nothing: {exc}"
+        return
+    missed = [f"{n} [{e.low:.5g}, {e.high:.5g}] against {getattr(truth, n):.5g}"
+              for n, e in ident.estimates.items()
+              if not e.held and not e.low <= getattr(truth, n) <= e.high]
+    assert not missed, f"{rig.describe()}: confident and wrong: {missed}"
