@@ -378,10 +378,11 @@ class Daemon:
         finally:
             self._install_lock.release()
 
-    def excitation_allowance_Nm(self) -> float:
-        """What the running gain leaves for an excitation (excitation.py), once per gain."""
+    def excitation_allowance_Nm(self, g: ActiveGains | None = None) -> float:
+        """What gain `g` (default the running one) leaves for an excitation (excitation.py),
+        computed once per gain."""
         assert self.loop is not None
-        g = self.loop.gains
+        g = g or self.loop.gains
         if self._allowance[0] != g.id:
             m_count, rad_count = encoder_counts(self.cfg)
             self._allowance = (g.id, allowance_Nm(
@@ -459,12 +460,14 @@ class Daemon:
         added = version is None
         if version is None:
             version = self.store.add(gain)  # a file only: `current` and history unchanged
+        active = self._active(self.store.load(version), limits)
+        # A running excitation is held to the new gain's room at the swap itself.
+        room = self.excitation_allowance_Nm(active)
         left = deadline - time.monotonic()
         reply = ({"ok": False, "error": f"the request's deadline passed {-left:.3f} s ago "
                                         "during the verification; not swapped"} if left <= 0
-                 else self.loop.request(CommandName.SWAP_GAINS, timeout=left,
-                                        gains=self._active(self.store.load(version),
-                                                           limits)))
+                 else self.loop.request(CommandName.SWAP_GAINS, timeout=left, gains=active,
+                                        excitation_allowance_Nm=room))
         if not reply.get("ok"):
             if added:
                 self.store.discard(version)
@@ -474,6 +477,8 @@ class Daemon:
             self.store.activate(version)
         else:
             self.store.rollback()
+        if stopped := reply.get("excitation_stopped"):
+            self._event(f"excitation stopped: {stopped}", level=logging.WARNING)
         self._event(f"gains swapped: {reply['message']}; timing interlocks: stale_cycles "
                     f"{limits.stale_cycles}, overrun_streak {limits.overrun_streak} "
                     f"({limits.source})")

@@ -371,8 +371,14 @@ class ControlLoop:
             before = self.gains
             self.update.gains = cmd.args["gains"]
             # Taken after this cycle's RPDO: the next cycle is the first with the new gains.
-            return {"ok": True, "message": f"gains {before.id} -> {self.gains.id} from cycle "
-                                           f"{self.k + 1}", "cycle": self.k + 1}
+            reply = {"ok": True, "message": f"gains {before.id} -> {self.gains.id} from cycle "
+                                            f"{self.k + 1}", "cycle": self.k + 1}
+            room = cmd.args.get("excitation_allowance_Nm", 0.0)
+            if (e := self.update.excitation) is not None and e.active and e.amplitude_Nm > room:
+                e.ended = (f"the gains changed to {self.gains.id}, which allow +/-{room:.4f} "
+                           f"N*m, not its +/-{e.amplitude_Nm:.4f} N*m")
+                reply["excitation_stopped"] = e.ended
+            return reply
         if cmd.name == CommandName.START_EXCITATION:
             return self._start_excitation(cmd.args["excitation"])
         if cmd.name == CommandName.STATUS:

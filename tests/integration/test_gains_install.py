@@ -134,6 +134,41 @@ def test_good_gain_swaps_while_running_without_a_missed_cycle(rig_factory, our_g
     assert isinstance(rig.loop.update.estimator, Estimator)
 
 
+@pytest.fixture(scope="module")
+def little_room_gains(tmp_path_factory):
+    """K for a 3 N*m torque limit: less room for an excitation than K* leaves."""
+    from rtctl.apps.cli import main
+    path = tmp_path_factory.mktemp("gains") / "K-3Nm.json"
+    assert main(["gains", "synth", "--torque-limit", "3", "--estimator", "finite_difference",
+                 "-o", str(path)]) == 0
+    return path
+
+
+def test_a_swap_to_gains_with_less_room_stops_the_running_excitation(rig_factory,
+                                                                      little_room_gains):
+    # Upright and still: nothing but the swap ends the excitation.
+    rig = running_rig(rig_factory, sim={"platform_scale": 0.0}, x0=(0.0, 0.0, 0.0, 0.0))
+    room = rig.daemon.excitation_allowance_Nm()
+    started = rig.daemon.handle({"cmd": "excite", "seconds": 600.0, "amplitude_Nm": room,
+                                 "deadline_s": time.monotonic() + 60})
+    assert started["ok"], started
+    reply = install(rig, little_room_gains.read_text())
+    assert reply["ok"], reply
+    smaller = rig.daemon.excitation_allowance_Nm()  # now the new gain's
+    assert smaller < room, (smaller, room)
+    e = rig.loop.update.excitation
+    assert not e.active and e.ended == (
+        f"the gains changed to {rig.loop.gains.id}, which allow +/-{smaller:.4f} N*m, not its "
+        f"+/-{room:.4f} N*m")
+    assert any(ev.startswith("excitation stopped: the gains changed") for ev in rig.daemon.events)
+    # And no torque of it after the swap.
+    time.sleep(0.3)
+    rig.stop.set()
+    records = rig.collect()
+    after = records[records["gains_version"] == 2]
+    assert len(after) > 100 and (after["excitation_Nm"] == 0.0).all()
+
+
 def rtctl(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "rtctl.apps.cli", *args], capture_output=True,
                           text=True, cwd=ROOT, timeout=120)
