@@ -113,7 +113,7 @@ class Telemetry:
         if self.session is not None or self._zenoh_config is None or now < self._next_zenoh_try:
             return
         import zenoh
-        said = self._next_zenoh_try > 0
+        said = self._next_zenoh_try > 0  # "no Zenoh yet" once, not every RETRY_S
         self._next_zenoh_try = now + keyspace.RETRY_S
         try:
             self.session = zenoh.open(zenoh.Config.from_json5(self._zenoh_config))
@@ -130,8 +130,7 @@ class Telemetry:
         self._declared = [self.session.declare_queryable(f"{base}/{name}", self._answer(name))
                           for name in keyspace.QUERYABLES]
         self._declared.append(self.session.liveliness().declare_token(base))
-        if said:
-            log.info("event=zenoh: Zenoh reached: publishing as %s", base)
+        log.info("event=zenoh: Zenoh reached: publishing as %s", base)
 
     def _answer(self, name: str):
         """A queryable's callback (a Zenoh thread): the newest `name`, on its concrete key."""

@@ -19,6 +19,7 @@ from rtctl.runtime.supervisor import Mode
 
 from ..conftest import PAPER_GAINS, ROOT
 from ..notify_socket import NotifySocket
+from ..unit_security import MOST, exposure, too_exposed
 
 needs_analyze = pytest.mark.skipif(shutil.which("systemd-analyze") is None,
                                    reason="systemd-analyze not installed")
@@ -45,6 +46,32 @@ def test_systemd_analyze_verifies_every_installed_unit(installed):
     exe, conf = f"{root}/opt/rtctl/venv/bin/rtctl", f"{root}/etc/rtctl/sim.toml"
     assert f"ExecStart={exe} run --config {conf}" in text
     assert "unit " in out and "sysusers" in out  # it says what it did
+
+
+@needs_analyze
+def test_each_installed_unit_is_no_more_exposed_than_its_limit(installed, tmp_path):
+    root, _ = installed
+    assert too_exposed(root / "etc/systemd/system") == {}, MOST
+    # The score sees the hardening: without its system-call filter the daemon's is over.
+    text = (root / "etc/systemd/system/rtctl.service").read_text()
+    bare = tmp_path / "rtctl.service"
+    bare.write_text("\n".join(line for line in text.splitlines()
+                              if not line.startswith(("SystemCallFilter", "ProtectProc",
+                                                      "MemoryDenyWriteExecute"))))
+    assert exposure(bare) > MOST["rtctl.service"]
+
+
+def test_the_daemon_waits_for_its_can_interface(installed, tmp_path):
+    """BindsTo and After the interface's device: vcan0 for --sim, can0 for a rig."""
+    root, _ = installed
+    rig = tmp_path / "rig"
+    r = subprocess.run([str(ROOT / "tools" / "install"), "--root", str(rig), "--no-deps"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    for where, iface in ((root, "vcan0"), (rig, "can0")):
+        lines = (where / "etc/systemd/system/rtctl.service").read_text().splitlines()
+        device = f"sys-subsystem-net-devices-{iface}.device"
+        assert f"BindsTo={device}" in lines and f"After={device}" in lines, (where, lines[:12])
 
 
 @needs_analyze

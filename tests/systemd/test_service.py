@@ -27,6 +27,7 @@ from ..conftest import ROOT
 from ..drive_sdo import drive_word
 from ..hil.hilrig import CENTRED_X0, SLOWDOWN, for_a_slow_guest
 from ..steady_loop import wait_for_steady_loop
+from ..unit_security import MOST, too_exposed
 
 pytestmark = pytest.mark.systemd
 WHEELS = Path(os.environ.get("RTCTL_WHEELS", ROOT / "build" / "wheels"))
@@ -117,6 +118,8 @@ def service():
     out = {"install": install, "install_s": install_s, "offline": offline}
     try:
         t0 = time.monotonic()
+        # The router first, as on a rig: the daemon's telemetry reaches Zenoh through it.
+        sh("systemctl", "start", "rtctl-router.service")
         sh("systemctl", "start", "rtctl-sim.service")
         # Blocks until READY=1: the drive and encoder configured over vcan0.
         out["start"] = sh("systemctl", "start", "rtctl.service", check=False, timeout=3600)
@@ -160,6 +163,8 @@ def service():
                         for p in ("ActiveState", "Result", "ExecMainStatus", "NRestarts")}
         out["journal"] = journal("rtctl.service")
         out["sim_journal"] = journal("rtctl-sim.service")
+        out["router"] = {"active": prop("rtctl-router.service", "ActiveState"),
+                         "journal": journal("rtctl-router.service")}
         out["drive_stopped"] = drive_word()
     except AssertionError as exc:  # the journals in the error itself: CI shows its end
         raise AssertionError(f"{exc}\n--- rtctl.service ---\n{journal('rtctl.service')[-3000:]}"
@@ -168,7 +173,8 @@ def service():
     else:
         yield out
     finally:
-        sh("systemctl", "stop", "rtctl.service", "rtctl-sim.service", check=False)
+        sh("systemctl", "stop", "rtctl.service", "rtctl-sim.service", "rtctl-router.service",
+           check=False)
         print(journal("rtctl.service")[-4000:])
         print(journal("rtctl-sim.service")[-2000:])
 
@@ -186,6 +192,16 @@ def test_install_puts_the_service_in_place_and_says_what_it_did(service):
     # Verified where it is installed: its ExecStart, user and directories now exist.
     sh("systemd-analyze", "verify", "/etc/systemd/system/rtctl.service",
        "/etc/systemd/system/rtctl-sim.service")
+
+
+def test_the_units_are_hardened_and_numpy_zenoh_and_real_time_still_work(service):
+    """Each unit within its exposure limit (systemd-analyze security), and under that
+    sandbox: the loop real time (test_the_service_comes_up_...), the router's Zenoh
+    session, the daemon's telemetry through it, the simulator's numpy physics."""
+    assert too_exposed(Path("/etc/systemd/system")) == {}, MOST
+    assert service["router"]["active"] == "active", service["router"]["journal"][-2000:]
+    assert "Zenoh reached: publishing as" in service["journal"], service["journal"][-3000:]
+    assert "stick released" in service["sim_journal"], service["sim_journal"][-2000:]
 
 
 def test_the_service_comes_up_active_against_the_simulator_on_vcan0(service):
