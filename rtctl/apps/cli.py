@@ -667,6 +667,10 @@ def build_parser() -> argparse.ArgumentParser:
     idf.add_argument("--amplitude-Nm", type=_positive("N*m"), metavar="NM",
                      help="with --excite: the PRBS amplitude (default: 0.8 of what the "
                           "running gains allow; more is refused)")
+    idf.add_argument("--bit-s", type=_positive("s"), metavar="S",
+                     help="with --excite: how long each PRBS level is held (default 0.1 s: "
+                          "power up to ~4 Hz around the pendulum's ~1 Hz; longer holds "
+                          "move the cart further each way)")
     idf.add_argument("--seconds", type=_positive("s"), metavar="S",
                      help="with --excite or --round-trip: how long to excite (default 60 s)")
     _add_socket(idf)

@@ -255,6 +255,8 @@ def excite(args: argparse.Namespace, cfg: RigConfig) -> int:
     request: dict[str, Any] = {"cmd": "excite", "seconds": seconds, "delay_s": 0.0}
     if args.amplitude_Nm is not None:
         request["amplitude_Nm"] = args.amplitude_Nm
+    if args.bit_s is not None:
+        request["bit_s"] = args.bit_s
     reply = call(socket, request, timeout=120.0)
     if not reply.get("ok"):
         print(f"rtctl identify --excite: {reply.get('error')}")

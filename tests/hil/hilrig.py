@@ -29,7 +29,7 @@ from ..steady_loop import wait_for_steady_loop
 
 ROOT = Path(__file__).resolve().parent.parent.parent
 # The gains the rig starts with: the paper's K* with the observer, the default estimator.
-PAPER_GAINS = ROOT / "configs" / "gains" / "paper-observer.json"
+START_GAINS = ROOT / "configs" / "gains" / "paper-observer.json"
 SLOWDOWN = float(os.environ.get("RTCTL_HIL_SLOWDOWN", "1"))
 # Under TCG a process needs ~30 s to import numpy, scipy, canopen and zenoh.
 START_S = 300.0
@@ -129,7 +129,7 @@ class HilRig:
     def _start_daemon(self) -> subprocess.Popen:
         return subprocess.Popen(
             rtctl("run", "--config", str(self.config), "--slowdown", repr(SLOWDOWN),
-                  "--gains", str(PAPER_GAINS), "--state-dir", str(self.work / "state"),
+                  "--gains", str(START_GAINS), "--state-dir", str(self.work / "state"),
                   "--socket", str(self.socket)),
             cwd=ROOT, text=True, stdout=self._logs[1], stderr=subprocess.STDOUT)
 

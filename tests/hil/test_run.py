@@ -30,10 +30,10 @@ from ..zenoh_peer import free_port, zenoh_json5
 from .hilrig import (
     DRIVE_TPDO,
     EMCY_DRIVE,
-    PAPER_GAINS,
     ROOT,
     RPDO,
     SLOWDOWN,
+    START_GAINS,
     START_S,
     Candump,
     HilRig,
@@ -69,7 +69,7 @@ class Run:
 
 def bad_gain_file(path: Path) -> Path:
     """Well-formed and sealed, but K[0][2] = 8.0: the published certificate does not prove it."""
-    doc = json.loads(PAPER_GAINS.read_text())
+    doc = json.loads(START_GAINS.read_text())
     doc["K"][0][2] = 8.0
     doc["sha256"] = gains.canonical_hash(doc)
     path.write_text(json.dumps(doc))

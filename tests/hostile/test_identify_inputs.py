@@ -103,8 +103,9 @@ def test_mcap_magic_then_anything_is_a_clear_refusal(tmp_path, tail):
 @pytest.mark.parametrize("args, words", [
     (("--round-trip", "--seconds", "-3"), "--seconds"),
     (("--excite", "--amplitude-Nm", "big"), "--amplitude-Nm"),
+    (("--excite", "--bit-s", "0"), "--bit-s"),
 ])
 def test_bad_numbers_on_the_command_line_are_usage_errors(tmp_path, args, words):
     r = rtctl(*args, cwd=tmp_path)
     assert r.returncode in (ExitStatus.USAGE, ExitStatus.BAD_INPUT), (r.stdout, r.stderr)
-    assert words in r.stderr
+    assert words in r.stderr and "unrecognized" not in r.stderr, r.stderr

@@ -154,33 +154,42 @@ SCRIPTS = {
 }
 
 
-@pytest.mark.parametrize(("script", "counter"), SCRIPTS.values(), ids=SCRIPTS.keys())
-def test_on_the_host_clock_each_reply_is_read_at_its_own_syncs_time(script, counter):
+@pytest.fixture
+def scripted():
+    """A loop on a fresh channel of the host-local bus, and the channel; shut down after."""
     channel = f"scripted-{uuid.uuid4().hex[:8]}"
     ring = Ring.create(capacity=1 << 10)
     loop = make_loop(channel, ring)
-    t0 = time.monotonic()
-    errors = []
     try:
-        with Responder(channel, script, loop.rig.syncs.plant_time, t0) as responder:
-            loop.t0 = time.monotonic()
-            for k in range(CYCLES):
-                if k == 5:
-                    loop.sup.request(Request.ARM, loop.slots)
-                loop.cycle()
-                if k < 8:
-                    continue  # the first differences start from nothing
-                cart, stick = loop.estimator.cart, loop.estimator.stick
-                xc, th = truth(cart.t, t0)[0], truth(stick.t, t0)[1]
-                errors.append((k, cart.y - xc, cart.v - CART_SPEED_MPS, stick.y - th,
-                               stick.v - STICK_RATE_RADPS, loop.sup.mode, loop.sup.cause))
+        yield loop, channel
     finally:
         loop.rig.bus.shutdown()
         ring.close()
+
+
+@pytest.mark.parametrize(("script", "counter"), SCRIPTS.values(), ids=SCRIPTS.keys())
+def test_on_the_host_clock_each_reply_is_read_at_its_own_syncs_time(scripted, host_clock, script,
+                                                                    counter):
+    loop, channel = scripted
+    t0 = time.monotonic()
+    errors = []
+    with Responder(channel, script, loop.rig.syncs.plant_time, t0) as responder:
+        loop.t0 = time.monotonic()
+        for k in range(CYCLES):
+            if k == 5:
+                loop.sup.request(Request.ARM, loop.slots)
+            loop.cycle()
+            if k < 8:
+                continue  # the first differences start from nothing
+            cart, stick = loop.estimator.cart, loop.estimator.stick
+            xc, th = truth(cart.t, t0)[0], truth(stick.t, t0)[1]
+            errors.append((k, cart.y - xc, cart.v - CART_SPEED_MPS, stick.y - th,
+                           stick.v - STICK_RATE_RADPS, loop.sup.mode, loop.sup.cause))
     st = loop.stats
     host = (f"host: {st.late} late cycles, {st.skipped} skipped deadlines of {st.cycles}; "
             f"replies crossed {st.crossed}, discarded {st.discarded}, missing "
-            f"{st.drive_missing}/{st.encoder_missing} (drive/encoder); {responder.sent} sent")
+            f"{st.drive_missing}/{st.encoder_missing} (drive/encoder); {responder.sent} sent; "
+            f"{host_clock.figures()}")
     e = np.array([r[1:5] for r in errors])
     worst = np.abs(e).max(axis=0)
     limits = np.array([UNITS.cart_m_per_count, 4 * UNITS.cart_m_per_count / T,
@@ -194,30 +203,24 @@ def test_on_the_host_clock_each_reply_is_read_at_its_own_syncs_time(script, coun
         assert getattr(st, counter) > 0, f"the script moved no {counter} counter; {host}"
 
 
-def test_the_status_line_gives_the_worst_wake_up_since_the_previous_line():
+def test_the_status_line_gives_the_worst_wake_up_since_the_previous_line(scripted):
     # The watchdog makes this line on the loop thread: a running maximum, not a percentile.
-    ring = Ring.create(capacity=1 << 10)
-    loop = make_loop(f"scripted-{uuid.uuid4().hex[:8]}", ring)
-    try:
-        loop.t0 = time.monotonic()
-        for _ in range(10):
-            loop.cycle()
-    finally:
-        loop.rig.bus.shutdown()
-        ring.close()
+    loop, _ = scripted
+    loop.t0 = time.monotonic()
+    for _ in range(10):
+        loop.cycle()
     worst = loop.stats.arrays["wake_error_us"][:loop.stats.cycles].max()
     first, second = stats_line(loop), stats_line(loop)
     assert f"wake max={worst:6.0f} us" in first, first
     assert f"wake max={0.0:6.0f} us" in second, second
 
 
-def test_a_wake_up_later_than_a_period_skips_the_syncs_it_missed(monkeypatch):
+def test_a_wake_up_later_than_a_period_skips_the_syncs_it_missed(scripted, monkeypatch):
     """The host holds the loop off the CPU as its sleep ends (most of a cycle is that
     sleep). Its SYNC then goes out on the newest slot, the ones it missed counted as
     skipped: sent on its own old slot, a sample taken 3.5 periods late would be read as
     on time, and the observer, which counts periods on the slots, runs off (issue 25)."""
-    ring = Ring.create(capacity=1 << 10)
-    loop = make_loop(f"scripted-{uuid.uuid4().hex[:8]}", ring)
+    loop, _ = scripted
     real_sleep, sleeps, loop_thread = time.sleep, itertools.count(), threading.get_ident()
 
     def held_off(seconds: float) -> None:
@@ -229,13 +232,9 @@ def test_a_wake_up_later_than_a_period_skips_the_syncs_it_missed(monkeypatch):
     monkeypatch.setattr(loop.rig, "sync", lambda t, due: (sent.append((t, due)),
                                                           rig_sync(t, due))[-1])
     monkeypatch.setattr(time, "sleep", held_off)
-    try:
-        loop.t0 = time.monotonic()
-        for _ in range(30):
-            loop.cycle()
-    finally:
-        loop.rig.bus.shutdown()
-        ring.close()
+    loop.t0 = time.monotonic()
+    for _ in range(30):
+        loop.cycle()
     lag = [t - due for t, due in sent]
     assert max(lag) < T, f"a SYNC went out {max(lag) / T:.2f} periods after its slot"
     assert loop.stats.skipped >= 3 * 3, f"skipped {loop.stats.skipped} deadlines"
