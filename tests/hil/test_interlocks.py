@@ -84,7 +84,7 @@ def balance(rig: HilRig) -> str:
     if st["mode"] == "RUNNING":
         return ""
     return (f"the balance before the fault ended in {st['mode']} ({st.get('cause')}) on the "
-            f"guest's clock; {rig.figures()}")
+            f"guest's clock at x^ {st.get('state')}; {rig.figures()}\n{rig.tail(30)}")
 
 
 def trip_once(rig: HilRig, trip: Trip) -> Tripped:
