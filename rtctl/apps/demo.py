@@ -145,7 +145,6 @@ def balance(seconds: float, gains: Path | None, lockstep: bool = True, quiet: bo
     if encoder_noise_counts is not None:
         changes["encoder_noise_counts"] = encoder_noise_counts
     cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, **changes))
-    encoder_noise_counts = cfg.sim.encoder_noise_counts
     rate = cfg.control.rate_hz
     cycles = round(seconds * rate)
     # Real time: the simulator's own thread only keeps the devices' timers (10 ms); the
@@ -170,7 +169,8 @@ def balance(seconds: float, gains: Path | None, lockstep: bool = True, quiet: bo
         loop = daemon.loop
         assert loop is not None
         records = RingReader(daemon.ring)
-        noise = f", encoder noise {encoder_noise_counts:g} counts" if encoder_noise_counts else ""
+        sigma = cfg.sim.encoder_noise_counts
+        noise = f", encoder noise {sigma:g} counts" if sigma else ""
         say(f"rtctl demo: {seconds:g} s of the paper's scenario{noise}, gains {loop.gains.id} "
             f"({loop.gains.estimator.describe()}), {rate:g} Hz "
             f"{'lockstep' if lockstep else 'real time'}; control socket {daemon.socket_path}")

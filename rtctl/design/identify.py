@@ -126,8 +126,8 @@ class Identification:
     command_delay_cycles: float  # the drive: 0x6071 commanded → 0x6077 reported
     residual_rms: tuple[float, float]  # m/s^2, rad/s^2
     signal_rms: tuple[float, float]  # the filtered measured accelerations
+    noise_floor: float  # m/s^2: what the cart encoder's noise leaves in the fit
     at_rest_left_out: bool = False  # fitted to the cart's motion alone (Coulomb friction)
-    noise_floor: float = 0.0  # m/s^2: what the cart encoder's noise leaves in the fit
     prediction_rms: tuple[float, float] = (math.nan, math.nan)  # m, rad, over PREDICTION_S
     fit_wall_s: float = 0.0
 

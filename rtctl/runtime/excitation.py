@@ -80,6 +80,15 @@ class Excitation:
             return 0.0
         return self._levels[i // self.bit_cycles]
 
+    def hold_to(self, allowance_Nm: float, gains_id: str) -> str:
+        """Gains `gains_id` swapped in, which allow `allowance_Nm`: over it, this ends now.
+        Returns why it ended, or "" if it goes on (or had ended already)."""
+        if self.ended or self.amplitude_Nm <= allowance_Nm:
+            return ""
+        self.ended = (f"the gains changed to {gains_id}, which allow +/-{allowance_Nm:.4f} N*m, "
+                      f"not its +/-{self.amplitude_Nm:.4f} N*m")
+        return self.ended
+
     def status(self) -> dict[str, object]:
         done = min(max(self.k - self.delay_cycles, 0), self.cycles)
         return {"amplitude_Nm": self.amplitude_Nm, "cycles": self.cycles, "done_cycles": done,

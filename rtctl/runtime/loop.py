@@ -374,10 +374,9 @@ class ControlLoop:
             reply = {"ok": True, "message": f"gains {before.id} -> {self.gains.id} from cycle "
                                             f"{self.k + 1}", "cycle": self.k + 1}
             room = cmd.args.get("excitation_allowance_Nm", 0.0)
-            if (e := self.update.excitation) is not None and e.active and e.amplitude_Nm > room:
-                e.ended = (f"the gains changed to {self.gains.id}, which allow +/-{room:.4f} "
-                           f"N*m, not its +/-{e.amplitude_Nm:.4f} N*m")
-                reply["excitation_stopped"] = e.ended
+            if (e := self.update.excitation) is not None and (why := e.hold_to(room,
+                                                                              self.gains.id)):
+                reply["excitation_stopped"] = why
             return reply
         if cmd.name == CommandName.START_EXCITATION:
             return self._start_excitation(cmd.args["excitation"])

@@ -10,6 +10,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -59,8 +60,6 @@ def test_the_config_s_encoder_noise_reaches_the_recording(tmp_path):
 
 
 def _roughness(mcap: Path, cfg) -> float:
-    import numpy as np
-
     (seg, *_) = load_segments([mcap], cfg.control.rate_hz)
     return float(np.std(np.diff(seg.theta_rad, 2)))
 
