@@ -308,6 +308,7 @@ def format_status(r: dict) -> str:
     wake = lp.get("wake_error_us") or {}
     lines = [
         f"mode {r['mode']}" + (f"  fault {r['cause']}: {r['cause_text']}"
+                               + (f" ({r['cause_figures']})" if r.get("cause_figures") else "")
                                if r["cause"] != "NONE" else ""),
         f"gains {r['gains']} (version {r['gains_version']}), {r['rate_hz']:g} Hz, "
         f"cycle {r['cycle']}",

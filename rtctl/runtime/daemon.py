@@ -326,7 +326,9 @@ class Daemon:
         fault = after == Mode.FAULT
         fields = f"event=mode mode={after.name} previous={before.name}" + (
             f" fault={cause.name}" if fault else "")
-        why = f" ({cause.name}: {DESCRIPTIONS[cause]})" if fault else ""
+        figures = self.loop.sup.cause_figures if fault and self.loop is not None else ""
+        why = (f" ({cause.name}: {DESCRIPTIONS[cause]}" + (f"; {figures}" if figures else "")
+               + ")") if fault else ""
         self._event(f"mode {before.name} -> {after.name}{why}", level=logging.WARNING
                     if fault else logging.INFO, fields=fields)
 

@@ -405,6 +405,7 @@ class ControlLoop:
         return {
             "mode": self.sup.mode.name, "cause": self.sup.cause.name,
             "cause_text": DESCRIPTIONS[self.sup.cause],
+            "cause_figures": self.sup.cause_figures,
             "gains": self.gains.id, "gains_version": self.gains.version,
             "cycle": self.k, "rate_hz": 1.0 / self.period, "slowdown": self.slowdown,
             "state": {"x_c_m": s.xc, "xdot_c_mps": s.xc_dot, "theta_rad": s.theta,

@@ -170,6 +170,7 @@ class Supervisor:
         self.torque_limit_Nm = torque_limit_Nm
         self.mode = Mode.IDLE
         self.cause = Cause.NONE
+        self.cause_figures = ""  # what the interlock saw when it tripped, with units
         # Set by the daemon at start-up: why this rig may not arm at all (not commissioned).
         self.arm_refusal = ""
         self.target = cia402.DISABLED
@@ -226,7 +227,7 @@ class Supervisor:
             return
         cause = self._interlock(s)
         if cause != Cause.NONE:
-            self._fault(cause)
+            self._fault(cause, s)
             return
         state = cia402.power_state(s.statusword)
         self.torque_Nm = 0.0
@@ -238,11 +239,11 @@ class Supervisor:
             if state == PowerState.ENABLED and s.xPx <= 1.0:
                 self.mode = Mode.RUNNING
             elif self._armed_cycles > self.ARM_TIMEOUT_CYCLES and state != PowerState.ENABLED:
-                self._fault(Cause.DRIVE_NOT_ENABLED)
+                self._fault(Cause.DRIVE_NOT_ENABLED, s)
         elif self.mode == Mode.RUNNING:
             self.target = cia402.ENABLED
             if state != PowerState.ENABLED:
-                self._fault(Cause.DRIVE_FAULT)
+                self._fault(Cause.DRIVE_FAULT, s)
                 return
             self.torque_Nm = self._clamp(s.u)
             if s.xPx > 1.0 + self.p.certified_set_margin:
@@ -250,7 +251,7 @@ class Supervisor:
                     self.left_set_events += 1
                 self._left_streak += 1
                 if self._left_streak >= self.p.certified_set_streak:
-                    self._fault(Cause.LEFT_CERTIFIED_SET)
+                    self._fault(Cause.LEFT_CERTIFIED_SET, s)
             else:
                 self._left_streak = 0
         elif self.mode == Mode.STOPPING:
@@ -292,8 +293,39 @@ class Supervisor:
                 return Cause.SOFT_TRACK
         return Cause.NONE
 
-    def _fault(self, cause: Cause) -> None:
+    def _figures(self, cause: Cause, s: Slots) -> str:
+        """The measurements behind a trip, for its event and the status: what a reader
+        needs to tell a real excursion from a bad estimate."""
+        p = self.p
+        if cause in (Cause.SOFT_TRACK, Cause.HARD_TRACK):
+            stop_at = s.xc + s.xc_dot * abs(s.xc_dot) / (2 * p.soft_track_decel_mps2)
+            return (f"x_c {s.xc:+.4f} m, x_c' {s.xc_dot:+.3f} m/s: stops at {stop_at:+.4f} m "
+                    f"at {p.soft_track_decel_mps2:g} m/s^2 (soft limit {p.soft_track_m} m, "
+                    f"hard {p.hard_track_m} m)")
+        if cause == Cause.STICK_ANGLE:
+            return f"theta {s.theta:+.3f} rad (limit {p.stick_angle_rad} rad)"
+        if cause == Cause.ENCODER_STALE:
+            return (f"{s.drive_missing} drive and {s.encoder_missing} encoder TPDOs missing in "
+                    f"a row (limit {self.stale_cycles})")
+        if cause == Cause.ENCODER_IMPLAUSIBLE:
+            return (f"apparent cart speed {s.cart_speed_mps:.2f} m/s (limit "
+                    f"{p.max_cart_speed_mps} m/s), stick rate {s.stick_rate_radps:.1f} rad/s "
+                    f"(limit {p.max_stick_rate_radps} rad/s)")
+        if cause == Cause.OVERRUN:
+            return f"{s.late_streak} late cycles in a row (limit {self.overrun_streak})"
+        if cause == Cause.HEARTBEAT_LOST:
+            return (f"no heartbeat for {s.heartbeat_age_s * 1000:.0f} ms (limit "
+                    f"{p.heartbeat_timeout_ms} ms)")
+        if cause == Cause.LEFT_CERTIFIED_SET:
+            return (f"x'Px {s.xPx:.2f} for {self._left_streak} cycles (limit "
+                    f"{1 + p.certified_set_margin:g} for {p.certified_set_streak})")
+        if cause in (Cause.DRIVE_FAULT, Cause.DRIVE_NOT_ENABLED):
+            return f"statusword 0x{s.statusword:04x}"
+        return ""
+
+    def _fault(self, cause: Cause, s: Slots) -> None:
         self.cause = cause
+        self.cause_figures = self._figures(cause, s)
         self.mode = Mode.FAULT
         self.torque_Nm = 0.0
         self.target = REACTION[cause]
@@ -312,5 +344,6 @@ class Supervisor:
             return
         self._reset_cycles = 0
         self.cause = Cause.NONE
+        self.cause_figures = ""
         self.mode = Mode.IDLE
         self.target = cia402.DISABLED

@@ -1,9 +1,13 @@
 """`rtctl sim` and `rtctl run` as two processes on the host-local bus, as the README shows
-them: on the host's clock, the paper's whole 20 s scenario with K* and finite differences
-(the HIL guest, 40x slower, runs its first 8 s on SocketCAN).
+them: on the host's clock, the paper's whole 20 s scenario with K* and the observer, the
+default estimator (the HIL guest, 40x slower, runs its first 8 s on SocketCAN).
 
 Slowed 4x: at 1x this host's own wake-up latency (cyclictest p99 0.7 ms while the suite
-runs) makes late cycles an OVERRUN; what is tested here is the two processes' bus."""
+runs) makes late cycles an OVERRUN; what is tested here is the two processes' bus. The
+host stalls the daemon now and then (24 ms seen: 6 periods of plant time, the drive
+holding its torque): with finite differences such a stall near the paper's x0 can send
+the cart at 0.7 m/s and rightly trip SOFT_TRACK; the observer holds 25 ms stalls every
+0.6 s of wall time."""
 
 from __future__ import annotations
 
@@ -56,7 +60,7 @@ def test_on_the_host_clock_rtctl_sim_and_rtctl_run_as_two_processes_balance_slow
             time.sleep(0.05)
         daemon = subprocess.Popen(
             [sys.executable, "-m", "rtctl", "run", "--config", str(config), "--gains",
-             str(ROOT / "configs/gains/paper.json"), "--slowdown",
+             str(ROOT / "configs/gains/paper-observer.json"), "--slowdown",
              str(SLOWDOWN), "--state-dir", str(tmp_path / "state"), "--socket", str(sock)],
             cwd=ROOT, env=env,
             stdout=logs["daemon"], stderr=subprocess.STDOUT)
@@ -78,8 +82,9 @@ def test_on_the_host_clock_rtctl_sim_and_rtctl_run_as_two_processes_balance_slow
             assert time.monotonic() < end + SLOWDOWN * BALANCE_S + 60, f"stuck: {now}"
             time.sleep(0.2)
         assert now["mode"] == "RUNNING", (
-            f"{now['mode']} ({now['cause']}: {now['cause_text']}) {now['cycle'] - armed_at} "
-            f"cycles after the arm; loop {now['loop']}; host: {host_clock.figures()}")
+            f"{now['mode']} ({now['cause']}: {now['cause_text']}; {now['cause_figures']}) "
+            f"{now['cycle'] - armed_at} cycles after the arm; loop {now['loop']}; host: "
+            f"{host_clock.figures()}")
         assert now["xPx"] <= 1.0, f"x'Px {now['xPx']:.3f} at the end: outside the ellipsoid"
     finally:
         for proc in (daemon, sim):

@@ -48,26 +48,32 @@ def running() -> tuple[Supervisor, Slots]:
     return s, slots
 
 
-@pytest.mark.parametrize(("change", "cause", "target"), [
-    ({"xc": 0.131}, Cause.SOFT_TRACK, cia402.QUICK_STOP),
-    ({"xc": 0.12, "xc_dot": 1.2}, Cause.SOFT_TRACK, cia402.QUICK_STOP),  # stops past 0.13
-    ({"xc": -0.146}, Cause.HARD_TRACK, cia402.DISABLE_NOW),
-    ({"theta": 0.36}, Cause.STICK_ANGLE, cia402.DISABLE_NOW),
-    ({"encoder_missing": 3}, Cause.ENCODER_STALE, cia402.QUICK_STOP),
-    ({"cart_speed_mps": 4.0}, Cause.ENCODER_IMPLAUSIBLE, cia402.QUICK_STOP),
-    ({"stick_rate_radps": 31.0}, Cause.ENCODER_IMPLAUSIBLE, cia402.QUICK_STOP),
-    ({"statusword": FAULT_SW}, Cause.DRIVE_FAULT, cia402.DISABLE_NOW),
-    ({"statusword": READY_SW}, Cause.DRIVE_FAULT, cia402.DISABLE_NOW),  # left OE by itself
-    ({"heartbeat_age_s": 0.31}, Cause.HEARTBEAT_LOST, cia402.DISABLE_NOW),
-    ({"emcy_count": 1}, Cause.EMCY, cia402.QUICK_STOP),
-    ({"late_streak": 5}, Cause.OVERRUN, cia402.QUICK_STOP),
+# Each trip, and the figure its event and status show (what it saw, with units).
+@pytest.mark.parametrize(("change", "cause", "target", "figures"), [
+    ({"xc": 0.131}, Cause.SOFT_TRACK, cia402.QUICK_STOP, "x_c +0.1310 m"),
+    ({"xc": 0.12, "xc_dot": 1.2}, Cause.SOFT_TRACK, cia402.QUICK_STOP,  # stops past 0.13
+     "x_c' +1.200 m/s: stops at +0.2640 m"),
+    ({"xc": -0.146}, Cause.HARD_TRACK, cia402.DISABLE_NOW, "x_c -0.1460 m"),
+    ({"theta": 0.36}, Cause.STICK_ANGLE, cia402.DISABLE_NOW, "theta +0.360 rad"),
+    ({"encoder_missing": 3}, Cause.ENCODER_STALE, cia402.QUICK_STOP, "3 encoder TPDOs"),
+    ({"cart_speed_mps": 4.0}, Cause.ENCODER_IMPLAUSIBLE, cia402.QUICK_STOP,
+     "cart speed 4.00 m/s"),
+    ({"stick_rate_radps": 31.0}, Cause.ENCODER_IMPLAUSIBLE, cia402.QUICK_STOP,
+     "stick rate 31.0 rad/s"),
+    ({"statusword": FAULT_SW}, Cause.DRIVE_FAULT, cia402.DISABLE_NOW, "statusword 0x0218"),
+    ({"statusword": READY_SW}, Cause.DRIVE_FAULT, cia402.DISABLE_NOW,  # left OE by itself
+     "statusword 0x0231"),
+    ({"heartbeat_age_s": 0.31}, Cause.HEARTBEAT_LOST, cia402.DISABLE_NOW, "for 310 ms"),
+    ({"emcy_count": 1}, Cause.EMCY, cia402.QUICK_STOP, ""),
+    ({"late_streak": 5}, Cause.OVERRUN, cia402.QUICK_STOP, "5 late cycles in a row"),
 ])
-def test_each_interlock_reacts_in_the_detecting_cycle(change, cause, target):
+def test_each_interlock_reacts_in_the_detecting_cycle(change, cause, target, figures):
     s, slots = running()
     for k, v in change.items():
         setattr(slots, k, v)
     s.update(slots)
     assert (s.mode, s.cause, s.target, s.torque_Nm) == (Mode.FAULT, cause, target, 0.0)
+    assert figures in s.cause_figures and (figures or not s.cause_figures), s.cause_figures
 
 
 def test_fault_latches_and_reset_waits_for_the_cause():
@@ -83,7 +89,7 @@ def test_fault_latches_and_reset_waits_for_the_cause():
     slots.theta = 0.0
     assert s.request(Request.RESET, slots)[0]
     s.update(slots)
-    assert s.mode == Mode.IDLE and s.cause == Cause.NONE
+    assert s.mode == Mode.IDLE and s.cause == Cause.NONE and s.cause_figures == ""
 
 
 def test_one_late_cycle_or_one_miss_is_not_a_fault():
