@@ -94,11 +94,27 @@ def start_router(procs: list[subprocess.Popen]) -> str:
     return router
 
 
+def ctrl_c(proc: subprocess.Popen, what: str, timeout_s: float = 30.0) -> int:
+    """SIGINT, and its exit status; not gone in `timeout_s`: SIGABRT, which faulthandler
+    answers with every thread's stack on stderr, and an AssertionError that shows them."""
+    proc.send_signal(signal.SIGINT)
+    try:
+        return proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGABRT)
+        proc.wait(timeout=30)
+        raise AssertionError(f"{what} did not stop in {timeout_s:g} s after SIGINT; its threads "
+                             f"at SIGABRT:\n{proc.stderr.read()[-6000:]}") from None
+
+
 def router_and_watcher(procs: list[subprocess.Popen]
                        ) -> tuple[str, subprocess.Popen, Lines]:
     """A router, and `rtctl watch` of every rig through it, connected."""
     router = start_router(procs)
-    procs.append(w := subprocess.Popen(cli("watch", "--connect", router, "--seconds", "600"),
+    # -X faulthandler: a watcher that does not stop on Ctrl-C shows where it hangs (`ctrl_c`).
+    watch = [sys.executable, "-X", "faulthandler", *cli("watch", "--connect", router,
+                                                          "--seconds", "600")[1:]]
+    procs.append(w := subprocess.Popen(watch,
                                        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                        text=True))
     watched = Lines(w, "rtctl watch")
@@ -145,8 +161,7 @@ def test_rtctl_watch_sees_three_rigs_through_one_router_and_one_leaving(tmp_path
                       for ln in watched.lines[seen:]):
             assert time.monotonic() < end, f"no new row of {name} after rig-b left"
             time.sleep(0.2)
-    w.send_signal(signal.SIGINT)
-    assert w.wait(timeout=30) == ExitStatus.OK, w.stderr.read()
+    assert ctrl_c(w, "rtctl watch") == ExitStatus.OK, w.stderr.read()
     print("rtctl watch printed, last lines:\n" + "\n".join(watched.lines[-12:]))
 
 
@@ -208,8 +223,7 @@ def test_what_other_clients_put_under_rtctl_does_not_stop_the_view(procs):
         watched.wait_for(r"^ok +IDLE +x_c \+0\.0000 m .*cycles 7 dropped 0", 30)
         token.undeclare()
         watched.wait_for("^rig evil left$", 30)
-    w.send_signal(signal.SIGINT)
-    assert w.wait(timeout=30) == ExitStatus.OK
+    assert ctrl_c(w, "rtctl watch") == ExitStatus.OK
     out, err = "\n".join(watched.lines), w.stderr.read()
     assert "Traceback" not in out + err, out + err
     refused = sorted(ln for ln in watched.lines if "messages that are not rtctl's" in ln)
