@@ -315,6 +315,12 @@ class SupervisorParams:
     max_stick_rate_radps: float = 30.0
     overrun_streak: int = 5
     heartbeat_timeout_ms: int = 300
+    # Model mismatch: the observer's innovations (reading − prediction), averaged over about
+    # this many cycles (an exponential mean), beyond these. The paper's rig over the
+    # simulated family (DESIGN.md §5) stays under a third of them with 4 counts of noise.
+    mismatch_window_cycles: int = 10
+    mismatch_cart_m: float = 3e-5
+    mismatch_stick_rad: float = 5e-3
     # stale_cycles and overrun_streak looser than the gains' timing certificate allows run
     # only with this set (uncertified, warned at start-up); left out, both follow it.
     waive_timing_certificate: bool = False

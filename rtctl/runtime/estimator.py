@@ -63,6 +63,9 @@ class Estimator:
 
     # Differences over the real time between samples: each reading's own plant time.
     ON_SCHEDULE = False
+    # No model, no prediction of a reading: nothing for the model-mismatch interlock.
+    PREDICTS = False
+    innovation_m = innovation_rad = 0.0
 
     def __init__(self, kind: str, period_s: float, cutoff_hz: float = 50.0) -> None:
         linear_estimator(EstimatorSpec(kind, cutoff_hz), period_s)  # validates kind
@@ -125,6 +128,7 @@ class Observer:
     """
 
     ON_SCHEDULE = True
+    PREDICTS = True
 
     def __init__(self, gain: ObserverGain, period_s: float) -> None:
         if abs(gain.rate_hz * period_s - 1.0) > 1e-9:
@@ -142,6 +146,8 @@ class Observer:
         # torque applied from then on.
         self._at_anchor = [0.0, 0.0, 0.0, 0.0]
         self._u_applied = 0.0
+        # This cycle's innovations y − C x̂⁻ (m, rad): 0 where no reading corrected x̂.
+        self.innovation_m = self.innovation_rad = 0.0
 
     def reset(self) -> None:
         """Forget the past: the next cycle with both readings starts afresh (zero velocity)."""
@@ -176,6 +182,7 @@ class Observer:
         new_c = xc is not None and t_cart > newer
         new_s = th is not None and t_stick > newer
         dc = ds = 0.0
+        self.innovation_m = self.innovation_rad = 0.0
         if new_c or new_s:
             newest = max(t_cart if new_c else newer, t_stick if new_s else newer)
             for _ in range(round((newest - self._anchor) / T) - self._steps):
@@ -189,6 +196,7 @@ class Observer:
                 dc = xc - x[0]
             if use_s:
                 ds = th - x[2]
+            self.innovation_m, self.innovation_rad = dc, ds
             L = self.L
             x[0] += L[0] * dc + L[1] * ds
             x[1] += L[2] * dc + L[3] * ds

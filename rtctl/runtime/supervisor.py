@@ -40,6 +40,7 @@ class Cause(IntEnum):
     OVERRUN = 9
     LEFT_CERTIFIED_SET = 10
     DRIVE_NOT_ENABLED = 11
+    MODEL_MISMATCH = 12
 
 
 DESCRIPTIONS = {
@@ -55,6 +56,9 @@ DESCRIPTIONS = {
     Cause.OVERRUN: "loop overrun streak",
     Cause.LEFT_CERTIFIED_SET: "left the certified set x'Px <= 1 for too long",
     Cause.DRIVE_NOT_ENABLED: "the drive did not reach OPERATION ENABLED when armed",
+    Cause.MODEL_MISMATCH: "model mismatch: the readings persistently off the observer's "
+                          "prediction (a wrong scale or sign, a slipping coupling, a wrong "
+                          "model)",
 }
 
 # How each cause stops the drive, in the RPDO of the cycle that detects it.
@@ -66,6 +70,7 @@ REACTION = {
     Cause.LEFT_CERTIFIED_SET: cia402.QUICK_STOP,
     Cause.EMCY: cia402.QUICK_STOP,
     Cause.DRIVE_NOT_ENABLED: cia402.QUICK_STOP,
+    Cause.MODEL_MISMATCH: cia402.QUICK_STOP,
     Cause.HARD_TRACK: cia402.DISABLE_NOW,
     Cause.STICK_ANGLE: cia402.DISABLE_NOW,
     Cause.DRIVE_FAULT: cia402.DISABLE_NOW,
@@ -100,6 +105,10 @@ class Slots:
     heartbeat_age_s: float = 0.0  # the older of the two devices' heartbeats
     emcy_count: int = 0
     late_streak: int = 0
+    # The observer's innovations this cycle, reading − prediction (m, rad); 0 where no
+    # reading corrected it, and always with an estimator that predicts none.
+    innovation_m: float = 0.0
+    innovation_rad: float = 0.0
 
 
 class TimingLimitsError(RtctlError):
@@ -181,6 +190,9 @@ class Supervisor:
         self._armed_cycles = 0
         self._emcy_seen = 0
         self._reset_cycles = 0
+        # The innovations' exponential means (m, rad), from the arm on.
+        self.mismatch_m = self.mismatch_rad = 0.0
+        self._mismatch_a = 1.0 / params.mismatch_window_cycles
 
     # -- commands, at a cycle boundary -----------------------------------------------------
     def request(self, req: Request, s: Slots) -> tuple[bool, str]:
@@ -191,6 +203,7 @@ class Supervisor:
                 return False, f"cannot arm in {self.mode.name}: arm works from IDLE"
             self.mode = Mode.ARMED
             self._armed_cycles = 0
+            self.mismatch_m = self.mismatch_rad = 0.0
             return True, "armed: enabling the drive at zero torque, waiting for x'Px <= 1"
         if req == Request.STOP:
             if self.mode in (Mode.ARMED, Mode.RUNNING):
@@ -288,6 +301,13 @@ class Supervisor:
                 return Cause.HARD_TRACK
             if abs(s.theta) >= p.stick_angle_rad:
                 return Cause.STICK_ANGLE
+            # Before the soft limit: with the model wrong, its stop point is no measure.
+            a = self._mismatch_a
+            self.mismatch_m += a * (s.innovation_m - self.mismatch_m)
+            self.mismatch_rad += a * (s.innovation_rad - self.mismatch_rad)
+            if (abs(self.mismatch_m) > p.mismatch_cart_m
+                    or abs(self.mismatch_rad) > p.mismatch_stick_rad):
+                return Cause.MODEL_MISMATCH
             stop_at = s.xc + s.xc_dot * abs(s.xc_dot) / (2 * p.soft_track_decel_mps2)
             if abs(s.xc) >= p.soft_track_m or abs(stop_at) >= p.soft_track_m:
                 return Cause.SOFT_TRACK
@@ -316,6 +336,10 @@ class Supervisor:
         if cause == Cause.HEARTBEAT_LOST:
             return (f"no heartbeat for {s.heartbeat_age_s * 1000:.0f} ms (limit "
                     f"{p.heartbeat_timeout_ms} ms)")
+        if cause == Cause.MODEL_MISMATCH:
+            return (f"innovations over about {p.mismatch_window_cycles} cycles: cart "
+                    f"{self.mismatch_m * 1e3:+.4f} mm (limit {p.mismatch_cart_m * 1e3:g} mm), "
+                    f"stick {self.mismatch_rad:+.4f} rad (limit {p.mismatch_stick_rad:g} rad)")
         if cause == Cause.LEFT_CERTIFIED_SET:
             return (f"x'Px {s.xPx:.2f} for {self._left_streak} cycles (limit "
                     f"{1 + p.certified_set_margin:g} for {p.certified_set_streak})")

@@ -121,6 +121,7 @@ class Update:
             # (DESIGN.md §3 has the runs); past stale_cycles the supervisor stops the drive.
             u = e = 0.0
         s.xc, s.xc_dot, s.theta, s.xPx, s.u, s.excitation_Nm = x[0], x[1], x[2], xPx, u, e
+        s.innovation_m, s.innovation_rad = est.innovation_m, est.innovation_rad
         s.statusword = r.statusword
         s.heartbeat_age_s = heartbeat_age_s
         s.emcy_count = emcy_count
