@@ -85,6 +85,17 @@ class GainsRefusedError(RtctlError):
     exit_status = ExitStatus.FAILED
 
 
+
+def mismatch_line(loop: ControlLoop) -> str:
+    """Whether MODEL_MISMATCH can act with the running estimator, and its limits."""
+    p = loop.sup.p
+    if not loop.estimator.PREDICTS:
+        return ("off: these gains' estimator (finite differences) predicts no reading; the "
+                "observer's gains have it")
+    return (f"on, the observer's innovations over about {p.mismatch_window_cycles} cycles "
+            f"within {p.mismatch_cart_m * 1e3:g} mm (cart) and {p.mismatch_stick_rad:g} rad "
+            "(stick)")
+
 class Daemon:
     def __init__(self, cfg: RigConfig, *, config_path: Path | None = None,
                  gains_file: Path | None = None, lockstep: bool = False,
@@ -152,6 +163,7 @@ class Daemon:
         self.loop.watches = [DeviceWatch(devices.drive.node, self.loop.now),
                              DeviceWatch(devices.encoder.node, self.loop.now)]
         self.loop.on_mode_change = self._on_mode_change
+        log.info("model-mismatch interlock: %s", mismatch_line(self.loop))
         devices.start()
         if self.cfg.loop.sync_source == "bcm":
             self._bcm = open_bus(b.interface, b.channel, [])
@@ -483,7 +495,7 @@ class Daemon:
             self._event(f"excitation stopped: {stopped}", level=logging.WARNING)
         self._event(f"gains swapped: {reply['message']}; timing interlocks: stale_cycles "
                     f"{limits.stale_cycles}, overrun_streak {limits.overrun_streak} "
-                    f"({limits.source})")
+                    f"({limits.source}); model-mismatch interlock: {mismatch_line(self.loop)}")
         return {**reply, "version": version, "report": verdict["report"]}
 
     def _verify_subprocess(self, gain: GainFile, deadline: float) -> dict[str, Any]:

@@ -5,9 +5,7 @@ the daemon then balances the paper's scenario with them, and without them refuse
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import io
 import shutil
 import socket
 
@@ -17,7 +15,6 @@ import pytest
 
 from rtctl.apps.cli import main
 from rtctl.apps.commission import Ask, CommissionError, commission
-from rtctl.config import load_config
 from rtctl.runtime.commissioning import CommissioningStore
 from rtctl.runtime.daemon import Daemon
 from rtctl.runtime.devices import Devices
@@ -26,24 +23,12 @@ from rtctl.sim.simulator import Simulator
 
 from ..conftest import PAPER_GAINS, ROOT
 from .rig import sim_config
-
-WRONG_CONFIG = ROOT / "configs" / "sim-wrong.toml"
-WRONG = {k: getattr(load_config(WRONG_CONFIG).sim, k) for k in (
-    "stick_sign_flipped", "stick_zero_offset_counts", "cart_zero_offset_m",
-    "coulomb_friction_Nm", "feed_constant_counts_per_rev")}
+from .wrong_rig import WRONG, commission_the_wrong_rig
 
 
 @pytest.fixture(scope="module")
 def commissioned(tmp_path_factory):
-    """`rtctl commission` run once on the wrong rig: its state dir and what it printed."""
-    state = tmp_path_factory.mktemp("commission") / "state"
-    out = io.StringIO()
-    with contextlib.redirect_stdout(out):
-        status = main(["commission", "--config", str(WRONG_CONFIG), "--state-dir", str(state),
-                       "--embedded-sim"])
-    print(out.getvalue())
-    assert status == 0, out.getvalue()
-    return state, out.getvalue()
+    return commission_the_wrong_rig(tmp_path_factory)
 
 
 def truth(channel):

@@ -66,6 +66,9 @@ def running() -> tuple[Supervisor, Slots]:
     ({"heartbeat_age_s": 0.31}, Cause.HEARTBEAT_LOST, cia402.DISABLE_NOW, "for 310 ms"),
     ({"emcy_count": 1}, Cause.EMCY, cia402.QUICK_STOP, ""),
     ({"late_streak": 5}, Cause.OVERRUN, cia402.QUICK_STOP, "5 late cycles in a row"),
+    # One cycle's innovation is a tenth of the mean over [supervisor] mismatch_window_cycles.
+    ({"innovation_rad": 0.06}, Cause.MODEL_MISMATCH, cia402.QUICK_STOP, "stick +0.0060 rad"),
+    ({"innovation_m": -4e-4}, Cause.MODEL_MISMATCH, cia402.QUICK_STOP, "cart -0.0400 mm"),
 ])
 def test_each_interlock_reacts_in_the_detecting_cycle(change, cause, target, figures):
     s, slots = running()
@@ -120,3 +123,36 @@ def test_arm_refused_outside_idle():
     s, slots = running()
     ok, why = s.request(Request.ARM, slots)
     assert not ok and "RUNNING" in why
+
+
+def test_model_mismatch_is_a_persistent_innovation_not_one_spike():
+    limit = SupervisorParams().mismatch_stick_rad
+    s, slots = running()
+    slots.innovation_rad = 9 * limit  # one reading far off: its mean is 0.9 of the limit
+    s.update(slots)
+    slots.innovation_rad = 0.0
+    for _ in range(50):
+        s.update(slots)
+    assert s.mode == Mode.RUNNING
+    slots.innovation_rad = 1.2 * limit  # 1.2 times the limit, cycle after cycle
+    cycles = 0
+    while s.mode == Mode.RUNNING:
+        s.update(slots)
+        cycles += 1
+    assert s.cause == Cause.MODEL_MISMATCH and 10 <= cycles <= 25, cycles
+
+
+def test_the_arm_starts_the_innovations_mean_afresh():
+    s, slots = running()
+    slots.innovation_m = 2.5e-5  # under the cart's 3e-5 m, its mean creeping up to it
+    for _ in range(100):
+        s.update(slots)
+    assert s.mode == Mode.RUNNING and s.mismatch_m > 2e-5
+    s.request(Request.STOP, slots)
+    slots.statusword = READY_SW
+    s.update(slots)
+    s.update(slots)
+    assert s.mode == Mode.IDLE
+    slots.statusword, slots.innovation_m = ENABLED_SW, 0.0
+    s.request(Request.ARM, slots)
+    assert s.mismatch_m == 0.0
