@@ -321,6 +321,10 @@ class SupervisorParams:
     mismatch_window_cycles: int = 10
     mismatch_cart_m: float = 3e-5
     mismatch_stick_rad: float = 5e-3
+    # The drive's own view: its torque actual 0x6077 off the torque it was sent by more
+    # than this, this many cycles in a row (it limits, derates, or does not apply it).
+    torque_tracking_Nm: float = 0.05
+    torque_tracking_cycles: int = 20
     # stale_cycles and overrun_streak looser than the gains' timing certificate allows run
     # only with this set (uncertified, warned at start-up); left out, both follow it.
     waive_timing_certificate: bool = False

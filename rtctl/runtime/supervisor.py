@@ -41,6 +41,7 @@ class Cause(IntEnum):
     LEFT_CERTIFIED_SET = 10
     DRIVE_NOT_ENABLED = 11
     MODEL_MISMATCH = 12
+    TORQUE_TRACKING = 13
 
 
 DESCRIPTIONS = {
@@ -59,6 +60,8 @@ DESCRIPTIONS = {
     Cause.MODEL_MISMATCH: "model mismatch: the readings persistently off the observer's "
                           "prediction (a wrong scale or sign, a slipping coupling, a wrong "
                           "model)",
+    Cause.TORQUE_TRACKING: "torque tracking: the drive's torque actual 0x6077 persistently off "
+                           "the torque sent (the drive limiting, derating, or not applying it)",
 }
 
 # How each cause stops the drive, in the RPDO of the cycle that detects it.
@@ -71,6 +74,7 @@ REACTION = {
     Cause.EMCY: cia402.QUICK_STOP,
     Cause.DRIVE_NOT_ENABLED: cia402.QUICK_STOP,
     Cause.MODEL_MISMATCH: cia402.QUICK_STOP,
+    Cause.TORQUE_TRACKING: cia402.QUICK_STOP,
     Cause.HARD_TRACK: cia402.DISABLE_NOW,
     Cause.STICK_ANGLE: cia402.DISABLE_NOW,
     Cause.DRIVE_FAULT: cia402.DISABLE_NOW,
@@ -109,6 +113,9 @@ class Slots:
     # reading corrected it, and always with an estimator that predicts none.
     innovation_m: float = 0.0
     innovation_rad: float = 0.0
+    # The drive's torque actual 0x6077 (N*m) in this cycle's reply; False: no reply.
+    torque_actual_Nm: float = 0.0
+    torque_reported: bool = False
 
 
 class TimingLimitsError(RtctlError):
@@ -193,6 +200,8 @@ class Supervisor:
         # The innovations' exponential means (m, rad), from the arm on.
         self.mismatch_m = self.mismatch_rad = 0.0
         self._mismatch_a = 1.0 / params.mismatch_window_cycles
+        self._off_torque_streak = 0
+        self._off_torque = (0.0, 0.0)  # the last cycle off: reported, sent (N*m)
 
     # -- commands, at a cycle boundary -----------------------------------------------------
     def request(self, req: Request, s: Slots) -> tuple[bool, str]:
@@ -204,6 +213,7 @@ class Supervisor:
             self.mode = Mode.ARMED
             self._armed_cycles = 0
             self.mismatch_m = self.mismatch_rad = 0.0
+            self._off_torque_streak = 0
             return True, "armed: enabling the drive at zero torque, waiting for x'Px <= 1"
         if req == Request.STOP:
             if self.mode in (Mode.ARMED, Mode.RUNNING):
@@ -301,6 +311,8 @@ class Supervisor:
                 return Cause.HARD_TRACK
             if abs(s.theta) >= p.stick_angle_rad:
                 return Cause.STICK_ANGLE
+            if self._torque_off(s):
+                return Cause.TORQUE_TRACKING
             # Before the soft limit: with the model wrong, its stop point is no measure.
             a = self._mismatch_a
             self.mismatch_m += a * (s.innovation_m - self.mismatch_m)
@@ -340,12 +352,30 @@ class Supervisor:
             return (f"innovations over about {p.mismatch_window_cycles} cycles: cart "
                     f"{self.mismatch_m * 1e3:+.4f} mm (limit {p.mismatch_cart_m * 1e3:g} mm), "
                     f"stick {self.mismatch_rad:+.4f} rad (limit {p.mismatch_stick_rad:g} rad)")
+        if cause == Cause.TORQUE_TRACKING:
+            reported, sent = self._off_torque
+            return (f"0x6077 reported {reported:+.3f} N*m against {sent:+.3f} N*m sent, "
+                    f"{self._off_torque_streak} cycles in a row off by more than "
+                    f"{p.torque_tracking_Nm:g} N*m (limit {p.torque_tracking_cycles})")
         if cause == Cause.LEFT_CERTIFIED_SET:
             return (f"x'Px {s.xPx:.2f} for {self._left_streak} cycles (limit "
                     f"{1 + p.certified_set_margin:g} for {p.certified_set_streak})")
         if cause in (Cause.DRIVE_FAULT, Cause.DRIVE_NOT_ENABLED):
             return f"statusword 0x{s.statusword:04x}"
         return ""
+
+    def _torque_off(self, s: Slots) -> bool:
+        """This cycle's 0x6077 against the torque sent last cycle, which the drive applies
+        from this SYNC on (`torque_Nm` is still that one); a cycle without a reply counts
+        neither way."""
+        if self.mode != Mode.RUNNING or not s.torque_reported:
+            return False
+        if abs(s.torque_actual_Nm - self.torque_Nm) > self.p.torque_tracking_Nm:
+            self._off_torque_streak += 1
+            self._off_torque = (s.torque_actual_Nm, self.torque_Nm)
+        else:
+            self._off_torque_streak = 0
+        return self._off_torque_streak >= self.p.torque_tracking_cycles
 
     def _fault(self, cause: Cause, s: Slots) -> None:
         self.cause = cause

@@ -122,6 +122,7 @@ class Update:
             u = e = 0.0
         s.xc, s.xc_dot, s.theta, s.xPx, s.u, s.excitation_Nm = x[0], x[1], x[2], xPx, u, e
         s.innovation_m, s.innovation_rad = est.innovation_m, est.innovation_rad
+        s.torque_actual_Nm, s.torque_reported = r.torque_actual_Nm, r.got_drive
         s.statusword = r.statusword
         s.heartbeat_age_s = heartbeat_age_s
         s.emcy_count = emcy_count

@@ -10,6 +10,7 @@ configured time it executes 0x6007 (default 3: quick stop, torque to zero at onc
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable
 
 import canopen
@@ -33,6 +34,7 @@ class SimDrive(SimNode):
                  clock: Callable[[], float], position_counts: Callable[[], int]) -> None:
         super().__init__(network, node_id, "cia402_drive.eds", master_id, clock, "drive")
         self.position_counts = position_counts
+        self.derated_Nm = math.inf  # the drive's own limit below 0x6072 (the `derate` fault)
         self.network.subscribe(rpdo1_id(node_id), self._on_rpdo)
         self.on_reset(True)
 
@@ -57,7 +59,7 @@ class SimDrive(SimNode):
         if self.power != PowerState.ENABLED or self.get(0x6060) != MODE_CST:
             self.clamped = False
             return 0.0
-        limit = self.get(0x6072)
+        limit = min(self.get(0x6072), self.derated_Nm * 1000.0 / self.rated_Nm())
         pm = max(-limit, min(limit, self._target_pm))
         self.clamped = pm != self._target_pm
         return pm * self.rated_Nm() / 1000.0

@@ -45,6 +45,7 @@ class Fault(StrEnum):
     PLATFORM_SCALE = "platform_scale"
     PARAMETER = "parameter"
     CATCH = "catch"
+    DERATE = "derate"
 
 
 # fault → {parameter: (type, default)}; a default of None means required.
@@ -60,6 +61,9 @@ FAULTS: dict[Fault, dict[str, tuple[type, Any]]] = {
     Fault.PLATFORM_SCALE: {"scale": (float, None)},
     Fault.PARAMETER: {"name": (str, None), "value": (float, None)},
     Fault.CATCH: {"theta_rad": (float, math.nan)},  # NaN: x0's angle
+    # The drive's own torque limit falls to torque_Nm (its I²t protection on a hot motor):
+    # it applies, and reports in 0x6077, no more than that, whatever 0x6072 says.
+    Fault.DERATE: {"torque_Nm": (float, None), "duration_s": (float, -1.0)},
 }
 
 
@@ -98,6 +102,8 @@ def make_step(at_s: Any, fault: Any, params: dict[str, Any], where: str) -> Step
         raise ConfigError(f"{where}: node must be one of {NODES}, got {out['node']!r}")
     if fault == Fault.DRIVE_SILENT and out["frames"] not in ("all", "heartbeat"):
         raise ConfigError(f"{where}: drive_silent frames must be 'all' or 'heartbeat'")
+    if fault == Fault.DERATE and not (math.isfinite(out["torque_Nm"]) and out["torque_Nm"] >= 0):
+        raise ConfigError(f"{where}: derate torque_Nm must be a torque >= 0 N*m")
     if fault == Fault.PARAMETER and out["name"] not in PARAMETERS:
         raise ConfigError(f"{where}: parameter name must be one of {PARAMETERS}")
     return Step(float(at_s), fault, out)

@@ -443,6 +443,9 @@ class Simulator:
                 self._set_parameter(p["name"], p["value"])
             elif step.fault == Fault.CATCH:
                 self._catch(p["theta_rad"])
+            elif step.fault == Fault.DERATE:
+                self.drive.derated_Nm = p["torque_Nm"]
+                self._timed_ends.append((ends_at, Fault.DERATE))
 
     def schedule(self, step: Step) -> None:
         """A step from another thread (stdin): due at its at_s, at once if that has passed."""
@@ -476,6 +479,8 @@ class Simulator:
         elif what == Fault.DRIVE_SILENT:
             self.drive.set_silent(False)
             self.drive.heartbeat_silent = False
+        elif what == Fault.DERATE:
+            self.drive.derated_Nm = math.inf
         elif what == Fault.BUS_SILENCE:
             for node in (self.drive, self.encoder):
                 node.set_silent(False)

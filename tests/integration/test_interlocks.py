@@ -207,3 +207,14 @@ def test_torque_is_clamped_to_the_limit_and_counted(rig_factory):
     assert np.max(np.abs(sent)) == pytest.approx(1.5)
     assert rig.loop.sup.saturated_cycles > 0
     assert (records["flags"] & 8).any()
+
+
+def test_a_drive_that_applies_less_than_it_is_sent_trips_torque_tracking(rig_factory):
+    # Its I2t protection derates it to 0.5 N*m, below 0x6072: K* with finite differences
+    # sends up to 2 N*m of chatter, which 0x6077 no longer follows.
+    rig = rig_factory(faults=("derate@1.0:torque_Nm=0.5",))
+    running(rig)
+    records = rig.run(2000)
+    i = assert_reaction(records, Cause.TORQUE_TRACKING, QUICK_STOP)
+    assert abs(records[i - 1]["torque_actual_Nm"]) <= 0.5 + 1e-9
+    assert "0x6077 reported" in rig.loop.sup.cause_figures

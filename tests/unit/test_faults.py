@@ -56,6 +56,9 @@ def test_a_typed_step_without_a_time_is_due_now():
     ("drop@1:speed=3", "drop takes ['count', 'node'], not ['speed']"),
     ("parameter@1:name=gravity,value=1", "parameter name must be one of"),
     ("drop@1:count", "is not name=value"),
+    ("derate@1", "derate needs torque_Nm"),
+    ("derate@1:torque_Nm=-0.1", "derate torque_Nm must be a torque >= 0 N"),
+    ("derate@1:torque_Nm=inf", "derate torque_Nm must be a torque >= 0 N"),
 ])
 def test_bad_step_is_named(text, words):
     with pytest.raises(ConfigError, match=words.replace("[", r"\[").replace("]", r"\]")):

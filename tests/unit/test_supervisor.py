@@ -156,3 +156,25 @@ def test_the_arm_starts_the_innovations_mean_afresh():
     slots.statusword, slots.innovation_m = ENABLED_SW, 0.0
     s.request(Request.ARM, slots)
     assert s.mismatch_m == 0.0
+
+
+def test_torque_tracking_trips_on_a_streak_of_0x6077_off_the_torque_sent():
+    p = SupervisorParams()
+    s, slots = running()
+    slots.u, slots.torque_reported = 1.0, True
+    s.update(slots)  # sends 1 N*m; the drive applies it from the next SYNC
+    slots.torque_actual_Nm = 1.0 - 0.5 * p.torque_tracking_Nm  # within the tolerance
+    for _ in range(3 * p.torque_tracking_cycles):
+        s.update(slots)
+    assert s.mode == Mode.RUNNING
+    slots.torque_actual_Nm = 0.4  # derated: it applies less than it is sent
+    for _ in range(p.torque_tracking_cycles - 2):
+        s.update(slots)
+    slots.torque_reported = False  # no reply: counts neither way
+    s.update(slots)
+    slots.torque_reported = True
+    s.update(slots)
+    assert s.mode == Mode.RUNNING
+    s.update(slots)
+    assert s.cause == Cause.TORQUE_TRACKING and s.target == cia402.QUICK_STOP
+    assert "0x6077 reported +0.400 N*m against +1.000 N*m sent, 20 cycles" in s.cause_figures
