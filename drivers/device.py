@@ -105,10 +105,13 @@ class DeviceWatch:
     own clock (simulated time in lockstep), so heartbeat age means the same in both modes.
     """
 
-    def __init__(self, node: canopen.RemoteNode, clock: Callable[[], float]) -> None:
+    def __init__(self, node: canopen.RemoteNode, clock: Callable[[], float],
+                 label: str = "") -> None:
         self.clock = clock
+        self.label = label or f"node {node.id}"
         self.last_heartbeat: float | None = None  # s on `clock`
         self.emcy_count = 0  # written by canopen's thread alone
+        self.last_emcy = ""  # the newest EMCY, as its code and error register
         node.nmt.add_heartbeat_callback(self._on_heartbeat)
         node.emcy.add_callback(self._on_emcy)
 
@@ -117,6 +120,8 @@ class DeviceWatch:
 
     def _on_emcy(self, err: canopen.emcy.EmcyError) -> None:
         if err.code != 0:  # 0x0000 is "error reset", not an error
+            self.last_emcy = (f"EMCY 0x{err.code:04X} (error register 0x{err.register:02X}) "
+                              f"from the {self.label}")
             self.emcy_count += 1
 
 

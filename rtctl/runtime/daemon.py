@@ -160,8 +160,8 @@ class Daemon:
             spin_us=self.cfg.loop.spin_us, lockstep=self.lockstep, slowdown=slowdown,
             schedule=self.schedule)
         self.loop.sup.arm_refusal = self.arm_refusal
-        self.loop.watches = [DeviceWatch(devices.drive.node, self.loop.now),
-                             DeviceWatch(devices.encoder.node, self.loop.now)]
+        self.loop.watches = [DeviceWatch(devices.drive.node, self.loop.now, "drive"),
+                             DeviceWatch(devices.encoder.node, self.loop.now, "encoder")]
         self.loop.on_mode_change = self._on_mode_change
         log.info("model-mismatch interlock: %s", mismatch_line(self.loop))
         devices.start()

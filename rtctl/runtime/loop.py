@@ -284,6 +284,9 @@ class ControlLoop:
         emcy = sum(w.emcy_count for w in self.watches)
         mode_before, cause_before = self.sup.mode, self.sup.cause
         torque_Nm, cw = self.update(r, self._heartbeat_age(), emcy, self._late_streak)
+        if self.sup.mode != mode_before and self.sup.cause == Cause.EMCY:
+            # What the supervisor counted, the watches have the words of.
+            self.sup.cause_figures = "; ".join(w.last_emcy for w in self.watches if w.last_emcy)
         if self.sup.mode != mode_before and self.on_mode_change is not None:
             self.on_mode_change(mode_before, self.sup.mode, self.sup.cause or cause_before)
         return torque_Nm, cw

@@ -16,7 +16,7 @@ from collections.abc import Callable
 import canopen
 from canopen.sdo import SdoAbortedError
 
-from rtctl.sim.node import EMCY_RPDO_TIMEOUT, EMCY_SYNC_LOST, SimNode
+from rtctl.sim.node import EMCY_LIMIT_SWITCH, EMCY_RPDO_TIMEOUT, EMCY_SYNC_LOST, SimNode
 from rtctl_drivers.canopen_ids import STATE_OPERATIONAL, rpdo1_id
 from rtctl_drivers.cia402 import MODE_CST, STATUS_BITS, PowerState, command_of
 
@@ -35,6 +35,7 @@ class SimDrive(SimNode):
         super().__init__(network, node_id, "cia402_drive.eds", master_id, clock, "drive")
         self.position_counts = position_counts
         self.derated_Nm = math.inf  # the drive's own limit below 0x6072 (the `derate` fault)
+        self.inputs = 0  # 0x60FD: bit 0 the negative limit switch, bit 1 the positive
         self.network.subscribe(rpdo1_id(node_id), self._on_rpdo)
         self.on_reset(True)
 
@@ -64,6 +65,13 @@ class SimDrive(SimNode):
         self.clamped = pm != self._target_pm
         return pm * self.rated_Nm() / 1000.0
 
+    def limit_switches(self, inputs: int) -> None:
+        """The limit switches' state now (0x60FD bits); one that closes sends an EMCY,
+        whatever the power stage: an end stop is never met in silence."""
+        if inputs & ~self.inputs:
+            self.send_emcy(EMCY_LIMIT_SWITCH, 0x01)
+        self.inputs = inputs
+
     def statusword(self) -> int:
         sw = STATUS_BITS[self.power] | SW_REMOTE
         if self.power == PowerState.ENABLED:
@@ -76,6 +84,7 @@ class SimDrive(SimNode):
         return {0x6041: lambda _sub: self.statusword(),
                 0x6064: lambda _sub: self.position_counts(),
                 0x6077: lambda _sub: round(self.torque_Nm() * 1000.0 / self.rated_Nm()),
+                0x60FD: lambda _sub: self.inputs,
                 0x6061: lambda _sub: self.get(0x6060),
                 0x6071: lambda _sub: self._target_pm}
 

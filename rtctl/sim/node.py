@@ -40,6 +40,7 @@ STATE_NAMES = {STATE_INITIALISING: "INITIALISING", STATE_STOPPED: "STOPPED",
 EMCY_HEARTBEAT = 0x8130  # life guard / heartbeat error
 EMCY_RPDO_TIMEOUT = 0x8250
 EMCY_SYNC_LOST = 0x8700  # sync controller
+EMCY_LIMIT_SWITCH = 0xFF10  # manufacturer-specific: a limit switch of 0x60FD closed
 
 
 class SimNode:

@@ -37,6 +37,7 @@ from rtctl.sim.drive import SimDrive
 from rtctl.sim.encoder import SimEncoder
 from rtctl.sim.faults import Fault, Step
 from rtctl.sim.localbus import INTERFACE, LocalBus, canopen_handler
+from rtctl.sim.node import EMCY_LIMIT_SWITCH
 from rtctl.sim.physics import ActuatorBand, Physics, platform_profile
 from rtctl_drivers.canopen_ids import SYNC_ID
 from rtctl_drivers.cia402 import PowerState
@@ -44,6 +45,7 @@ from rtctl_drivers.cia402 import PowerState
 log = logging.getLogger("rtctl.sim")
 
 MASTER_QUIET_S = 0.1
+LIMIT_SWITCH_M = 0.002  # a limit switch closes this far before its end stop
 
 
 class _LockedNetwork(canopen.Network):
@@ -297,6 +299,7 @@ class Simulator:
         if dt > 0:
             self.physics.step(dt, self._motor_torque())
             self._take_physics_events()
+            self._limit_switches()
 
     def _motor_torque(self) -> float:
         """The drive's torque when enabled; its dynamic brake when the power stage is off."""
@@ -362,6 +365,7 @@ class Simulator:
         if dt > 0 and not self._holding(self._t_lockstep):
             self.physics.step(dt, self._motor_torque())
             self._take_physics_events()
+            self._limit_switches()
         self._t_lockstep += dt
         self._sync_periods += periods
 
@@ -505,6 +509,15 @@ class Simulator:
             t, text = self.physics.events.pop(0)
             self.events.append((t, text))
             log.warning("t=%.3f s %s", t, text)
+
+    def _limit_switches(self) -> None:
+        """The track's limit switches, closed within LIMIT_SWITCH_M of either end stop."""
+        x, reach = self.physics.x.item(0), self.physics.plant.track_half_length_m - LIMIT_SWITCH_M
+        inputs = int(x <= -reach) | int(x >= reach) << 1
+        if inputs & ~self.drive.inputs:
+            self._event(f"the {'negative' if inputs & 1 else 'positive'} limit switch closed at "
+                        f"x_c = {x:+.4f} m: 0x60FD = {inputs}, EMCY 0x{EMCY_LIMIT_SWITCH:04X}")
+        self.drive.limit_switches(inputs)
 
     @property
     def crashed(self) -> bool:

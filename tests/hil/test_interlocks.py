@@ -7,9 +7,10 @@ One rig for all of them, the cart starting at the centre: after each trip the si
 in. Each fault goes in once, never again: where the arm or the balance before it did not
 hold, that trip's test fails with the guest's figures (cyclictest, load, late cycles).
 
-Not here: the hard track limit (the soft limit trips first by design) and leaving the
-certified set, which the lockstep integration tests trip, and the overrun streak, which the
-host-clock one does (tests/integration/test_realtime.py): no fault of the plant makes them.
+Not here: the hard track limit (the soft limit trips first by design), torque tracking
+(the simulator's `derate`), the limit switches and leaving the certified set, which the
+lockstep integration tests trip, and the overrun streak, which the host-clock one does
+(tests/integration/test_realtime.py): no fault of the plant makes them.
 """
 
 from __future__ import annotations
@@ -55,8 +56,14 @@ TRIPS = [
     Trip("drive heartbeat lost", "drive_silent:frames=heartbeat,duration_s=0.6",
          "HEARTBEAT_LOST", cia402.CW_DISABLE_VOLTAGE),
     Trip("EMCY", "emcy:code=0x4210", "EMCY", cia402.CW_QUICK_STOP),
-    Trip("soft track limit", "jump:node=drive,counts=-30000,over_s=0.03", "SOFT_TRACK",
+    # The cart's reading slips away at 2 m/s, no torque moving it: the observer's
+    # prediction and the reading part at once.
+    Trip("cart encoder slip", "jump:node=drive,counts=-30000,over_s=0.03", "MODEL_MISMATCH",
          cia402.CW_QUICK_STOP, undo="jump:node=drive,counts=30000,over_s=0.03"),
+    # The platform shaking 60 times harder really moves the cart (in lockstep: to the soft
+    # limit's stop point 1.0 s after, the model's innovations within bounds).
+    Trip("soft track limit", "platform_scale:scale=60", "SOFT_TRACK", cia402.CW_QUICK_STOP,
+         undo="platform_scale:scale=1"),
 ]
 @dataclass
 class Tripped:

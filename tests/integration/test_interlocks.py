@@ -218,3 +218,20 @@ def test_a_drive_that_applies_less_than_it_is_sent_trips_torque_tracking(rig_fac
     i = assert_reaction(records, Cause.TORQUE_TRACKING, QUICK_STOP)
     assert abs(records[i - 1]["torque_actual_Nm"]) <= 0.5 + 1e-9
     assert "0x6077 reported" in rig.loop.sup.cause_figures
+
+
+def test_an_end_stop_is_never_met_in_silence(rig_factory):
+    # The cart rolls into the positive end stop while the daemon is IDLE (nothing else
+    # would see it): the drive's limit switch, 2 mm before the stop, closes 0x60FD bit 1
+    # and sends an EMCY, which latches a fault that names it.
+    rig = rig_factory(sim={"hold_until_enabled": False, "platform_scale": 0.0},
+                      x0=(0.14, 0.5, 0.0, 0.0))
+    records = rig.run(100)
+    i = first_fault(records)
+    assert Cause(int(records[i]["cause"])) == Cause.EMCY
+    assert records[i - 1]["mode"] == Mode.IDLE
+    assert "EMCY 0xFF10 (error register 0x01) from the drive" in rig.loop.sup.cause_figures
+    assert rig.daemon.devices.drive.node.sdo[0x60FD].raw == 0b10
+    closed = [t for t, text in rig.sim.events if "positive limit switch closed" in text]
+    hit = [t for t, text in rig.sim.events if "end stop" in text]
+    assert closed and hit and closed[0] < hit[0], rig.sim.events
