@@ -321,6 +321,9 @@ class SupervisorParams:
     mismatch_window_cycles: int = 10
     mismatch_cart_m: float = 3e-5
     mismatch_stick_rad: float = 5e-3
+    # ... for this many cycles in a row: one step the observer recovers from (a reply
+    # late past its SYNC, a simulator's stall) is not a model that is wrong.
+    mismatch_streak_cycles: int = 20
     # The drive's own view: its torque actual 0x6077 off the torque it was sent by more
     # than this, this many cycles in a row (it limits, derates, or does not apply it).
     torque_tracking_Nm: float = 0.05

@@ -202,6 +202,7 @@ class Supervisor:
         self._mismatch_a = 1.0 / params.mismatch_window_cycles
         self._off_torque_streak = 0
         self._off_torque = (0.0, 0.0)  # the last cycle off: reported, sent (N*m)
+        self._mismatch_streak = 0
 
     # -- commands, at a cycle boundary -----------------------------------------------------
     def request(self, req: Request, s: Slots) -> tuple[bool, str]:
@@ -213,7 +214,7 @@ class Supervisor:
             self.mode = Mode.ARMED
             self._armed_cycles = 0
             self.mismatch_m = self.mismatch_rad = 0.0
-            self._off_torque_streak = 0
+            self._off_torque_streak = self._mismatch_streak = 0
             return True, "armed: enabling the drive at zero torque, waiting for x'Px <= 1"
         if req == Request.STOP:
             if self.mode in (Mode.ARMED, Mode.RUNNING):
@@ -319,10 +320,15 @@ class Supervisor:
             self.mismatch_rad += a * (s.innovation_rad - self.mismatch_rad)
             if (abs(self.mismatch_m) > p.mismatch_cart_m
                     or abs(self.mismatch_rad) > p.mismatch_stick_rad):
-                return Cause.MODEL_MISMATCH
+                self._mismatch_streak += 1
+                if self._mismatch_streak >= p.mismatch_streak_cycles:
+                    return Cause.MODEL_MISMATCH
+            else:
+                self._mismatch_streak = 0
             stop_at = s.xc + s.xc_dot * abs(s.xc_dot) / (2 * p.soft_track_decel_mps2)
             if abs(s.xc) >= p.soft_track_m or abs(stop_at) >= p.soft_track_m:
-                return Cause.SOFT_TRACK
+                # The same stop, named for its root: an estimate off its model already.
+                return Cause.MODEL_MISMATCH if self._mismatch_streak else Cause.SOFT_TRACK
         return Cause.NONE
 
     def _figures(self, cause: Cause, s: Slots) -> str:
@@ -349,7 +355,8 @@ class Supervisor:
             return (f"no heartbeat for {s.heartbeat_age_s * 1000:.0f} ms (limit "
                     f"{p.heartbeat_timeout_ms} ms)")
         if cause == Cause.MODEL_MISMATCH:
-            return (f"innovations over about {p.mismatch_window_cycles} cycles: cart "
+            return (f"innovations over about {p.mismatch_window_cycles} cycles, beyond a "
+                    f"limit {self._mismatch_streak} cycles in a row: cart "
                     f"{self.mismatch_m * 1e3:+.4f} mm (limit {p.mismatch_cart_m * 1e3:g} mm), "
                     f"stick {self.mismatch_rad:+.4f} rad (limit {p.mismatch_stick_rad:g} rad)")
         if cause == Cause.TORQUE_TRACKING:

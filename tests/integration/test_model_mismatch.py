@@ -64,7 +64,7 @@ def test_a_record_whose_scale_is_off_trips_model_mismatch_before_an_end_stop(
     rig = wrong_rig(commissioned, rig_factory, tmp_path, record=off)
     cause, after_s = first_trip(rig, 2000)
     assert cause == Cause.MODEL_MISMATCH, rig.loop.sup.cause_figures
-    assert after_s < 0.2, f"tripped {after_s:.3f} s after the arm"  # seen: 69-88 ms
+    assert after_s < 0.2, f"tripped {after_s:.3f} s after the arm"  # seen: 88-113 ms
 
 
 def test_a_stick_sign_flipped_after_commissioning_trips_model_mismatch_before_an_end_stop(
@@ -76,7 +76,7 @@ def test_a_stick_sign_flipped_after_commissioning_trips_model_mismatch_before_an
                     stick_sign_flipped=not WRONG["stick_sign_flipped"])
     cause, after_s = first_trip(rig, 2000)
     assert cause == Cause.MODEL_MISMATCH, rig.loop.sup.cause_figures
-    assert after_s < 0.1, f"tripped {after_s:.3f} s after the arm"  # seen: 44 ms
+    assert after_s < 0.1, f"tripped {after_s:.3f} s after the arm"  # seen: 49 ms
     assert "stick" in rig.loop.sup.cause_figures
 
 

@@ -66,9 +66,6 @@ def running() -> tuple[Supervisor, Slots]:
     ({"heartbeat_age_s": 0.31}, Cause.HEARTBEAT_LOST, cia402.DISABLE_NOW, "for 310 ms"),
     ({"emcy_count": 1}, Cause.EMCY, cia402.QUICK_STOP, ""),
     ({"late_streak": 5}, Cause.OVERRUN, cia402.QUICK_STOP, "5 late cycles in a row"),
-    # One cycle's innovation is a tenth of the mean over [supervisor] mismatch_window_cycles.
-    ({"innovation_rad": 0.06}, Cause.MODEL_MISMATCH, cia402.QUICK_STOP, "stick +0.0060 rad"),
-    ({"innovation_m": -4e-4}, Cause.MODEL_MISMATCH, cia402.QUICK_STOP, "cart -0.0400 mm"),
 ])
 def test_each_interlock_reacts_in_the_detecting_cycle(change, cause, target, figures):
     s, slots = running()
@@ -125,21 +122,30 @@ def test_arm_refused_outside_idle():
     assert not ok and "RUNNING" in why
 
 
-def test_model_mismatch_is_a_persistent_innovation_not_one_spike():
-    limit = SupervisorParams().mismatch_stick_rad
+@pytest.mark.parametrize(("slot", "limit", "figure"), [
+    ("innovation_rad", SupervisorParams().mismatch_stick_rad, "stick +0.0061 rad"),
+    ("innovation_m", SupervisorParams().mismatch_cart_m, "cart +0.0366 mm")])
+def test_model_mismatch_is_a_persistent_innovation_not_one_step(slot, limit, figure):
+    p = SupervisorParams()
     s, slots = running()
-    slots.innovation_rad = 9 * limit  # one reading far off: its mean is 0.9 of the limit
+    # One reading far off (a step the observer recovers from): its mean, 3 times the limit,
+    # falls back under it within 11 cycles, short of the streak.
+    setattr(slots, slot, 10 * p.mismatch_window_cycles * 0.3 * limit)
     s.update(slots)
-    slots.innovation_rad = 0.0
+    setattr(slots, slot, 0.0)
     for _ in range(50):
         s.update(slots)
     assert s.mode == Mode.RUNNING
-    slots.innovation_rad = 1.2 * limit  # 1.2 times the limit, cycle after cycle
+    setattr(slots, slot, 1.25 * limit)  # 1.25 times the limit, cycle after cycle
     cycles = 0
     while s.mode == Mode.RUNNING:
         s.update(slots)
         cycles += 1
-    assert s.cause == Cause.MODEL_MISMATCH and 10 <= cycles <= 25, cycles
+    # Its mean 1.25 (1 - 0.9^k) times the limit: over it from cycle 16, then the streak.
+    assert s.cause == Cause.MODEL_MISMATCH and s.target == cia402.QUICK_STOP
+    assert cycles == 16 + p.mismatch_streak_cycles - 1, cycles
+    assert figure in s.cause_figures and "20 cycles in a row" in s.cause_figures, (
+        s.cause_figures)
 
 
 def test_the_arm_starts_the_innovations_mean_afresh():
