@@ -773,7 +773,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "SIGINT/SIGTERM. Faults come from --scenario (TOML [[step]] tables) or "
                     "--fault FAULT@AT_S[:name=value,...], e.g. drop@2.0:node=encoder,count=3. "
                     f"Faults: {', '.join(Fault)} (catch: the stick put back at x0 and "
-                    "held).",
+                    "held; derate:torque_Nm=T: the drive's own torque limit falls to T N*m, "
+                    "below 0x6072, as its I2t protection does).",
     )
     m.add_argument("--config", type=Path, default=None, metavar="F",
                    help="simulated rig config TOML (default: configs/sim.toml)")
