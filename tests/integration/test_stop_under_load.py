@@ -4,9 +4,9 @@ on the clock (simulator and daemon in this process, the host-local bus; the atta
 clients in a process of their own, as they would be). Measured off the bus, as candump
 would see it: the first RPDO that commands the drive to stop.
 
-The verifier is held (SIGSTOP) from just before stop until stop is answered, so that the
-install is still in progress whatever this host's speed (it takes 2-5 s here); a nice-10
-spinning process stands in for its CPU load meanwhile."""
+The verifier is held (SIGSTOP) from the moment it starts until stop is answered, so that
+the install is still in progress whatever this host's speed (it has taken 0.4-5 s here); a
+nice-10 spinning process stands in for its CPU load meanwhile."""
 
 from __future__ import annotations
 
@@ -126,15 +126,19 @@ def measure_stop_under_load(rig, observer) -> None:
     verifier: subprocess.Popen[str] | None = None
     spinner: subprocess.Popen[bytes] | None = None
     try:
-        # The load goes in before the arm: the attackers' and the verifier's Python start-up
-        # (imports, a core each for a second) would starve the simulated devices' threads,
-        # which share this interpreter; the connections and the install persist through stop.
+        # The load goes in before the arm: the attackers' Python start-up (imports, a core for
+        # a second) would starve the simulated devices' threads, which share this interpreter;
+        # the connections and the held install persist through stop.
         assert attackers.stdout is not None and attackers.stdin is not None
         assert attackers.stdout.readline() == "ready\n", "the attacking clients did not start"
         installer.start()
         bounded_wait(lambda: rig.daemon._verifier is not None, 30,
                      "the install's verification subprocess")
-        time.sleep(0.2)  # the verifier's start-up, its heaviest part, while still IDLE
+        verifier = rig.daemon._verifier
+        assert verifier is not None, "the install's verification ended as soon as it began"
+        verifier.send_signal(signal.SIGSTOP)
+        spinner = subprocess.Popen(SPINNER)
+        time.sleep(0.2)  # the spinner's start-up while still IDLE
         clear_fault(rig, "the load going in")
         armed = control.call(path, {"cmd": "arm"}, timeout=10)
         assert armed["ok"], f"arm refused under load: {armed}; {rig.host_figures()}"
@@ -146,11 +150,6 @@ def measure_stop_under_load(rig, observer) -> None:
         assert mode == Mode.RUNNING, (
             f"the loop was {mode.name} ({rig.loop.sup.cause.name}) before stop was asked: "
             f"this host stalled it while the load was set up; {rig.host_figures()}")
-        verifier = rig.daemon._verifier
-        assert verifier is not None, (
-            f"the install's verification ended before stop was asked; {rig.host_figures()}")
-        spinner = subprocess.Popen(SPINNER)
-        verifier.send_signal(signal.SIGSTOP)
         k0 = rig.loop.k
         attackers.stdin.write("go\n")
         attackers.stdin.flush()
