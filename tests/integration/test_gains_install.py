@@ -198,8 +198,10 @@ def test_cli_on_the_control_socket(rig_factory, our_gains, tmp_path):
     rb = rtctl("gains", "rollback", "--socket", sock)
     assert rb.returncode == 0 and "version 1" in rb.stdout
     assert rtctl("stop", "--socket", sock).returncode == 0
-    time.sleep(0.3)
-    assert json.loads(rtctl("status", "--socket", sock, "--json").stdout)["mode"] == "IDLE"
+    # Judged on the transition, not the mode some wall time later: in lockstep, seconds of
+    # plant pass in that time, the stick falls and the cart may close a limit switch (EMCY).
+    modes = [e for e in rig.daemon.events if e.startswith("mode ")]
+    assert modes[:2] == ["mode ARMED -> RUNNING", "mode STOPPING -> IDLE"], modes
     gone = rtctl("status", "--socket", str(tmp_path / "none.sock"))
     assert gone.returncode == ExitStatus.NO_DAEMON and "no rtctl daemon at" in gone.stderr
 
