@@ -1,8 +1,11 @@
 """The local control socket: the daemon's only command path (DESIGN.md §8).
 
 A Unix stream socket (0660), one JSON object per line each way: `{"cmd": "status"}` →
-`{"ok": true, ...}`. One server thread multiplexes every connection (`selectors`,
-non-blocking sockets), so no client can starve another:
+`{"ok": true, ...}`. Who connects is the kernel's word (SO_PEERCRED), not the file mode's:
+root, the daemon's user and members of the socket's group at bind are admitted, anyone else
+refused; every command that acts is logged with its uid and pid. One server thread
+multiplexes every connection (`selectors`, non-blocking sockets), so no client can starve
+another:
 
 - at most MAX_CONNECTIONS connections may be still sending their request; a newcomer
   evicts the oldest of them, so a new client (`stop`) is always heard;
@@ -21,14 +24,17 @@ non-blocking sockets), so no client can starve another:
 from __future__ import annotations
 
 import contextlib
+import grp
 import json
 import logging
 import math
 import os
+import pwd
 import queue
 import selectors
 import socket
 import stat
+import struct
 import threading
 import time
 from collections.abc import Callable
@@ -52,6 +58,11 @@ WRITE_DEADLINE_S = 5.0  # answer ready to the client's close
 DEFAULT_DEADLINE_S = 5.0  # for a request that names no deadline of its own
 MAX_DEADLINE_S = 600.0  # further ahead is not this host's CLOCK_MONOTONIC
 SELECT_TIMEOUT_S = 0.25
+GROUPS_TTL_S = 10.0  # a user's groups as the group database has them, read again after this
+# The commands that act on the rig or its gains: each is logged with who sent it.
+AUDITED = frozenset({CommandName.ARM, CommandName.STOP, CommandName.RESET,
+                     CommandName.GAINS_INSTALL, CommandName.GAINS_ROLLBACK, CommandName.EXCITE})
+_UCRED = struct.Struct("3i")  # struct ucred (socket(7)): pid, uid, gid
 REPLY_GRACE_S = 0.5  # the client waits this long past its deadline for the answer to travel
 
 # Bracket depth steps as int8 (+1 opens, -1 closes); every other byte is deleted.
@@ -66,6 +77,55 @@ class ControlError(RtctlError):
 
 
 Handler = Callable[[dict[str, Any]], dict[str, Any]]
+
+
+@dataclass(frozen=True)
+class Peer:
+    """A client as the kernel saw it connect (SO_PEERCRED), whatever it says of itself."""
+
+    pid: int
+    uid: int
+    gid: int
+
+    @classmethod
+    def of(cls, sock: socket.socket) -> Peer:
+        return cls(*_UCRED.unpack(sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED,
+                                                  _UCRED.size)))
+
+
+def group_name(gid: int) -> str:
+    try:
+        return grp.getgrgid(gid).gr_name
+    except KeyError:
+        return str(gid)
+
+
+class Admission:
+    """Who may use the socket: root, the daemon's own user, and the members of the socket's
+    group as it was at bind (a chmod or chgrp of the file since admits nobody new)."""
+
+    def __init__(self, gid: int) -> None:
+        self.gid = gid
+        self.uid = os.geteuid()
+        self._groups: dict[tuple[int, int], tuple[float, frozenset[int]]] = {}
+
+    def refusal(self, peer: Peer, now_s: float) -> str | None:
+        """None if `peer` is admitted, else the error it is answered with."""
+        if peer.uid in (0, self.uid) or self.gid in self._groups_of(peer, now_s):
+            return None
+        return (f"refused: uid {peer.uid} (pid {peer.pid}) is not in the control socket's "
+                f"group {group_name(self.gid)} (gid {self.gid}); nothing carried out")
+
+    def _groups_of(self, peer: Peer, now_s: float) -> frozenset[int]:
+        key = (peer.uid, peer.gid)
+        cached = self._groups.get(key)
+        if cached is None or now_s - cached[0] > GROUPS_TTL_S:
+            try:
+                groups = frozenset(os.getgrouplist(pwd.getpwuid(peer.uid).pw_name, peer.gid))
+            except KeyError:  # a uid without a name: its primary group only
+                groups = frozenset({peer.gid})
+            cached = self._groups[key] = (now_s, groups)
+        return cached[1]
 
 
 def nesting_depth(data: bytes) -> int:
@@ -113,6 +173,8 @@ def parse_request(data: bytes, now_s: float) -> dict[str, Any]:
 class _Conn:
     sock: socket.socket
     opened_s: float
+    peer: Peer
+    refused: bool = False  # answered at accept, never read
     inbox: bytearray = field(default_factory=bytearray)
     outbox: bytes = b""
     # "reading", "answering" (a thread has it), "writing", then "draining": the answer is
@@ -128,6 +190,7 @@ class ControlServer:
         self.heartbeat_s = time.monotonic()
         self._sock: socket.socket | None = None
         self._inode: int | None = None
+        self.admission: Admission | None = None
         self._thread: threading.Thread | None = None
         self._closing = threading.Event()
         self._conns: dict[int, _Conn] = {}  # by fd, oldest first
@@ -166,7 +229,8 @@ class ControlServer:
             raise UnavailableError(f"control socket {self.path}: cannot bind: {exc.strerror}"
                                ) from None
         os.chmod(self.path, 0o660)
-        self._inode = self.path.lstat().st_ino
+        st = self.path.lstat()
+        self._inode, self.admission = st.st_ino, Admission(st.st_gid)
         sock.listen(socket.SOMAXCONN)  # a flood waits in the kernel, not at the client
         sock.setblocking(False)
         self._sock = sock
@@ -256,26 +320,41 @@ class ControlServer:
                                                          f"{type(exc).__name__}: {exc}"})
 
     def _accept(self, sel: selectors.BaseSelector, now: float) -> None:
-        assert self._sock is not None
-        evicted = 0
+        assert self._sock is not None and self.admission is not None
+        evicted, refused = 0, []
         while True:
             try:
                 sock, _ = self._sock.accept()
             except (BlockingIOError, InterruptedError):
                 break
-            reading = [c for c in self._conns.values() if c.state == "reading"]
-            if len(reading) >= MAX_CONNECTIONS:
-                evicted += 1
-                self._reply(sel, reading[0], {"ok": False, "error": "evicted: request "
-                                              f"incomplete while {MAX_CONNECTIONS} others "
-                                              "waited"})
             sock.setblocking(False)
-            conn = _Conn(sock, now)
+            conn = _Conn(sock, now, Peer.of(sock))
+            why = self.admission.refusal(conn.peer, now)
+            # Either kind of connection is bounded: a flood of them must not take every fd.
+            alike = [c for c in self._conns.values() if (c.refused if why else
+                                                         c.state == "reading")]
+            if len(alike) >= MAX_CONNECTIONS:
+                if why:
+                    self._close(sel, alike[0])
+                else:
+                    evicted += 1
+                    self._reply(sel, alike[0], {"ok": False, "error": "evicted: request "
+                                                f"incomplete while {MAX_CONNECTIONS} others "
+                                                "waited"})
             self._conns[sock.fileno()] = conn
             sel.register(sock, selectors.EVENT_READ)
-        if evicted:  # one line per wake-up, not per connection: a flood must not log a flood
+            if why:
+                conn.refused = True
+                refused.append(conn.peer)
+                self._reply(sel, conn, {"ok": False, "error": why})
+        # One line per wake-up, not per connection: a flood must not log a flood.
+        if evicted:
             log.warning("event=control_evict evicted=%d connections=%d", evicted,
                         len(self._conns))
+        if refused:
+            log.warning("event=control_refused refused=%d uid=%d pid=%d: not in group %s",
+                        len(refused), refused[-1].uid, refused[-1].pid,
+                        group_name(self.admission.gid))
 
     def _read(self, sel: selectors.BaseSelector, conn: _Conn, now: float) -> None:
         try:
@@ -302,6 +381,9 @@ class ControlServer:
             self._reply(sel, conn, {"ok": False, "error": f"busy: {MAX_IN_FLIGHT} requests "
                                     "are being answered; not carried out"})
             return
+        if request["cmd"] in AUDITED:
+            log.info("event=control_command cmd=%s uid=%d pid=%d", request["cmd"],
+                     conn.peer.uid, conn.peer.pid)
         conn.state = "answering"
         sel.unregister(conn.sock)
         counted = request["cmd"] != CommandName.STOP
