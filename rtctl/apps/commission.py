@@ -14,14 +14,17 @@ The steps, in this order (each also alone: `rtctl commission home|breakaway|stic
    toward +x (the sign). After homing, so that +x means something to the operator: the end
    that positive torque drives the cart to, the last one homing touched.
 
-Each step's values go into a new version of the record, with the current one's other steps
-if it is this rig's; a step that fails adds nothing.
+Each step's values go into a new version of the record as soon as the step is done, with
+the current one's other steps if it is this rig's; a step that fails or is interrupted
+(SIGINT, SIGTERM) adds nothing, and what was kept is said.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import signal
+import sys
 import time
 from collections import deque
 from collections.abc import Callable
@@ -342,14 +345,17 @@ class Outcome:
     record: Record
     done: list[str]
     failure: CommissionError | None = None
+    interrupted: str | None = None  # the step a signal ended
 
 
 def commission(cfg: RigConfig, devices: Devices, operator: Operator, base: Record | None,
                steps: tuple[str, ...], lockstep: bool,
-               say: Callable[[str], None] = print) -> Outcome:
+               say: Callable[[str], None] = print,
+               keep: Callable[[Record, str], None] = lambda record, step: None) -> Outcome:
     """Run `steps` in order on the rig; the record is `base`'s (if it is this rig's and
-    agrees with the config, else a new one) with what the steps measured. A step that
-    fails ends the run; the steps before it count."""
+    agrees with the config, else a new one) with what the steps measured, handed to `keep`
+    after each step. A step that fails or is interrupted ends the run; the steps before it
+    count."""
     seen = devices.seen
     record = Record.new(cfg, seen)
     if base is not None and (base.drive, base.encoder, base.scaling) == (
@@ -359,6 +365,7 @@ def commission(cfg: RigConfig, devices: Devices, operator: Operator, base: Recor
     bench = Bench(devices, cfg, lockstep)
     m_per_count = metres_per_count(seen.scaling, cfg)
     done: list[str] = []
+    step = steps[0]
     try:
         for step in steps:
             say(f"-- {step}")
@@ -384,8 +391,11 @@ def commission(cfg: RigConfig, devices: Devices, operator: Operator, base: Recor
                     f"counts ({s.noise_rms_counts:.2f} rms); tilting toward +x counts "
                     f"{'up' if s.sign > 0 else 'down'} (sign {s.sign:+d})")
             done.append(step)
+            keep(record, step)
     except CommissionError as exc:
         return Outcome(record, done, exc)
+    except KeyboardInterrupt:  # SIGINT, or SIGTERM as `run` maps it
+        return Outcome(record, done, interrupted=step)
     finally:
         _leave_safe(bench)
     return Outcome(record, done)
@@ -512,25 +522,47 @@ def run(args) -> int:
         cfg, bus = on_local_bus(cfg, "rtctl-commission")
         sim = Simulator(cfg, bus, lockstep=True).start()
     operator: Operator = SimulatedHand(sim) if sim is not None else TerminalOperator(args.yes)
+    kept: list[str] = []
+
+    def keep(record: Record, step: str) -> None:
+        version = store.add(record)
+        kept.append(f"{step} as version {version}")
+        print(f"wrote commissioning record version {version} ({step}): "
+              f"{store.path_of(version)}", flush=True)
+
+    signalled: list[int] = []
+
+    def interrupt(signum: int, frame: object) -> None:
+        signalled.append(signum)
+        raise KeyboardInterrupt
+
+    # SIGTERM too ends the step under way with the drive disabled and says what was kept.
+    previous = signal.signal(signal.SIGTERM, interrupt)
     try:
         devices = Devices(cfg, torque_limit_Nm=cfg.commissioning.torque_limit_Nm)
         try:
             outcome = commission(cfg, devices, operator, base[1] if base else None, steps,
-                                 lockstep=sim is not None)
+                                 lockstep=sim is not None, keep=keep)
         finally:
             devices.close()
     finally:
+        signal.signal(signal.SIGTERM, previous)
         if sim is not None:
             sim.stop()
     if outcome.done:
-        version = store.add(outcome.record)
-        print(f"wrote commissioning record version {version}: {store.path_of(version)}")
         print(outcome.record.summary())
         if outcome.record.missing():
             print("still to do: " + ", ".join(f"`rtctl commission {m if m != 'cart' else 'home'}`"
                                              for m in outcome.record.missing()))
         for line in advice(cfg, outcome.record):
             print(f"note: {line}")
+    if outcome.interrupted is not None:
+        signum = signalled[-1] if signalled else signal.SIGINT
+        print(f"rtctl: commissioning interrupted by {signal.Signals(signum).name} during "
+              f"{outcome.interrupted}, the drive disabled; kept: "
+              f"{', '.join(kept) if kept else 'nothing'}; {outcome.interrupted} not recorded",
+              file=sys.stderr)
+        return 128 + signum
     if outcome.failure is not None:
         raise outcome.failure
     return ExitStatus.OK

@@ -7,7 +7,10 @@ from __future__ import annotations
 
 import dataclasses
 import shutil
+import signal
 import socket
+import subprocess
+import sys
 
 import can
 import numpy as np
@@ -23,7 +26,7 @@ from rtctl.sim.simulator import Simulator
 
 from ..conftest import PAPER_GAINS, ROOT
 from .rig import sim_config
-from .wrong_rig import WRONG, commission_the_wrong_rig
+from .wrong_rig import WRONG, WRONG_CONFIG, commission_the_wrong_rig
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +52,9 @@ def test_commission_finds_the_zeros_within_a_count_and_both_signs(commissioned, 
     assert record.cart.m_per_count == pytest.approx(0.02 / 5000)  # pitch / feed constant
     assert record.cart.travel_m == pytest.approx(0.30, abs=1e-3)
     assert record.missing() == []
-    assert "wrote commissioning record version 1" in said
+    # Each step kept as its own version once done.
+    assert all(f"wrote commissioning record version {v} ({step})" in said
+               for v, step in ((1, "home"), (2, "breakaway"), (3, "stick"))), said
     assert "[sensors] stick_sign = +1, but the record's is -1" in said
 
 
@@ -65,7 +70,7 @@ def test_commission_measures_the_breakaway_within_20_percent_both_ways(commissio
 def test_after_commissioning_the_paper_scenario_balances(commissioned, rig_factory, tmp_path):
     shutil.copytree(commissioned[0], tmp_path / "state", symlinks=True)
     rig = rig_factory(rig={"name": "sim-wrong"}, sim=WRONG, commissioning={"required": True})
-    assert "version 1" in rig.daemon.commissioning_status
+    assert "version 3" in rig.daemon.commissioning_status  # home, breakaway, stick: one each
     reply = rig.request("arm")
     assert reply["ok"], reply
     records = rig.run(20_000)
@@ -170,3 +175,51 @@ def test_commission_refuses_while_the_daemon_answers(tmp_path, capsys):
     assert status == 1
     assert f"the daemon answers at {path}: stop it first" in capsys.readouterr().err
     assert not (tmp_path / "state").exists()
+
+
+# `rtctl commission --embedded-sim` with a signal sent to itself where a person at the rig
+# would press Ctrl-C (or systemd would stop it): as the simulated hand is asked `at`.
+INTERRUPTED = """
+import os, signal, sys
+from rtctl.apps import commission
+from rtctl.apps.cli import main
+signum, at = getattr(signal, sys.argv[1]), sys.argv[2]
+ask = commission.SimulatedHand.ask
+def ask_then_signal(self, what, text):
+    if what.name == at:
+        os.kill(os.getpid(), signum)
+    ask(self, what, text)
+commission.SimulatedHand.ask = ask_then_signal
+sys.exit(main(sys.argv[3:]))
+"""
+
+
+@pytest.mark.parametrize("signame, at, step, kept", [
+    ("SIGINT", "HOLD_UPRIGHT", "stick", ["home", "breakaway"]),
+    ("SIGTERM", "TILT_POSITIVE", "stick", ["home", "breakaway"]),
+    ("SIGTERM", "CLEAR_TRACK", "home", []),
+])
+def test_an_interrupted_commissioning_keeps_the_steps_it_finished_and_says_so(
+        tmp_path, signame, at, step, kept):
+    state = tmp_path / "state"
+    args = ["commission", "--config", str(WRONG_CONFIG), "--state-dir", str(state)]
+    run = subprocess.run([sys.executable, "-c", INTERRUPTED, signame, at, *args,
+                          "--embedded-sim"], capture_output=True, text=True, cwd=ROOT,
+                         timeout=300)
+    signum = getattr(signal, signame)
+    assert run.returncode == 128 + signum, run.stdout + run.stderr
+    assert "Traceback" not in run.stderr, run.stderr
+    said = ", ".join(f"{s} as version {v}" for v, s in enumerate(kept, 1)) or "nothing"
+    assert (f"commissioning interrupted by {signame} during {step}, the drive disabled; "
+            f"kept: {said}; {step} not recorded") in run.stderr, run.stderr
+    store = CommissioningStore(state / "commissioning")
+    if not kept:
+        assert store.current() is None
+        return
+    version, record = store.current()
+    assert version == len(kept)
+    assert record.missing() == ["stick"] and record.breakaway is not None
+    show = subprocess.run([sys.executable, "-m", "rtctl", *args[:1], "show", *args[1:]],
+                          capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert f"commissioning record version {version}" in show.stdout, show.stdout + show.stderr
+    assert "incomplete: no stick step yet" in show.stdout, show.stdout
