@@ -23,6 +23,7 @@ from rtctl.runtime import control
 from rtctl.runtime.commands import CommandName
 from rtctl.sim.faults import Fault
 from rtctl.telemetry.keyspace import ROUTER_ENDPOINT
+from rtctl.telemetry.watch import FORGET_AFTER_S, MAX_RIGS
 
 
 def _weights(text: str) -> list[float]:
@@ -426,15 +427,22 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_watch(args: argparse.Namespace) -> int:
+    from rtctl.telemetry.credentials import read_password
     from rtctl.telemetry.watch import watch
 
-    return watch(args.rig, args.connect, args.seconds)
+    if (args.user is None) != (args.password_file is None):
+        print("rtctl watch: --user and --password-file go together: the login of a router "
+              "started with --credentials", file=sys.stderr)
+        return ExitStatus.USAGE
+    login = None if args.user is None else (args.user, read_password(args.password_file))
+    return watch(args.rig, args.connect, args.seconds, args.max_rigs, args.forget_after_s,
+                 login)
 
 
 def cmd_router(args: argparse.Namespace) -> int:
     from rtctl.telemetry.router import run_router
 
-    return run_router(args.listen or [ROUTER_ENDPOINT])
+    return run_router(args.listen or [ROUTER_ENDPOINT], args.credentials)
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
@@ -696,16 +704,32 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--connect", default=ROUTER_ENDPOINT, metavar="tcp/HOST:PORT",
                    help=f"the Zenoh router (default {ROUTER_ENDPOINT}: `rtctl router` here)")
     w.add_argument("--seconds", type=_positive("s"), metavar="S", help="stop after S seconds")
+    w.add_argument("--max-rigs", type=_positive_int("rigs"), default=MAX_RIGS, metavar="N",
+                   help=f"rows kept at most (default {MAX_RIGS}): a new rig takes the row of "
+                        "the one gone longest, else its messages are ignored and counted")
+    w.add_argument("--forget-after-s", type=_positive("s"), default=FORGET_AFTER_S,
+                   metavar="S", help="a rig gone this long loses its row (default "
+                                     f"{FORGET_AFTER_S:g} s)")
+    w.add_argument("--user", metavar="NAME",
+                   help="log in to a router started with --credentials as this user")
+    w.add_argument("--password-file", type=Path, metavar="FILE",
+                   help="with --user: the file whose first line is its password")
     w.set_defaults(func=cmd_watch)
     ro = sub.add_parser(
         "router", help="the Zenoh router that rigs and watchers meet at (one per host or lab)",
         description="A router-mode Zenoh session of the eclipse-zenoh package (zenohd is not "
                     "packaged for pip or Debian). Rigs are Zenoh clients of it, so any number "
                     "share one host; `rtctl watch --connect` reaches them all through it. "
-                    "Runs until SIGINT/SIGTERM.")
+                    "With --credentials, only sessions that log in are admitted, and each "
+                    "user may publish only under rtctl/<its name>: a rig's user is its [rig] "
+                    "name (its zenoh_config's transport.auth.usrpwd), so no session can speak "
+                    "for another rig. Runs until SIGINT/SIGTERM.")
     ro.add_argument("--listen", action="append", metavar="tcp/HOST:PORT",
                     help=f"endpoint to listen on, repeatable (default {ROUTER_ENDPOINT}, this "
                          "host only; tcp/0.0.0.0:7447 for watchers on the lab network)")
+    ro.add_argument("--credentials", type=Path, metavar="FILE",
+                    help="Zenoh's user:password dictionary, a line per user (a rig's user is "
+                         "its [rig] name); enables the login and the access control")
     ro.set_defaults(func=cmd_router)
     pl = sub.add_parser("plot", help="the paper's Figure 4 for a recorded run (PNG)")
     _add_config(pl)

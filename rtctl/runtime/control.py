@@ -328,7 +328,11 @@ class ControlServer:
             except (BlockingIOError, InterruptedError):
                 break
             sock.setblocking(False)
-            conn = _Conn(sock, now, Peer.of(sock))
+            try:
+                conn = _Conn(sock, now, Peer.of(sock))
+            except OSError:  # gone before it could be asked who it is
+                sock.close()
+                continue
             why = self.admission.refusal(conn.peer, now)
             # Either kind of connection is bounded: a flood of them must not take every fd.
             alike = [c for c in self._conns.values() if (c.refused if why else

@@ -12,6 +12,11 @@ host, and a watcher that reaches the router sees them all. Per rig `<rig>` ([rig
   (the newest status, the running K.json, the rig config's path and TOML).
 
 Nothing here is subscribed to by a rig: what arrives over Zenoh changes nothing.
+
+A router given credentials (`rtctl router --credentials`, Zenoh's user:password dictionary)
+admits only sessions that log in with one, and its access control lets each user publish,
+declare tokens and queryables, and reply only under `rtctl/<its user name>`: a rig's user
+is its `[rig] name`, so nobody else can speak for it. Every user may subscribe and query.
 """
 
 from __future__ import annotations
@@ -47,16 +52,55 @@ def encoding(topic: str) -> Any:
     return zenoh.Encoding.APPLICATION_JSON.with_schema(SCHEMA_OF[topic])
 
 
-def client_config(connect: str) -> str:
-    """json5 of a client session of the router at `connect`, scouting off."""
-    return json.dumps({"mode": "client", "connect": {"endpoints": [connect]},
-                       "scouting": _NO_SCOUTING})
+def client_config(connect: str, login: tuple[str, str] | None = None) -> str:
+    """json5 of a client session of the router at `connect`, scouting off; `login` is a
+    (user, password) for a router with credentials."""
+    config: dict[str, Any] = {"mode": "client", "connect": {"endpoints": [connect]},
+                              "scouting": _NO_SCOUTING}
+    if login is not None:
+        config["transport"] = {"auth": {"usrpwd": {"user": login[0], "password": login[1]}}}
+    return json.dumps(config)
 
 
-def router_config(listen: list[str]) -> str:
-    """json5 of a router listening on `listen`, scouting off: it is found by its address."""
-    return json.dumps({"mode": "router", "listen": {"endpoints": listen},
-                       "scouting": _NO_SCOUTING})
+def router_config(listen: list[str], credentials: str | None = None,
+                  users: list[str] | None = None) -> str:
+    """json5 of a router listening on `listen`, scouting off: it is found by its address.
+    With a credentials file (and its `users`), a login is required and each user may speak
+    only under its own `rtctl/<user>` (`access_control`)."""
+    config: dict[str, Any] = {"mode": "router", "listen": {"endpoints": listen},
+                              "scouting": _NO_SCOUTING}
+    if credentials is not None:
+        config["transport"] = {"auth": {"usrpwd": {"dictionary_file": credentials}}}
+        config["access_control"] = access_control(users or [])
+    return json.dumps(config)
+
+
+# What a rig sends of its own (publications, its token, its queryables and their replies),
+# and what any watcher does (subscribe, query); the router delivers both to whoever asked.
+OWN_MESSAGES = ["put", "delete", "liveliness_token", "declare_queryable", "reply"]
+READ_MESSAGES = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query",
+                 "query"]
+
+
+def access_control(users: list[str]) -> dict[str, Any]:
+    """Zenoh's access control for a router of rigs: everything denied but reading rtctl/**
+    and, for each user, speaking under rtctl/<user>."""
+    rules: list[dict[str, Any]] = [
+        {"id": "read", "permission": "allow", "flows": ["ingress", "egress"],
+         "messages": READ_MESSAGES, "key_exprs": [f"{ROOT}/**"]},
+        {"id": "deliver", "permission": "allow", "flows": ["egress"],
+         "messages": OWN_MESSAGES, "key_exprs": [f"{ROOT}/**"]}]
+    subjects: list[dict[str, Any]] = [{"id": "everyone"}]
+    policies = [{"id": "everyone-reads", "rules": ["read", "deliver"], "subjects": ["everyone"]}]
+    for user in users:
+        rules.append({"id": f"own-{user}", "permission": "allow", "flows": ["ingress"],
+                      "messages": OWN_MESSAGES,
+                      "key_exprs": [rig_key(user), f"{rig_key(user)}/**"]})
+        subjects.append({"id": f"user-{user}", "usernames": [user]})
+        policies.append({"id": f"{user}-speaks", "rules": [f"own-{user}"],
+                         "subjects": [f"user-{user}"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}
 
 
 def decode(sample: Any) -> Any:

@@ -7,19 +7,23 @@ from __future__ import annotations
 import signal
 import sys
 import threading
+from pathlib import Path
 
 from rtctl.errors import ExitStatus
 from rtctl.telemetry import keyspace
+from rtctl.telemetry.credentials import read_users
 
 
-def run_router(listen: list[str]) -> int:
+def run_router(listen: list[str], credentials: Path | None = None) -> int:
     import zenoh
 
+    users = None if credentials is None else read_users(credentials)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
-        config = zenoh.Config.from_json5(keyspace.router_config(listen))
+        config = zenoh.Config.from_json5(keyspace.router_config(
+            listen, None if credentials is None else str(credentials.resolve()), users))
     except zenoh.ZError as exc:
         print(f"rtctl router: --listen {', '.join(listen)}: {keyspace.reason(exc)}",
               file=sys.stderr)
@@ -33,6 +37,9 @@ def run_router(listen: list[str]) -> int:
     print(f"rtctl router: Zenoh router {session.info.zid()} listening on {', '.join(listen)}"
           " (rigs connect with [telemetry] zenoh_config, watchers with rtctl watch "
           "--connect); SIGINT or SIGTERM stops it", flush=True)
+    if users is not None:
+        print(f"rtctl router: logins required ({credentials}); each user speaks only under "
+              f"rtctl/<user>: {', '.join(users)}", flush=True)
     stop.wait()
     session.close()
     return ExitStatus.OK

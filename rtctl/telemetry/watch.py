@@ -4,6 +4,11 @@ Rigs are found by their liveliness tokens (`rtctl/<rig>`), so a rig shows up whe
 telemetry starts and is marked gone when it stops, without polling. Zenoh's threads feed a
 `Fleet`; the main thread draws it: in a terminal one row per rig redrawn in place, in a pipe
 a row per rig whose status changed, each second. Events, joins and leaves are lines above.
+
+Whatever reaches it is bounded, as any Zenoh client may publish under rtctl/: at most
+`max_rigs` rows (a newcomer takes the row of the rig gone longest, else it is ignored and
+counted), a row gone for `forget_after_s` is forgotten, and at most MAX_PENDING_LINES lines
+wait for one drawing.
 """
 
 from __future__ import annotations
@@ -20,6 +25,9 @@ from rtctl.telemetry import keyspace
 
 TTY_PERIOD_S = 0.5
 PIPE_PERIOD_S = 1.0
+MAX_RIGS = 64
+FORGET_AFTER_S = 600.0
+MAX_PENDING_LINES = 1000
 NUMBER = (int, float)
 STATUS_FIELDS: dict[str, Any] = {
     "mode": str, "cause": str, "x_c_m": NUMBER, "theta_rad": NUMBER, "torque_cmd_Nm": NUMBER,
@@ -60,17 +68,44 @@ def row_text(name: str, r: RigRow) -> str:
 class Fleet:
     """What the watcher knows of the rigs; written from Zenoh's threads, drawn from one."""
 
-    def __init__(self, only: set[str] | None) -> None:
+    def __init__(self, only: set[str] | None, max_rigs: int = MAX_RIGS,
+                 forget_after_s: float = FORGET_AFTER_S) -> None:
         self.only = only
+        self.max_rigs, self.forget_after_s = max_rigs, forget_after_s
         self.rows: dict[str, RigRow] = {}
         self.pending: list[str] = []  # event and join/leave lines not yet printed
         self.statuses = 0
+        self.ignored = 0  # messages and tokens of rigs that found no row
+        self._ignored_said = 0
+        self._dropped_lines = 0
         self._lock = threading.Lock()
         self._drawn = 0  # rows of the last in-place drawing
-        self._refused: set[tuple[str, str]] = set()
+        self._refused: set[tuple[str, str]] = set()  # at most 2 x max_rigs
 
     def _follows(self, name: str) -> bool:
         return self.only is None or name in self.only
+
+    def _say(self, line: str) -> None:
+        """A line for the next drawing (the lock held); beyond MAX_PENDING_LINES, counted."""
+        if len(self.pending) < MAX_PENDING_LINES:
+            self.pending.append(line)
+        else:
+            self._dropped_lines += 1
+
+    def _has_room(self, name: str) -> bool:
+        """`name` has a row, or can have one (the lock held): a free one, or the row of the
+        rig gone longest, which is forgotten for it. Else the message is counted ignored."""
+        if name in self.rows or len(self.rows) < self.max_rigs:
+            return True
+        gone = [(r.since, n) for n, r in self.rows.items() if not r.up]
+        if not gone:
+            self.ignored += 1
+            return False
+        _, oldest = min(gone)
+        del self.rows[oldest]
+        self._say(f"rig {oldest} forgotten (gone longest) to make room for {name}: "
+                  f"--max-rigs {self.max_rigs}")
+        return True
 
     def liveliness(self, sample) -> None:
         import zenoh
@@ -80,10 +115,12 @@ class Fleet:
             return
         up = sample.kind == zenoh.SampleKind.PUT
         with self._lock:
+            if not self._has_room(name) or (not up and name not in self.rows):
+                return
             row = self.rows.setdefault(name, RigRow(up=not up))
             if row.up != up or not row.heard:
                 row.up, row.since, row.changed, row.heard = up, time.monotonic(), True, True
-                self.pending.append(f"rig {name} {'is up' if up else 'left'}")
+                self._say(f"rig {name} {'is up' if up else 'left'}")
 
     def status(self, sample) -> None:
         name = printable(keyspace.rig_of(sample.key_expr))
@@ -93,12 +130,14 @@ class Fleet:
         if s is None:
             return
         with self._lock:
+            if not self._has_room(name):
+                return
             row = self.rows.setdefault(name, RigRow())
             row.status, row.changed = s, True
             self.statuses += 1
             if not row.heard:  # its status came first: that it is up is news all the same
                 row.up, row.since, row.heard = True, time.monotonic(), True
-                self.pending.append(f"rig {name} is up")
+                self._say(f"rig {name} is up")
 
     def event(self, sample) -> None:
         name = printable(keyspace.rig_of(sample.key_expr))
@@ -106,9 +145,8 @@ class Fleet:
             return
         e = self._message(name, "event", sample, EVENT_FIELDS)
         if e is not None:
-            with self._lock:
-                self.pending.append(f"{name}: event t={e['t_s']:.3f} s {e['kind']}: "
-                                    f"{e['text']}")
+            with self._lock:  # a line, not a row: bounded as lines are
+                self._say(f"{name}: event t={e['t_s']:.3f} s {e['kind']}: {e['text']}")
 
     def _message(self, name: str, what: str, sample, fields: dict[str, Any]) -> dict | None:
         """The message, if it is one of rtctl's; else None, and a line (once per rig and
@@ -122,20 +160,40 @@ class Fleet:
         if not wrong:  # strings printable: no escape sequences from another client
             return {k: printable(v) if isinstance(v, str) else v for k, v in msg.items()}
         with self._lock:
-            if (name, what) not in self._refused:
+            if (name, what) in self._refused:
+                pass
+            elif len(self._refused) < 2 * self.max_rigs:
                 self._refused.add((name, what))
-                self.pending.append(f"{name}: ignoring {what} messages that are not rtctl's "
-                                    f"(said once): {', '.join(wrong)} missing or wrong")
+                self._say(f"{name}: ignoring {what} messages that are not rtctl's (said once): "
+                          f"{', '.join(wrong)} missing or wrong")
+            else:
+                self.ignored += 1
         return None
 
     def note(self, line: str) -> None:
         with self._lock:
-            self.pending.append(line)
+            self._say(line)
+
+    def _forget_gone(self, now: float) -> None:
+        """Rows gone for forget_after_s, forgotten (the lock held)."""
+        for name in [n for n, r in self.rows.items()
+                     if not r.up and now - r.since > self.forget_after_s]:
+            del self.rows[name]
+            self._say(f"rig {name} forgotten: gone over {self.forget_after_s:g} s")
 
     def draw(self, tty: bool) -> str:
         """What to write now: new lines, then the rows (all of them redrawn over the last
         drawing in a terminal; in a pipe, the ones that changed)."""
         with self._lock:
+            self._forget_gone(time.monotonic())
+            if self._dropped_lines:
+                self.pending.append(f"({self._dropped_lines} lines not shown: more than "
+                                    f"{MAX_PENDING_LINES} since the last drawing)")
+                self._dropped_lines = 0
+            if self.ignored != self._ignored_said:
+                self.pending.append(f"ignored so far: {self.ignored} messages of rigs beyond "
+                                    f"--max-rigs {self.max_rigs} (no row free: none gone)")
+                self._ignored_said = self.ignored
             lines, self.pending = self.pending, []
             names = sorted(self.rows)
             shown = [n for n in names if tty or self.rows[n].changed]
@@ -152,15 +210,17 @@ class Fleet:
         return erase + "".join(line + "\n" for line in [*lines, *rows])
 
 
-def watch(rigs: list[str] | None, connect: str, seconds: float | None = None) -> int:
+def watch(rigs: list[str] | None, connect: str, seconds: float | None = None,
+          max_rigs: int = MAX_RIGS, forget_after_s: float = FORGET_AFTER_S,
+          login: tuple[str, str] | None = None) -> int:
     import zenoh
 
     try:
-        zenoh.Config.from_json5(keyspace.client_config(connect))
+        zenoh.Config.from_json5(keyspace.client_config(connect, login))
     except zenoh.ZError as exc:
         print(f"rtctl watch: --connect {connect!r}: {keyspace.reason(exc)}", file=sys.stderr)
         return ExitStatus.BAD_INPUT
-    fleet = Fleet(set(rigs) if rigs else None)
+    fleet = Fleet(set(rigs) if rigs else None, max_rigs, forget_after_s)
     what = ", ".join(f"rtctl/{r}" for r in rigs) if rigs else "every rig"
     tty = sys.stdout.isatty()
     period = TTY_PERIOD_S if tty else PIPE_PERIOD_S
@@ -170,11 +230,13 @@ def watch(rigs: list[str] | None, connect: str, seconds: float | None = None) ->
         while end is None or time.monotonic() < end:
             if session is None:
                 try:
-                    session = zenoh.open(zenoh.Config.from_json5(keyspace.client_config(connect)))
+                    session = zenoh.open(zenoh.Config.from_json5(
+                        keyspace.client_config(connect, login)))
                 except zenoh.ZError as exc:
                     if not waiting_said:
-                        print(f"waiting for the Zenoh router at {connect} (`rtctl router`): "
-                              f"{keyspace.reason(exc)}", flush=True)
+                        print(f"waiting for the Zenoh router at {connect} (`rtctl router`; "
+                              "one started with --credentials also refuses a wrong or missing "
+                              f"--user login): {keyspace.reason(exc)}", flush=True)
                         waiting_said = True
                     time.sleep(keyspace.RETRY_S)
                     continue

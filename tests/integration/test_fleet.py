@@ -58,11 +58,12 @@ def cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "rtctl.apps.cli", *args]
 
 
-def start_rig(tmp: Path, name: str, router: str) -> subprocess.Popen:
+def start_rig(tmp: Path, name: str, router: str, login: tuple[str, str] | None = None
+              ) -> subprocess.Popen:
     text = (ROOT / "configs/sim.toml").read_text()
     text = text.replace('name = "sim"', f'name = "{name}"').replace(
         'zenoh_config = "zenoh-loopback.json5"',
-        f"zenoh_config = '{keyspace.client_config(router)}'\nrecord = false")
+        f"zenoh_config = '{keyspace.client_config(router, login)}'\nrecord = false")
     config = tmp / f"{name}.toml"
     config.write_text(text)
     return subprocess.Popen(cli("run", "--config", str(config), "--embedded-sim", "--lockstep",
@@ -85,10 +86,10 @@ def procs():
                 p.kill()
 
 
-def start_router(procs: list[subprocess.Popen]) -> str:
+def start_router(procs: list[subprocess.Popen], *args: str) -> str:
     """`rtctl router` on a free loopback port, listening; its endpoint."""
     router = f"tcp/127.0.0.1:{free_port()}"
-    procs.append(r := subprocess.Popen(cli("router", "--listen", router),
+    procs.append(r := subprocess.Popen(cli("router", "--listen", router, *args),
                                        stdout=subprocess.PIPE, text=True))
     Lines(r, "rtctl router").wait_for("listening on", 30)
     return router
@@ -107,13 +108,14 @@ def ctrl_c(proc: subprocess.Popen, what: str, timeout_s: float = 30.0) -> int:
                              f"at SIGABRT:\n{proc.stderr.read()[-6000:]}") from None
 
 
-def router_and_watcher(procs: list[subprocess.Popen]
+def router_and_watcher(procs: list[subprocess.Popen], *watch_args: str,
+                       router_args: tuple[str, ...] = ()
                        ) -> tuple[str, subprocess.Popen, Lines]:
     """A router, and `rtctl watch` of every rig through it, connected."""
-    router = start_router(procs)
+    router = start_router(procs, *router_args)
     # -X faulthandler: a watcher that does not stop on Ctrl-C shows where it hangs (`ctrl_c`).
     watch = [sys.executable, "-X", "faulthandler", *cli("watch", "--connect", router,
-                                                          "--seconds", "600")[1:]]
+                                                          "--seconds", "600", *watch_args)[1:]]
     procs.append(w := subprocess.Popen(watch,
                                        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                        text=True))
@@ -231,3 +233,90 @@ def test_what_other_clients_put_under_rtctl_does_not_stop_the_view(procs):
                                                              "evil: ignoring status"], refused
     assert not re.search(r"^evil +[A-Z]+ +x_c", out, re.M)
     assert "\x1b" not in out  # no escape sequence from another client reaches the terminal
+
+
+GOOD_STATUS = {"t_s": 1.0, "mode": "IDLE", "cause": "NONE", "x_c_m": 0.0, "theta_rad": 0.0,
+               "torque_cmd_Nm": 0.0, "xPx": 0.5, "wake_error_p50_us": 3.0,
+               "wake_error_p99_us": 9.0, "cycles": 7, "dropped_records": 0}
+
+
+def test_rtctl_watch_keeps_at_most_max_rigs_rows_and_forgets_the_gone(procs):
+    """Ten rigs' tokens and statuses (another client's, as a flood of forged names would be)
+    to a watcher of --max-rigs 3: three rows; the rest counted ignored; a rig gone over
+    --forget-after-s loses its row, and a newcomer takes the row of the one gone longest."""
+    router, w, watched = router_and_watcher(procs, "--max-rigs", "3", "--forget-after-s", "2")
+    block = zenoh.CongestionControl.BLOCK
+    with zenoh.open(zenoh.Config.from_json5(keyspace.client_config(router))) as s:
+        def status(name: str) -> None:
+            s.put(f"rtctl/{name}/status", json.dumps({**GOOD_STATUS, "rig": name}).encode(),
+                  congestion_control=block)
+
+        tokens = {}
+        for name in ("r0", "r1", "r2"):
+            tokens[name] = s.liveliness().declare_token(f"rtctl/{name}")
+            watched.wait_for(f"^rig {name} is up$", 30)
+        for name in (f"r{i}" for i in range(3, 10)):
+            tokens[name] = s.liveliness().declare_token(f"rtctl/{name}")
+            status(name)
+        watched.wait_for(r"^ignored so far: 14 messages of rigs beyond --max-rigs 3", 30)
+        tokens.pop("r0").undeclare()
+        watched.wait_for("^rig r0 left$", 30)
+        watched.wait_for("^rig r0 forgotten: gone over 2 s$", 30)
+        status("r3")
+        watched.wait_for("^rig r3 is up$", 30)
+        tokens.pop("r1").undeclare()
+        watched.wait_for("^rig r1 left$", 30)
+        status("r4")
+        watched.wait_for("^rig r1 forgotten \\(gone longest\\) to make room for r4: "
+                         "--max-rigs 3$", 30)
+        watched.wait_for("^rig r4 is up$", 30)
+        for token in tokens.values():
+            token.undeclare()
+    assert ctrl_c(w, "rtctl watch") == ExitStatus.OK, w.stderr.read()
+    out = "\n".join(watched.lines)
+    assert "Traceback" not in out, out
+    shown = {ln.split()[0] for ln in watched.lines if re.match(r"^r\d +(IDLE|UP|GONE)", ln)}
+    assert shown <= {"r0", "r1", "r2", "r3", "r4"}, shown
+    for name in (f"r{i}" for i in range(5, 10)):
+        assert f"rig {name} is up" not in out, out
+
+
+def test_behind_a_router_with_credentials_nobody_speaks_for_another_rig(tmp_path, procs):
+    """`rtctl router --credentials`: rig-a logs in as rig-a and is seen; mallory, logged in,
+    forges rig-a's status and events and a token of rig-z, which the router drops, while
+    what it says under its own name arrives (so the silence is the access control, not a
+    delay); a watcher without a login is refused."""
+    creds = tmp_path / "credentials"
+    creds.write_text("rig-a:pa\nmallory:pm\nwatch:pw\n")
+    (tmp_path / "watch.password").write_text("pw\n")
+    router, w, watched = router_and_watcher(
+        procs, "--user", "watch", "--password-file", str(tmp_path / "watch.password"),
+        router_args=("--credentials", str(creds)))
+    procs.append(start_rig(tmp_path, "rig-a", router, ("rig-a", "pa")))
+    watched.wait_for("^rig rig-a is up$", START_S)
+    watched.wait_for(r"^rig-a +(IDLE|ARMED|RUNNING) .*x_c .* m .*cycles \d+", START_S)
+    block = zenoh.CongestionControl.BLOCK
+    with zenoh.open(zenoh.Config.from_json5(keyspace.client_config(router, ("mallory", "pm")))
+                    ) as s:
+        forged = json.dumps({**GOOD_STATUS, "rig": "rig-a", "mode": "FAULT",
+                             "cycles": 424242}).encode()
+        s.put("rtctl/rig-a/status", forged, congestion_control=block)
+        s.put("rtctl/rig-a/events", json.dumps({"t_s": 1.0, "kind": "mode",
+                                                "text": "forged by mallory"}).encode(),
+              congestion_control=block)
+        token = s.liveliness().declare_token("rtctl/rig-z")
+        s.put("rtctl/mallory/status", json.dumps({**GOOD_STATUS, "cycles": 777}).encode(),
+              congestion_control=block)
+        watched.wait_for(r"^mallory +IDLE .*cycles 777", 30)
+        time.sleep(2 * 1.0)  # two of the watcher's drawings in a pipe, after mallory's own
+        token.undeclare()
+    assert ctrl_c(w, "rtctl watch") == ExitStatus.OK, w.stderr.read()
+    out = "\n".join(watched.lines)
+    assert "424242" not in out and "forged by mallory" not in out, out
+    assert "rig rig-z" not in out, out
+    assert not re.search(r"^rig-a +FAULT", out, re.M), out
+    anonymous = subprocess.run(cli("watch", "--connect", router, "--seconds", "3"),
+                               capture_output=True, text=True, timeout=60)
+    assert anonymous.returncode == ExitStatus.FAILED, anonymous.stderr
+    assert "refuses a wrong or missing --user login" in anonymous.stdout, anonymous.stdout
+    assert "Traceback" not in anonymous.stdout + anonymous.stderr
