@@ -37,6 +37,8 @@ from rtctl.files import read_bounded
 from rtctl.telemetry.recorder import RecordingError, read_recording
 
 MIN_SEGMENT_S = 1.0  # shorter RUNNING stretches are dropped: the filter's ends eat them
+# The cycles before a trip are its lead-up (the motion that tripped it), not the model's.
+FAULT_LEAD_S = 0.2
 # Keys that hold a path relative to their config file: absolute in the written config.
 PATH_KEYS = (("telemetry", "zenoh_config"), ("drive", "eds"), ("encoder", "eds"))
 NOT_COPIED = ("plant", "plant_intervals", "sim")  # [sim] is the simulator's, not the rig's
@@ -48,12 +50,26 @@ NEEDS = {"/state": ("seq", "mode", "x_c_measured_m", "theta_measured_rad"),
          "/command": ("seq", "torque_cmd_Nm", "torque_actual_Nm"), "/timing": ("seq",)}
 
 
+@dataclasses.dataclass
+class Recorded:
+    segments: list[Segment]
+    faults: list[str]  # "SOFT_TRACK at cycle 1234 of RUN.mcap", each trip the runs ended in
+
+
+def load_recordings(paths: list[Path], rate_hz: float) -> Recorded:
+    """The RUNNING stretches of each recording with both replies fresh, as Segments (a
+    stretch that a trip ended without its last FAULT_LEAD_S), and the trips."""
+    recorded = Recorded([], [])
+    for path in paths:
+        _read_into(recorded, path, rate_hz)
+    return recorded
+
+
 def load_segments(paths: list[Path], rate_hz: float) -> list[Segment]:
-    """The RUNNING stretches of each recording with both replies fresh, as Segments."""
-    return [seg for path in paths for seg in _segments_of(path, rate_hz)]
+    return load_recordings(paths, rate_hz).segments
 
 
-def _segments_of(path: Path, rate_hz: float) -> list[Segment]:
+def _read_into(recorded: Recorded, path: Path, rate_hz: float) -> None:
     state: dict[int, dict[str, Any]] = {}
     command: dict[int, dict[str, Any]] = {}
     stale: set[int] = set()
@@ -70,20 +86,26 @@ def _segments_of(path: Path, rate_hz: float) -> list[Segment]:
                              "recording, or an empty one")
     usable = sorted(k for k, m in state.items()
                     if m.get("mode") == "RUNNING" and k in command and k not in stale)
-    out = []
+    tripped = {k: m.get("cause") for k, m in state.items() if m.get("mode") == "FAULT"
+               and state.get(k - 1, {}).get("mode") != "FAULT"}
+    recorded.faults += [f"{cause} at cycle {k} of {path.name}" for k, cause in
+                        sorted(tripped.items())]
+    lead = round(FAULT_LEAD_S * rate_hz)
     for run in np.split(np.array(usable, dtype=np.int64),
                         np.nonzero(np.diff(usable) != 1)[0] + 1) if usable else []:
+        # Ended by a trip: its FAULT within a few cycles (a quick stop passes STOPPING).
+        if any(k in tripped for k in range(int(run[-1]) + 1, int(run[-1]) + 1 + lead)):
+            run = run[:-lead]
         if len(run) < MIN_SEGMENT_S * rate_hz:
             continue
         s = [state[k] for k in run]
         c = [command[k] for k in run]
-        out.append(Segment(
+        recorded.segments.append(Segment(
             source=str(path),
             x_c_m=np.array([m["x_c_measured_m"] for m in s], float),
             theta_rad=np.array([m["theta_measured_rad"] for m in s], float),
             torque_cmd_Nm=np.array([m["torque_cmd_Nm"] for m in c], float),
             torque_actual_Nm=np.array([m["torque_actual_Nm"] for m in c], float)))
-    return out
 
 
 def write_config(ident: Identification, base: RigConfig, out: Path) -> None:
@@ -203,8 +225,18 @@ def identify_files(paths: list[Path], cfg: RigConfig, out: Path, png: Path | Non
                    cart_mass_kg: float | None = None) -> Identification:
     """The whole of `rtctl identify RUN.mcap ...`: printed, written, plotted."""
     rate = cfg.control.rate_hz
-    segments = load_segments(paths, rate)
-    ident = identify(segments, cfg.plant, rate, encoder_counts(cfg)[1], cart_mass_kg)
+    recorded = load_recordings(paths, rate)
+    segments = recorded.segments
+    try:
+        ident = identify(segments, cfg.plant, rate, encoder_counts(cfg)[1], cart_mass_kg)
+    except IdentificationError as exc:
+        if not recorded.faults:
+            raise
+        raise IdentificationError(
+            f"{exc}. The runs tripped: {'; '.join(recorded.faults[:5])}"
+            + (f" and {len(recorded.faults) - 5} more" if len(recorded.faults) > 5 else "")
+            + f" (the {FAULT_LEAD_S:g} s before each trip, the motion that tripped it, is "
+            "left out)") from None
     predictions = [predict(seg, ident, rate) for seg in segments]
     ident.prediction_rms = prediction_rms(segments, predictions, ident.lag_cycles)
     print("\n".join(ident.lines()))

@@ -59,6 +59,10 @@ STICK_WINDOW_S = 0.3  # the stick's length is fitted to its angle over windows t
 # tell apart, and room for what the model leaves out.
 MIN_HALF_WIDTH = 0.002
 SIGMAS = 3.0  # the intervals' half-width: 99.7 % for a normal estimate
+# A torque RMS this many deadzones is excitation enough: what it leaves undetermined is a
+# motion the model does not describe, not a lack of excitation (a run into an end stop
+# averaged 7.7 N*m, some 300 deadzones).
+PLENTY_OF_TORQUE = 20.0
 MAX_LAG_CYCLES = 5
 LAGS = (0, -1, 1, 2, 3)  # cycles from 0x6077 to the motion it causes, tried in turn
 # A fit: the cart's residual at most this many times what its encoder's noise leaves.
@@ -490,17 +494,26 @@ def _check_determined(ident: Identification, segments: list[Segment]) -> None:
     if loose:
         torque = np.concatenate([s.torque_actual_Nm for s in segments])
         theta = np.concatenate([s.theta_rad for s in segments])
+        rms = float(np.sqrt(np.mean(torque**2)))
         rest = ("; the cart at rest left out, Coulomb friction holding it there"
                 if ident.at_rest_left_out else "")
+        figures = (f"the torque's RMS {rms:.4f} N*m against a deadzone of about "
+                   f"{ident.plant.deadzone_Nm:.4f} N*m, the stick's angle RMS "
+                   f"{float(np.sqrt(np.mean(theta**2))):.4f} rad over {ident.seconds:.0f} s"
+                   f"{rest}")
+        if rms > PLENTY_OF_TORQUE * ident.plant.deadzone_Nm:
+            raise IdentificationError(
+                "the recordings do not determine " + "; ".join(loose)
+                + f" (+/-{SIGMAS:g} sigma; {limit:.0%} or better needed) although the torque "
+                f"was ample, {figures}: this motion is not what the model describes (an end "
+                "stop met, the torque at its limit, a wrong scale or sign). Look at the run "
+                "(`rtctl plot`) before identifying from it")
         raise IdentificationError(
             "the recordings do not determine " + "; ".join(loose)
             + f" (+/-{SIGMAS:g} sigma; {limit:.0%} or better needed): too little excitation "
-            f"for it, the torque's RMS {float(np.sqrt(np.mean(torque**2))):.4f} N*m against a "
-            f"deadzone of about {ident.plant.deadzone_Nm:.4f} N*m, the stick's angle RMS "
-            f"{float(np.sqrt(np.mean(theta**2))):.4f} rad over {ident.seconds:.0f} s{rest}. "
-            "Record a longer run with `rtctl identify --excite` (a PRBS torque while "
-            "balancing), or one with more room: gains designed for this rig's measured band "
-            "leave a larger excitation")
+            f"for it, {figures}. Record a longer run with `rtctl identify --excite` (a PRBS "
+            "torque while balancing), or one with more room: gains designed for this rig's "
+            "measured band leave a larger excitation")
 
 
 def predict(seg: Segment, ident: Identification, rate_hz: float,

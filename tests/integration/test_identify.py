@@ -10,8 +10,10 @@ from pathlib import Path
 import pytest
 
 from rtctl.apps.demo import balance
+from rtctl.apps.identify import FAULT_LEAD_S, load_recordings
 from rtctl.apps.round_trip import ROUND_TRIP_CONFIG, SETTLE_S
 from rtctl.config import load_config
+from rtctl.lockstep import MasterStall
 from rtctl.sim.simulator import true_plant
 
 
@@ -95,3 +97,33 @@ def test_without_matplotlib_the_png_is_skipped_once_and_the_config_written(tmp_p
                        "'rtctl[plot]'"], r.stdout + r.stderr
     assert load_config(tmp_path / "identified.toml").plant_intervals.given()
     assert not (tmp_path / "identified.png").exists()
+
+
+def test_a_run_that_tripped_is_refused_naming_the_trip_not_too_little_excitation(tmp_path):
+    # The stick's encoder counting the other way: the loop pushes the stick over and trips.
+    run = balance(8.0, None, quiet=True, silent=True, config=ROUND_TRIP_CONFIG,
+                  record_dir=tmp_path / "rec", sim_changes={"stick_sign_flipped": True})
+    assert run.faults and run.recording, run.faults
+    r = rtctl("identify", run.recording, "--config", str(ROUND_TRIP_CONFIG), cwd=tmp_path)
+    assert r.returncode == 1, r.stdout + r.stderr
+    tripped = re.search(r"The runs tripped: ([A-Z_]+) at cycle \d+ of sim-identify-\S+\.mcap "
+                        r"\(the 0\.2 s before each trip", r.stdout)
+    assert tripped and tripped[1] in " ".join(run.faults), (r.stdout, run.faults)
+    assert "too little excitation" not in r.stdout, r.stdout
+    assert not (tmp_path / "identified.toml").exists()
+
+
+def test_the_motion_before_a_trip_is_left_out_of_what_is_fitted(tmp_path):
+    # A master stall of 50 periods at 3 s, past what the gains' timing certificate allows
+    # (8): OVERRUN trips the balanced run there.
+    run = balance(6.0, None, quiet=True, silent=True, config=ROUND_TRIP_CONFIG,
+                  record_dir=tmp_path / "rec", timing=[MasterStall(3.0, 50)])
+    assert run.faults and "OVERRUN" in run.faults[0], run.faults
+    rate = load_config(ROUND_TRIP_CONFIG).control.rate_hz
+    recorded = load_recordings([Path(run.recording)], rate)
+    (fault,) = recorded.faults
+    at = int(re.match(r"OVERRUN at cycle (\d+) of ", fault)[1])
+    (seg,) = recorded.segments
+    # The stretch from the arm to the trip, less FAULT_LEAD_S: it ends that long before it.
+    whole = at - 1 - seg.cycles
+    assert abs(whole - FAULT_LEAD_S * rate) <= 30, (at, seg.cycles)  # the arm: 12 cycles here
