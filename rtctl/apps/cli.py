@@ -427,7 +427,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_watch(args: argparse.Namespace) -> int:
-    from rtctl.telemetry.credentials import read_password
+    from rtctl.telemetry.credentials import pem, read_password
     from rtctl.telemetry.watch import watch
 
     if (args.user is None) != (args.password_file is None):
@@ -435,14 +435,19 @@ def cmd_watch(args: argparse.Namespace) -> int:
               "started with --credentials", file=sys.stderr)
         return ExitStatus.USAGE
     login = None if args.user is None else (args.user, read_password(args.password_file))
+    root_ca = None if args.tls_root_ca is None else pem(args.tls_root_ca, "--tls-root-ca")
     return watch(args.rig, args.connect, args.seconds, args.max_rigs, args.forget_after_s,
-                 login)
+                 login, root_ca)
 
 
 def cmd_router(args: argparse.Namespace) -> int:
     from rtctl.telemetry.router import run_router
 
-    return run_router(args.listen or [ROUTER_ENDPOINT], args.credentials)
+    if (args.tls_certificate is None) != (args.tls_key is None):
+        print("rtctl router: --tls-certificate and --tls-key go together", file=sys.stderr)
+        return ExitStatus.USAGE
+    tls = None if args.tls_key is None else (args.tls_certificate, args.tls_key)
+    return run_router(args.listen or [ROUTER_ENDPOINT], args.credentials, tls)
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
@@ -714,6 +719,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="log in to a router started with --credentials as this user")
     w.add_argument("--password-file", type=Path, metavar="FILE",
                    help="with --user: the file whose first line is its password")
+    w.add_argument("--tls-root-ca", type=Path, metavar="PEM",
+                   help="for --connect tls/HOST:PORT: the certificate that signed the "
+                        "router's")
     w.set_defaults(func=cmd_watch)
     ro = sub.add_parser(
         "router", help="the Zenoh router that rigs and watchers meet at (one per host or lab)",
@@ -730,6 +738,10 @@ def build_parser() -> argparse.ArgumentParser:
     ro.add_argument("--credentials", type=Path, metavar="FILE",
                     help="Zenoh's user:password dictionary, a line per user (a rig's user is "
                          "its [rig] name); enables the login and the access control")
+    ro.add_argument("--tls-certificate", type=Path, metavar="PEM",
+                    help="the certificate tls/ endpoints present (with --tls-key): the "
+                         "logins and telemetry then cross the lab network encrypted")
+    ro.add_argument("--tls-key", type=Path, metavar="PEM", help="its private key")
     ro.set_defaults(func=cmd_router)
     pl = sub.add_parser("plot", help="the paper's Figure 4 for a recorded run (PNG)")
     _add_config(pl)

@@ -51,6 +51,13 @@ def read_users(path: Path) -> list[str]:
     return users
 
 
+def pem(path: Path, option: str) -> str:
+    """A PEM file's absolute path, once it reads as one (Zenoh reads it itself)."""
+    if b"-----BEGIN " not in _text(path, MAX_CREDENTIALS_BYTES, "a PEM file", option).encode():
+        raise CredentialsError(f"{option} {path}: not PEM (no -----BEGIN line)")
+    return str(path.resolve())
+
+
 def read_password(path: Path) -> str:
     """A password file's first line (its newline not part of it)."""
     lines = _text(path, MAX_PASSWORD_BYTES, "a password file", "--password-file").splitlines()

@@ -52,26 +52,40 @@ def encoding(topic: str) -> Any:
     return zenoh.Encoding.APPLICATION_JSON.with_schema(SCHEMA_OF[topic])
 
 
-def client_config(connect: str, login: tuple[str, str] | None = None) -> str:
+def client_config(connect: str, login: tuple[str, str] | None = None,
+                  root_ca: str | None = None) -> str:
     """json5 of a client session of the router at `connect`, scouting off; `login` is a
-    (user, password) for a router with credentials."""
+    (user, password) for a router with credentials, `root_ca` the PEM that signed a `tls/`
+    router's certificate."""
     config: dict[str, Any] = {"mode": "client", "connect": {"endpoints": [connect]},
                               "scouting": _NO_SCOUTING}
+    transport: dict[str, Any] = {}
     if login is not None:
-        config["transport"] = {"auth": {"usrpwd": {"user": login[0], "password": login[1]}}}
+        transport["auth"] = {"usrpwd": {"user": login[0], "password": login[1]}}
+    if root_ca is not None:
+        transport["link"] = {"tls": {"root_ca_certificate": root_ca}}
+    if transport:
+        config["transport"] = transport
     return json.dumps(config)
 
 
 def router_config(listen: list[str], credentials: str | None = None,
-                  users: list[str] | None = None) -> str:
+                  users: list[str] | None = None, tls: tuple[str, str] | None = None) -> str:
     """json5 of a router listening on `listen`, scouting off: it is found by its address.
     With a credentials file (and its `users`), a login is required and each user may speak
-    only under its own `rtctl/<user>` (`access_control`)."""
+    only under its own `rtctl/<user>` (`access_control`); `tls` is the (certificate, key)
+    PEM pair its `tls/` endpoints present."""
     config: dict[str, Any] = {"mode": "router", "listen": {"endpoints": listen},
                               "scouting": _NO_SCOUTING}
+    transport: dict[str, Any] = {}
     if credentials is not None:
-        config["transport"] = {"auth": {"usrpwd": {"dictionary_file": credentials}}}
+        transport["auth"] = {"usrpwd": {"dictionary_file": credentials}}
         config["access_control"] = access_control(users or [])
+    if tls is not None:
+        transport["link"] = {"tls": {"listen_certificate": tls[0],
+                                     "listen_private_key": tls[1]}}
+    if transport:
+        config["transport"] = transport
     return json.dumps(config)
 
 

@@ -11,19 +11,21 @@ from pathlib import Path
 
 from rtctl.errors import ExitStatus
 from rtctl.telemetry import keyspace
-from rtctl.telemetry.credentials import read_users
+from rtctl.telemetry.credentials import pem, read_users
 
 
-def run_router(listen: list[str], credentials: Path | None = None) -> int:
+def run_router(listen: list[str], credentials: Path | None = None,
+               tls: tuple[Path, Path] | None = None) -> int:
     import zenoh
 
     users = None if credentials is None else read_users(credentials)
+    pems = None if tls is None else (pem(tls[0], "--tls-certificate"), pem(tls[1], "--tls-key"))
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
         config = zenoh.Config.from_json5(keyspace.router_config(
-            listen, None if credentials is None else str(credentials.resolve()), users))
+            listen, None if credentials is None else str(credentials.resolve()), users, pems))
     except zenoh.ZError as exc:
         print(f"rtctl router: --listen {', '.join(listen)}: {keyspace.reason(exc)}",
               file=sys.stderr)

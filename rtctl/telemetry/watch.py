@@ -212,11 +212,11 @@ class Fleet:
 
 def watch(rigs: list[str] | None, connect: str, seconds: float | None = None,
           max_rigs: int = MAX_RIGS, forget_after_s: float = FORGET_AFTER_S,
-          login: tuple[str, str] | None = None) -> int:
+          login: tuple[str, str] | None = None, root_ca: str | None = None) -> int:
     import zenoh
 
     try:
-        zenoh.Config.from_json5(keyspace.client_config(connect, login))
+        zenoh.Config.from_json5(keyspace.client_config(connect, login, root_ca))
     except zenoh.ZError as exc:
         print(f"rtctl watch: --connect {connect!r}: {keyspace.reason(exc)}", file=sys.stderr)
         return ExitStatus.BAD_INPUT
@@ -231,7 +231,7 @@ def watch(rigs: list[str] | None, connect: str, seconds: float | None = None,
             if session is None:
                 try:
                     session = zenoh.open(zenoh.Config.from_json5(
-                        keyspace.client_config(connect, login)))
+                        keyspace.client_config(connect, login, root_ca)))
                 except zenoh.ZError as exc:
                     if not waiting_said:
                         print(f"waiting for the Zenoh router at {connect} (`rtctl router`; "

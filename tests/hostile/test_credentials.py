@@ -87,3 +87,23 @@ def test_any_credentials_file_is_users_or_a_named_refusal(tmp_path, content):
     assert users and len(set(users)) == len(users)
     lines = content.decode().splitlines()
     assert users == [ln.partition(":")[0] for ln in lines if ln.strip()]
+
+
+@pytest.mark.parametrize("content, says", [(b"", "not PEM"), (b"\x00\xff", "not UTF-8"),
+                                           (b"certificate\n", "not PEM")])
+def test_a_tls_file_that_is_no_pem_is_named_and_no_router_starts(tmp_path, capsys, content,
+                                                                  says):
+    bad, good = tmp_path / "bad.pem", tmp_path / "key.pem"
+    bad.write_bytes(content)
+    good.write_text("-----BEGIN PRIVATE KEY-----\n")
+    status = main(["router", "--listen", f"tls/127.0.0.1:{free_port()}", "--tls-certificate",
+                   str(bad), "--tls-key", str(good)])
+    out = capsys.readouterr()
+    assert status == ExitStatus.BAD_INPUT, out
+    assert f"--tls-certificate {bad}: {says}" in out.err and "listening" not in out.out
+
+
+def test_a_certificate_without_its_key_is_a_usage_error(tmp_path, capsys):
+    status = main(["router", "--tls-certificate", str(tmp_path / "cert.pem")])
+    assert status == ExitStatus.USAGE
+    assert "--tls-certificate and --tls-key go together" in capsys.readouterr().err

@@ -320,3 +320,44 @@ def test_behind_a_router_with_credentials_nobody_speaks_for_another_rig(tmp_path
     assert anonymous.returncode == ExitStatus.FAILED, anonymous.stderr
     assert "refuses a wrong or missing --user login" in anonymous.stdout, anonymous.stdout
     assert "Traceback" not in anonymous.stdout + anonymous.stderr
+
+
+def certificates(where: Path) -> tuple[Path, Path, Path]:
+    """A CA and the router's certificate for 127.0.0.1 signed by it (openssl): ca, cert, key."""
+    ca, ca_key, cert, key = (where / n for n in ("ca.pem", "ca.key", "router.pem", "router.key"))
+    (where / "ext").write_text("subjectAltName=IP:127.0.0.1\n")
+    for args in (["req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", ca_key, "-out", ca,
+                  "-days", "2", "-subj", "/CN=rtctl-test-ca"],
+                 ["req", "-newkey", "rsa:2048", "-nodes", "-keyout", key, "-out",
+                  where / "router.csr", "-subj", "/CN=127.0.0.1"],
+                 ["x509", "-req", "-in", where / "router.csr", "-CA", ca, "-CAkey", ca_key,
+                  "-CAcreateserial", "-out", cert, "-days", "2", "-extfile", where / "ext"]):
+        subprocess.run(["openssl", *map(str, args)], check=True, capture_output=True, timeout=60)
+    return ca, cert, key
+
+
+def test_a_router_on_tls_is_watched_with_its_ca_and_not_without(tmp_path, procs):
+    """`rtctl router --tls-certificate --tls-key` on a tls/ endpoint: a rig's session and
+    `rtctl watch --tls-root-ca` reach it; a watcher that lacks the CA never does."""
+    ca, cert, key = certificates(tmp_path)
+    router = f"tls/127.0.0.1:{free_port()}"
+    procs.append(r := subprocess.Popen(cli("router", "--listen", router, "--tls-certificate",
+                                           str(cert), "--tls-key", str(key)),
+                                       stdout=subprocess.PIPE, text=True))
+    Lines(r, "rtctl router").wait_for("listening on", 30)
+    procs.append(w := subprocess.Popen(cli("watch", "--connect", router, "--seconds", "600",
+                                           "--tls-root-ca", str(ca)),
+                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+    watched = Lines(w, "rtctl watch")
+    watched.wait_for(f"watching every rig via {router}", 30)
+    with zenoh.open(zenoh.Config.from_json5(keyspace.client_config(router, root_ca=str(ca)))
+                    ) as s:
+        s.put("rtctl/rig-t/status", json.dumps({**GOOD_STATUS, "cycles": 4242}).encode(),
+              congestion_control=zenoh.CongestionControl.BLOCK)
+        watched.wait_for(r"^rig-t +IDLE .*cycles 4242", 30)
+    assert ctrl_c(w, "rtctl watch") == ExitStatus.OK, w.stderr.read()
+    blind = subprocess.run(cli("watch", "--connect", router, "--seconds", "3"),
+                           capture_output=True, text=True, timeout=60)
+    assert blind.returncode == ExitStatus.FAILED, blind.stderr
+    assert f"waiting for the Zenoh router at {router}" in blind.stdout, blind.stdout
+    assert "Traceback" not in blind.stdout + blind.stderr
