@@ -115,8 +115,8 @@ class Fleet:
             return
         up = sample.kind == zenoh.SampleKind.PUT
         with self._lock:
-            if not self._has_room(name) or (not up and name not in self.rows):
-                return
+            if (not up and name not in self.rows) or not self._has_room(name):
+                return  # a rig without a row leaving: nothing to show, nothing to make room
             row = self.rows.setdefault(name, RigRow(up=not up))
             if row.up != up or not row.heard:
                 row.up, row.since, row.changed, row.heard = up, time.monotonic(), True, True
