@@ -42,7 +42,7 @@ def layout() -> fl.Layout:
              y_label="us"),
     ])
     scene = fl.ThreeDeePanel(config=fl.ThreeDeeConfig(
-        fixed_frame="rig", follow_tf="rig",
+        fixed_frame="world", follow_tf="platform",
         topics={"/scene": fl.BaseRendererSceneUpdateTopicSettings(visible=True)}))
     right = fl.SplitContainer(direction="column", items=[
         fl.SplitItem(proportion=2, content=scene),

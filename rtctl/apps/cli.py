@@ -69,6 +69,17 @@ def _positive_int(unit: str, top: int = 100_000):
     return parse
 
 
+def _port(text: str) -> int:
+    """An argparse type: a TCP port, 0 (any free one) to 65535."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a TCP port number, got {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"a TCP port is 0..65535, got {text!r}")
+    return value
+
+
 def _timing_fault(kind: str):
     """`AT_S:N` for the demo's --master-stall (N periods) or --late-cycle (N: a fraction)."""
     form = ("AT_S:PERIODS (plant s, then whole SYNC periods >= 1)" if kind == "stall"
@@ -113,6 +124,20 @@ def _add_estimator(p: argparse.ArgumentParser) -> None:
                         "steady-state Kalman filter at the config's rate, from [estimator]'s "
                         "noise; the default), filtered ([estimator] cutoff_hz) or "
                         "finite_difference (the paper's)")
+
+
+def _add_zenoh_client(p: argparse.ArgumentParser) -> None:
+    """How a command reaches the rigs' Zenoh router, and for how long it stays."""
+    p.add_argument("--connect", default=ROUTER_ENDPOINT, metavar="tcp/HOST:PORT",
+                   help=f"the Zenoh router (default {ROUTER_ENDPOINT}: `rtctl router` here)")
+    p.add_argument("--seconds", type=_positive("s"), metavar="S", help="stop after S seconds")
+    p.add_argument("--user", metavar="NAME",
+                   help="log in to a router started with --credentials as this user")
+    p.add_argument("--password-file", type=Path, metavar="FILE",
+                   help="with --user: the file whose first line is its password")
+    p.add_argument("--tls-root-ca", type=Path, metavar="PEM",
+                   help="for --connect tls/HOST:PORT: the certificate that signed the "
+                        "router's")
 
 
 def _add_config(p: argparse.ArgumentParser) -> None:
@@ -426,18 +451,47 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return run_simulator(args)
 
 
-def cmd_watch(args: argparse.Namespace) -> int:
+def _zenoh_client(args: argparse.Namespace, command: str
+                  ) -> tuple[tuple[str, str] | None, str | None] | None:
+    """`_add_zenoh_client`'s options: (login, root CA PEM); None (said) if they do not go
+    together."""
     from rtctl.telemetry.credentials import pem, read_password
-    from rtctl.telemetry.watch import watch
 
     if (args.user is None) != (args.password_file is None):
-        print("rtctl watch: --user and --password-file go together: the login of a router "
-              "started with --credentials", file=sys.stderr)
-        return ExitStatus.USAGE
+        print(f"rtctl {command}: --user and --password-file go together: the login of a "
+              "router started with --credentials", file=sys.stderr)
+        return None
     login = None if args.user is None else (args.user, read_password(args.password_file))
     root_ca = None if args.tls_root_ca is None else pem(args.tls_root_ca, "--tls-root-ca")
+    return login, root_ca
+
+
+def cmd_watch(args: argparse.Namespace) -> int:
+    from rtctl.telemetry.watch import watch
+
+    if (client := _zenoh_client(args, "watch")) is None:
+        return ExitStatus.USAGE
     return watch(args.rig, args.connect, args.seconds, args.max_rigs, args.forget_after_s,
-                 login, root_ca)
+                 *client)
+
+
+def cmd_foxglove(args: argparse.Namespace) -> int:
+    from rtctl.telemetry.foxglove import RigView
+
+    try:
+        from rtctl.telemetry.live import serve
+    except ImportError as exc:
+        if exc.name != "foxglove":
+            raise
+        print("rtctl foxglove needs foxglove-sdk, which the daemon's install leaves out: "
+              "pip install 'rtctl[live]'", file=sys.stderr)
+        return ExitStatus.UNAVAILABLE
+    if (client := _zenoh_client(args, "foxglove")) is None:
+        return ExitStatus.USAGE
+    cfg = load_config(args.config)
+    print(f"the scene's sizes and platform profile: {cfg.source or '(defaults)'}", flush=True)
+    return serve(args.rig, args.connect, args.host, args.port, RigView.of(cfg), *client,
+                 seconds=args.seconds)
 
 
 def cmd_router(args: argparse.Namespace) -> int:
@@ -706,23 +760,33 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--rig", action="append", metavar="NAME",
                    help="follow only this rig ([rig] name; the simulator's is 'sim'); "
                         "repeatable (default: every rig)")
-    w.add_argument("--connect", default=ROUTER_ENDPOINT, metavar="tcp/HOST:PORT",
-                   help=f"the Zenoh router (default {ROUTER_ENDPOINT}: `rtctl router` here)")
-    w.add_argument("--seconds", type=_positive("s"), metavar="S", help="stop after S seconds")
+    _add_zenoh_client(w)
     w.add_argument("--max-rigs", type=_positive_int("rigs"), default=MAX_RIGS, metavar="N",
                    help=f"rows kept at most (default {MAX_RIGS}): a new rig takes the row of "
                         "the one gone longest, else its messages are ignored and counted")
     w.add_argument("--forget-after-s", type=_positive("s"), default=FORGET_AFTER_S,
                    metavar="S", help="a rig gone this long loses its row (default "
                                      f"{FORGET_AFTER_S:g} s)")
-    w.add_argument("--user", metavar="NAME",
-                   help="log in to a router started with --credentials as this user")
-    w.add_argument("--password-file", type=Path, metavar="FILE",
-                   help="with --user: the file whose first line is its password")
-    w.add_argument("--tls-root-ca", type=Path, metavar="PEM",
-                   help="for --connect tls/HOST:PORT: the certificate that signed the "
-                        "router's")
     w.set_defaults(func=cmd_watch)
+    fx = sub.add_parser(
+        "foxglove", help="one rig live in Foxglove: a Foxglove WebSocket server fed from Zenoh",
+        description="Follows one rig through the Zenoh router and serves it to Foxglove "
+                    "(Open connection, Foxglove WebSocket, ws://HOST:PORT) with the channels "
+                    "and schemas of its recordings, so configs/foxglove/rtctl-layout.json "
+                    "shows it live: state, command and timing at the loop's rate, the 3D scene "
+                    "and its frames (/scene, /tf) at 50 Hz, events, status, gains. Runs on any "
+                    "machine that reaches the router; sends nothing to the rig. Exit status 0 "
+                    "if anything of the rig was served, 1 if nothing was.")
+    fx.add_argument("--rig", default="sim", metavar="NAME",
+                    help="the rig to follow ([rig] name; default 'sim', the simulator's)")
+    _add_zenoh_client(fx)
+    _add_config(fx)
+    fx.add_argument("--host", default="127.0.0.1", metavar="ADDR",
+                    help="address to serve on (default 127.0.0.1, this machine only; 0.0.0.0 "
+                         "for the lab network)")
+    fx.add_argument("--port", type=_port, default=8765, metavar="PORT",
+                    help="TCP port to serve on (default 8765, Foxglove's; 0: any free one)")
+    fx.set_defaults(func=cmd_foxglove)
     ro = sub.add_parser(
         "router", help="the Zenoh router that rigs and watchers meet at (one per host or lab)",
         description="A router-mode Zenoh session of the eclipse-zenoh package (zenohd is not "

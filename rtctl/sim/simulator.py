@@ -32,13 +32,14 @@ import numpy as np
 from rtctl.config import PlantParams, RigConfig
 from rtctl.design.plant import force_per_torque
 from rtctl.lockstep import LockstepSchedule
+from rtctl.platform import platform_profile
 from rtctl.sim.clock import PlantClock
 from rtctl.sim.drive import SimDrive
 from rtctl.sim.encoder import SimEncoder
 from rtctl.sim.faults import Fault, Step
 from rtctl.sim.localbus import INTERFACE, LocalBus, canopen_handler
 from rtctl.sim.node import EMCY_LIMIT_SWITCH
-from rtctl.sim.physics import ActuatorBand, Physics, platform_profile
+from rtctl.sim.physics import ActuatorBand, Physics
 from rtctl_drivers.canopen_ids import SYNC_ID
 from rtctl_drivers.cia402 import PowerState
 

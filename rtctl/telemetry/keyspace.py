@@ -5,9 +5,10 @@ well-known port 7447): rigs listen on no port of their own, so any number of the
 host, and a watcher that reaches the router sees them all. Per rig `<rig>` ([rig] name):
 
 - `rtctl/<rig>`: its liveliness token, there while its telemetry process runs;
-- `rtctl/<rig>/state`, `…/status`, `…/events`: publications, `application/json` with a
-  schema suffix naming the message (`rtctl.Status`, `rtctl.Event` as in
-  `rtctl.telemetry.schema`; `rtctl.StateBatch` is `{"records": [rtctl.State, …]}`);
+- `rtctl/<rig>/state`, `…/command`, `…/timing`, `…/status`, `…/events`: publications,
+  `application/json` with a schema suffix naming the message (`rtctl.Status`, `rtctl.Event`
+  as in `rtctl.telemetry.schema`; `rtctl.StateBatch` is `{"records": [rtctl.State, …]}`,
+  and the command and timing batches the same of theirs);
 - `rtctl/<rig>/status`, `…/gains`, `…/config`: queryables, answered on those same keys
   (the newest status, the running K.json, the rig config's path and TOML).
 
@@ -26,9 +27,10 @@ from typing import Any
 
 ROOT = "rtctl"
 RIGS = f"{ROOT}/*"  # every rig's liveliness token
-TOPICS = ("state", "status", "events")
+TOPICS = ("state", "command", "timing", "status", "events")
 QUERYABLES = ("status", "gains", "config")
-SCHEMA_OF = {"state": "rtctl.StateBatch", "status": "rtctl.Status", "events": "rtctl.Event",
+SCHEMA_OF = {"state": "rtctl.StateBatch", "command": "rtctl.CommandBatch",
+             "timing": "rtctl.TimingBatch", "status": "rtctl.Status", "events": "rtctl.Event",
              "gains": "rtctl.GainFile", "config": "rtctl.Config"}
 ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
 # How often a session that could not reach its router tries again, s (a client's open

@@ -15,7 +15,6 @@ is down the process records on and tries again every second.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import selectors
@@ -69,9 +68,7 @@ class Telemetry:
         self.state_batch = state_batch
         self.status_period = 1.0 / status_hz
         cfg = config or load_config()
-        self.geometry = foxglove.Geometry(
-            cfg.plant.track_half_length_m, cfg.supervisor.soft_track_m,
-            cfg.supervisor.hard_track_m, 2 * cfg.plant.stick_half_length_m)
+        self.view = foxglove.RigView.of(cfg)
         # What every file of the run says it was made by, with which config and gains.
         config_text = Path(cfg.source).read_text() if cfg.source else ""
         self._standing = {"rtctl": {"version": __version__, "rig": rig},
@@ -151,7 +148,7 @@ class Telemetry:
         self._keep_zenoh()
         recs = self.reader.read()
         if self.reader.lost > self._lost_reported:
-            self._event(time.time(), "dropped",
+            self._event(time.time() - (self._wall_minus_loop or 0.0), "dropped",
                         f"{self.reader.lost - self._lost_reported} cycle record(s) lost: "
                         "telemetry fell behind the loop")
             self._lost_reported = self.reader.lost
@@ -160,11 +157,15 @@ class Telemetry:
         if self._wall_minus_loop is None:
             self._wall_minus_loop = time.time() - float(recs[-1]["t_s"])
         self._keep_recording(float(recs[-1]["t_s"]))
-        rows = schema.rows(recs)
-        states = [schema.state(r) for r in rows]
+        rows = schema.rows(recs, self._wall_minus_loop)
         self._events_of(rows)
-        self._record(rows, states)
-        self._publish_state(states)
+        if self._pubs or (self.recorder is not None and self.recorder.is_open):
+            states = [schema.state(r) for r in rows]
+            commands = [schema.command(r) for r in rows]
+            timings = [schema.timing(r) for r in rows]
+            self._record(rows, states, commands, timings)
+            for topic, batch in (("state", states), ("command", commands), ("timing", timings)):
+                self._publish_batches(topic, batch)
         self._last = rows[-1]
         now = time.monotonic()
         if now >= self._next_status:
@@ -179,7 +180,7 @@ class Telemetry:
                 cause = schema.cause_name(r["cause"])
                 text = (f"mode {schema.mode_name(prev['mode'])} -> {schema.mode_name(r['mode'])}"
                         + (f" ({cause})" if cause != "NONE" else ""))
-                self._event(float(r["t_s"]), "fault" if r["mode"] == 4 else "mode", text)
+                self._event(r["t_s"], "fault" if r["mode"] == 4 else "mode", text)
             if int(r["gains_version"]) != self._gains_version:
                 self._gains_changed(r)
             prev = r
@@ -190,24 +191,19 @@ class Telemetry:
         self._gains_version = version
         path = next(iter(sorted(self.gains_dir.glob(f"{version:04d}-*.json"))), None)
         text = path.read_text() if path else ""
-        doc = json.loads(text) if text else {}
-        cert = doc.get("certificate") or {}
-        msg = {"t_s": float(r["t_s"]), "version": version,
-               "id": f"{doc.get('name', '')}@{doc.get('sha256', '')[:12]}",
-               "K": doc.get("K", []), "tau_inv": cert.get("tau_inv", 0.0),
-               "P": cert.get("P", []), "file": text}
+        msg = schema.gains(r["t_s"], r["utc_s"], version, text)  # the store's own file
         self._replies["gains"] = text.encode() if text else None
-        self._safe_record("/gains", float(r["t_s"]), msg)
+        self._safe_record("/gains", r["t_s"], msg)
         gains_meta = {"version": str(version), "id": msg["id"], "file": text}
         if self.recorder is not None and self.recorder.is_open:
             self.recorder.metadata("rtctl.gains", gains_meta)
         else:  # the next file to open writes it
             self._standing["rtctl.gains"] = gains_meta
         if before >= 0:
-            self._event(float(r["t_s"]), "gains", f"gains version {before} -> {version}")
+            self._event(r["t_s"], "gains", f"gains version {before} -> {version}")
 
     def _event(self, t_s: float, kind: str, text: str) -> None:
-        msg = {"t_s": t_s, "kind": kind, "text": text}
+        msg = {"t_s": t_s, "utc_s": self._utc(t_s), "kind": kind, "text": text}
         # key=value first, as the daemon's own event lines (journald keeps them greppable)
         log.log(logging.WARNING if kind in ("recording", "dropped") else logging.INFO,
                 "event=%s: %s", kind, text)
@@ -216,16 +212,17 @@ class Telemetry:
         if self._safe_record("/events", t_s, msg):
             self._safe_record("/log", t_s, foxglove.log(self._ns(t_s), kind, text))
 
-    def _record(self, recs: list[dict[str, Any]], states: list[dict[str, Any]]) -> None:
-        for r, st in zip(recs, states, strict=True):
+    def _record(self, recs: list[schema.Record], states: list[dict[str, Any]],
+                commands: list[dict[str, Any]], timings: list[dict[str, Any]]) -> None:
+        for r, st, cmd, tm in zip(recs, states, commands, timings, strict=True):
             t = r["t_s"]
-            if not (self._safe_record("/state", t, st)
-                    and self._safe_record("/command", t, schema.command(r))
-                    and self._safe_record("/timing", t, schema.timing(r))):
+            if not (self._safe_record("/state", t, st) and self._safe_record("/command", t, cmd)
+                    and self._safe_record("/timing", t, tm)):
                 return
             if r["seq"] % foxglove.SCENE_EVERY == 0:
-                self._safe_record("/scene", t, foxglove.scene(
-                    self._ns(t), self.geometry, float(r["x_c_m"]), float(r["theta_rad"])))
+                tf, scene = self.view.at(self._ns(t), r["seq"], r["x_c_m"], r["theta_rad"])
+                if not (self._safe_record("/tf", t, tf) and self._safe_record("/scene", t, scene)):
+                    return
 
     def _safe_record(self, topic: str, t_s: float, msg: Any) -> bool:
         """Record, or end the file readable (disk full, I/O error) and say so once."""
@@ -283,21 +280,27 @@ class Telemetry:
         self._said_off = False
         self._event(t_s, "recording", f"recording resumed to {path}")
 
-    def _ns(self, t_s: float) -> int:
-        return int((t_s + (self._wall_minus_loop or 0.0)) * 1e9)
+    def _utc(self, t_s: float) -> float:
+        return t_s + (self._wall_minus_loop or 0.0)
 
-    def _publish_state(self, states: list[dict[str, Any]]) -> None:
-        pub = self._pubs.get("state")
+    def _ns(self, t_s: float) -> int:
+        return int(self._utc(t_s) * 1e9)
+
+    def _publish_batches(self, topic: str, msgs: list[dict[str, Any]]) -> None:
+        """`{"records": [...]}`, `state_batch` messages each: 50 puts/s at 1 kHz, not 1000."""
+        pub = self._pubs.get(topic)
         if pub is None:
             return
-        for i in range(0, len(states), self.state_batch):
-            pub.put(schema.encode({"records": states[i:i + self.state_batch]}))
+        for i in range(0, len(msgs), self.state_batch):
+            pub.put(schema.encode({"records": msgs[i:i + self.state_batch]}))
 
     def _publish_status(self, recs: np.ndarray) -> None:
         r = recs[-1]
         wake, flags = recs["wake_error_us"], recs["flags"]
-        msg = {"t_s": float(r["t_s"]), "rig": self.rig, "mode": schema.mode_name(r["mode"]),
-               "cause": schema.cause_name(r["cause"]), "gains_version": int(r["gains_version"]),
+        t_s = float(r["t_s"])
+        msg = {"t_s": t_s, "utc_s": self._utc(t_s), "rig": self.rig,
+               "mode": schema.mode_name(r["mode"]), "cause": schema.cause_name(r["cause"]),
+               "gains_version": int(r["gains_version"]),
                "cycles": int(r["seq"]), "late": int(np.count_nonzero(flags & FLAG_LATE)),
                "replies_crossed": int(np.count_nonzero(flags & FLAG_DRIVE_CROSSED)
                                       + np.count_nonzero(flags & FLAG_ENCODER_CROSSED)),
@@ -312,7 +315,7 @@ class Telemetry:
         self._replies["status"] = schema.encode(msg)
         if "status" in self._pubs:
             self._pubs["status"].put(self._replies["status"])
-        self._safe_record("/status", float(r["t_s"]), msg)
+        self._safe_record("/status", t_s, msg)
 
     def close(self) -> None:
         self.step()

@@ -10,6 +10,7 @@ import numpy as np
 
 from rtctl.config import SupervisorParams
 from rtctl.errors import UnavailableError
+from rtctl.telemetry import schema
 from rtctl.telemetry.recorder import RecordingError, read_recording
 
 # The fields each command reads, by topic: a recording without one is refused naming it.
@@ -42,7 +43,7 @@ def info(path: str | Path) -> str:
                                or "none"))
     for e in events:
         if e["kind"] in ("fault", "recording", "dropped"):
-            lines.append(f"  t={e['t_s']:.3f} s {e['kind']}: {e['text']}")
+            lines.append(f"  {schema.when(e)} {e['kind']}: {e['text']}")
     faults = [e for e in events if e["kind"] == "fault"]
     lines.append(f"faults: {len(faults)}")
     return "\n".join(lines)

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from rtctl.errors import ExitStatus
-from rtctl.telemetry import keyspace
+from rtctl.telemetry import keyspace, schema
 
 TTY_PERIOD_S = 0.5
 PIPE_PERIOD_S = 1.0
@@ -146,7 +146,7 @@ class Fleet:
         e = self._message(name, "event", sample, EVENT_FIELDS)
         if e is not None:
             with self._lock:  # a line, not a row: bounded as lines are
-                self._say(f"{name}: event t={e['t_s']:.3f} s {e['kind']}: {e['text']}")
+                self._say(f"{name}: event {schema.when(e)} {e['kind']}: {e['text']}")
 
     def _message(self, name: str, what: str, sample, fields: dict[str, Any]) -> dict | None:
         """The message, if it is one of rtctl's; else None, and a line (once per rig and

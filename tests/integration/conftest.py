@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import itertools
 import os
+import signal
+import subprocess
 
 import can
 import canopen
@@ -119,3 +121,17 @@ def rig_factory(channel, tmp_path, host_clock):
     yield make
     for rig in made:
         rig.close()
+
+
+@pytest.fixture
+def procs():
+    """Processes a test starts: SIGTERM (then SIGKILL) at its end, last started first."""
+    started: list[subprocess.Popen] = []
+    yield started
+    for p in reversed(started):
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()

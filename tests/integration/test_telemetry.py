@@ -166,4 +166,7 @@ def test_rtctl_watch_shows_a_live_run(rig_factory, tmp_path):
     assert watcher.returncode == 0, err
     assert "rig sim is up" in out, out
     assert re.search(r"^sim +RUNNING .*x_c .*x'Px", out, re.M), out
-    assert re.search(r"^sim: event t=.* mode ARMED -> RUNNING", out, re.M), out
+    # Events are dated in UTC, beside the loop's own clock.
+    utc = r"20\d\d-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3}Z"
+    assert re.search(rf"^sim: event at {utc} \(t=.* s\) mode: mode ARMED -> RUNNING", out,
+                     re.M), out

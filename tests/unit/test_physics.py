@@ -11,7 +11,8 @@ from scipy.linalg import expm
 
 from rtctl.config import PlantParams, PlatformMotion
 from rtctl.design.plant import force_per_torque, state_matrix
-from rtctl.sim.physics import ActuatorBand, CsvProfile, Physics, PlatformProfile, Sinusoid
+from rtctl.platform import CsvProfile, PlatformProfile, Sinusoid
+from rtctl.sim.physics import ActuatorBand, Physics
 
 
 @dataclasses.dataclass
