@@ -2,8 +2,10 @@
 
 Start-up by SDO (DESIGN.md §4): mode 10, SYNC period, heartbeats both ways, what the
 drive does when the master goes quiet (0x6007 = quick stop, 0x1400:05 RPDO deadline),
-the torque limit, and the PDO maps. The hot path is two struct calls: `TPDO.unpack_from`
-and `RPDO.pack_into`, on buffers allocated once. The power state machine is driven only by the
+the torque limit, and the PDO maps: ours where the drive lets them be written, else the
+drive's own as they are (`DrivePdos`), if they carry what the loop needs. The hot path is
+two struct calls: the TPDO's `unpack_from` and the RPDO's `pack_into`, on buffers
+allocated once. The power state machine is driven only by the
 target the supervisor asks for, through `controlword_toward`.
 """
 
@@ -34,6 +36,10 @@ RPDO_MAP = [0x60400010, 0x60710010]  # controlword u16, target torque i16
 TPDO_MAP = [0x60410010, 0x60640020, 0x60770010]  # statusword u16, position i32, torque i16
 TPDO = struct.Struct("<Hih")
 RPDO = struct.Struct("<Hh")
+# What the loop reads from TPDO1 and writes in RPDO1: object → (name, struct code).
+TPDO_NEEDS = {0x6041: ("statusword", "H"), 0x6064: ("position actual value", "i"),
+              0x6077: ("torque actual value", "h")}
+RPDO_NEEDS = {0x6040: ("controlword", "H"), 0x6071: ("target torque", "h")}
 
 CW_DISABLE_VOLTAGE, CW_QUICK_STOP, CW_SHUTDOWN = 0x0000, 0x0002, 0x0006
 CW_SWITCH_ON, CW_ENABLE, CW_FAULT_RESET = 0x0007, 0x000F, 0x0080
@@ -120,6 +126,75 @@ def controlword_toward(sw: int, target: int) -> int:
     return CW_ENABLE
 
 
+def _entry(e: int) -> tuple[int, int, int]:
+    """A mapping entry (0xIIIISSLL) as (index, subindex, bits)."""
+    return e >> 16, (e >> 8) & 0xFF, e & 0xFF
+
+
+def _named(needs: dict[int, tuple[str, str]], indices) -> str:
+    return ", ".join(f"0x{i:04X} {needs[i][0]}" for i in indices)
+
+
+@dataclass(frozen=True)
+class DrivePdos:
+    """TPDO1 and RPDO1 as the loop unpacks and packs them: one struct each, in the order
+    the drive maps the objects. `tpdo_fields`: where the statusword, the position and the
+    torque actual are in the TPDO's unpacked tuple (objects the loop does not read are pad
+    bytes); `rpdo_torque_first`: target torque before controlword in the RPDO."""
+
+    tpdo: struct.Struct
+    tpdo_fields: tuple[int, int, int]
+    rpdo: struct.Struct
+    rpdo_torque_first: bool
+    tpdo_map: tuple[int, ...]
+    rpdo_map: tuple[int, ...]
+
+    @classmethod
+    def of_maps(cls, tpdo_map: list[int], rpdo_map: list[int], where: str) -> DrivePdos:
+        """The layout of a drive's maps (mapping entries 0xIIIISSLL); DeviceError naming
+        what the loop needs and does not find, or what it could not fill."""
+        codes, read = [], []
+        for e in tpdo_map:
+            index, sub, bits = _entry(e)
+            if index in TPDO_NEEDS and sub == 0 and index not in read:
+                code = TPDO_NEEDS[index][1]
+                if bits != 8 * struct.calcsize(code):
+                    raise DeviceError(f"{where}: TPDO1 maps 0x{index:04X} as {bits} bits, not "
+                                      f"the {8 * struct.calcsize(code)} of its type")
+                codes.append(code)
+                read.append(index)
+            elif bits % 8:
+                raise DeviceError(f"{where}: TPDO1 maps 0x{index:04X}:{sub:02X} as {bits} bits: "
+                                  "the loop reads whole bytes")
+            else:
+                codes.append(f"{bits // 8}x")  # mapped, not read: skipped over
+        if missing := [i for i in TPDO_NEEDS if i not in read]:
+            raise DeviceError(f"{where}: TPDO1 (0x1A00, fixed by the drive) lacks "
+                              f"{_named(TPDO_NEEDS, missing)}: the loop reads "
+                              f"{_named(TPDO_NEEDS, TPDO_NEEDS)} from it at every SYNC")
+        rpdo = [_entry(e) for e in rpdo_map]
+        if sorted((i, s) for i, s, _ in rpdo) != [(0x6040, 0), (0x6071, 0)] or any(
+                b != 16 for _, _, b in rpdo):
+            shown = ", ".join(f"0x{i:04X}:{s:02X} ({b} bits)" for i, s, b in rpdo) or "nothing"
+            raise DeviceError(f"{where}: RPDO1 (0x1600, fixed by the drive) maps {shown}; the "
+                              f"loop writes exactly {_named(RPDO_NEEDS, RPDO_NEEDS)}, 16 bits "
+                              "each, and can fill nothing else")
+        torque_first = rpdo[0][0] == 0x6071
+        return cls(struct.Struct("<" + "".join(codes)),
+                   (read.index(0x6041), read.index(0x6064), read.index(0x6077)),
+                   struct.Struct("<hH" if torque_first else "<Hh"), torque_first,
+                   tuple(tpdo_map), tuple(rpdo_map))
+
+    def describe(self) -> str:
+        def shown(m: tuple[int, ...]) -> str:
+            return " ".join(f"0x{i:04X}" + (f":{s:02X}" if s else "") for i, s, _ in
+                            map(_entry, m))
+        return f"TPDO1 [{shown(self.tpdo_map)}], RPDO1 [{shown(self.rpdo_map)}]"
+
+
+PROJECT_PDOS = DrivePdos.of_maps(TPDO_MAP, RPDO_MAP, "the project's maps")
+
+
 @dataclass(frozen=True)
 class DriveSetup:
     """What the drive is configured with at start-up, in the units of the config keys
@@ -181,6 +256,7 @@ class Cia402Drive(Device):
                  sdo_timeout_s: float = SDO_TIMEOUT_S, eds: str = EDS) -> None:
         """eds: the drive's EDS/DCF, a path or a name in EDS_DIR (the simulated drive's)."""
         super().__init__(network, node_id, eds, "drive", sdo_timeout_s)
+        self.pdos = PROJECT_PDOS  # until `configure` has read the drive's
 
     def scaling(self) -> Scaling:
         """The drive's factor group, each object where its EDS has one."""
@@ -219,9 +295,32 @@ class Cia402Drive(Device):
         if abs(rated - rated_torque_Nm) > 1e-9:
             raise DeviceError(f"{self.where(0x6076)}: motor rated torque is {rated:g} N*m but "
                               f"[sensors] rated_torque_mNm says {rated_torque_Nm:g} N*m")
+        self.dcf = self.apply_dcf()
         self.ensure(0x6060, 0, MODE_CST)
         self.ensure(0x6007, 0, 3)  # abort connection: quick stop
         self.ensure(0x605A, 0, 2)  # quick stop, then SWITCH ON DISABLED
         self.apply(writes)
-        self.ensure_pdo(0x1400, 0x1600, rpdo1_id(self.id), RPDO_MAP)
-        self.ensure_pdo(0x1800, 0x1A00, tpdo1_id(self.id), TPDO_MAP)
+        self.pdos = self.use_pdos()
+
+    def use_pdos(self) -> DrivePdos:
+        """Ours (RPDO_MAP, TPDO_MAP) where the EDS lets the maps be written; else the
+        drive's own, read with python-canopen's PDO API and used as they are. Either way
+        both go out at every SYNC on their default COB-IDs."""
+        od = self.node.object_dictionary
+        if od[0x1600][1].writable and od[0x1A00][1].writable:
+            self.ensure_pdo(0x1400, 0x1600, rpdo1_id(self.id), RPDO_MAP)
+            self.ensure_pdo(0x1800, 0x1A00, tpdo1_id(self.id), TPDO_MAP)
+            return PROJECT_PDOS
+        maps = []
+        for pdo in (self.node.tpdo[1], self.node.rpdo[1]):
+            try:
+                pdo.read()
+            except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as exc:
+                raise DeviceError(f"{self.label} (node {self.id}): reading its fixed PDO maps: "
+                                  f"{exc}") from None
+            maps.append([(v.index << 16) | (v.subindex << 8) | v.length for v in pdo.map])
+        pdos = DrivePdos.of_maps(*maps, where=f"{self.label} (node {self.id})")
+        for comm, cob_id in ((0x1400, rpdo1_id(self.id)), (0x1800, tpdo1_id(self.id))):
+            self.ensure(comm, 2, 1)
+            self.ensure(comm, 1, cob_id)
+        return pdos

@@ -51,5 +51,6 @@ class Cia406Encoder(Device):
         self.check(writes)
         self.check_identity(setup.identity)
         self.expect(0x1000, 0, lambda v: v & 0xFFFF == 406, "a CiA 406 encoder (low word 406)")
+        self.dcf = self.apply_dcf()
         self.apply(writes)
         self.ensure_pdo(0x1800, 0x1A00, tpdo1_id(self.id), TPDO_MAP)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import canopen
-from canopen.objectdictionary import ODVariable
+from canopen.objectdictionary import ODArray, ODRecord, ODVariable
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
 from rtctl_drivers.errors import DriverError
@@ -143,6 +143,7 @@ class Device:
                               f"{EDS_DIR / eds}: {exc}") from None
         self.node.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
         network.add_node(self.node)
+        self.dcf: list[tuple[int, int, int]] = []  # what `apply_dcf` wrote
 
     def check(self, settings: list[Setting]) -> None:
         """Refuse the whole configuration before any SDO is written if one value cannot fit."""
@@ -233,6 +234,26 @@ class Device:
     def apply(self, settings: list[Setting]) -> None:
         for s in settings:
             self.ensure(s.index, s.sub, s.raw)
+
+    def dcf_values(self) -> list[tuple[int, int, int]]:
+        """(index, sub, value) of each ParameterValue its DCF gives a writable object (an
+        EDS gives none), PDO parameters aside: those are `ensure_pdo`'s or the drive's."""
+        out = []
+        for obj in self.node.object_dictionary.values():
+            if 0x1400 <= obj.index < 0x1C00:
+                continue
+            subs = obj.values() if isinstance(obj, ODRecord | ODArray) else [obj]
+            out += [(v.index, v.subindex, v.value) for v in subs
+                    if isinstance(v, ODVariable) and v.writable and v.value is not None]
+        return out
+
+    def apply_dcf(self) -> list[tuple[int, int, int]]:
+        """The DCF's ParameterValues written and read back, before rtctl's own settings
+        (which follow, and win where both set an object); what was written."""
+        values = self.dcf_values()
+        for index, sub, value in values:
+            self.ensure(index, sub, value)
+        return values
 
 
 @dataclass(frozen=True)

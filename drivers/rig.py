@@ -77,8 +77,13 @@ class CanRig:
     """
 
     def __init__(self, bus: can.BusABC, ids: RigIds, units: Units, max_lag: int,
-                 plant_now: Callable[[], float], bcm: bool = False) -> None:
+                 plant_now: Callable[[], float], bcm: bool = False,
+                 pdos: cia402.DrivePdos = cia402.PROJECT_PDOS) -> None:
         self.bus = bus
+        self.pdos = pdos  # the drive's PDO layout, as its configuration found it
+        self._tpdo_size, self._unpack_tpdo = pdos.tpdo.size, pdos.tpdo.unpack_from
+        self._pack_rpdo, self._torque_first = pdos.rpdo.pack_into, pdos.rpdo_torque_first
+        self._sw_at, self._pos_at, self._torque_at = pdos.tpdo_fields
         self.bcm = bcm
         self.units = units
         self.plant_now = plant_now
@@ -87,8 +92,8 @@ class CanRig:
         self._encoder_count = ReplyCount(self.syncs, max_lag)
         self._drive_cob, self._encoder_cob = tpdo1_id(ids.drive), tpdo1_id(ids.encoder)
         self._sync = can.Message(arbitration_id=SYNC_ID, data=b"", is_extended_id=False)
-        self._rpdo = can.Message(arbitration_id=rpdo1_id(ids.drive), data=bytearray(4),
-                                 is_extended_id=False)
+        self._rpdo = can.Message(arbitration_id=rpdo1_id(ids.drive),
+                                 data=bytearray(pdos.rpdo.size), is_extended_id=False)
         self._heartbeat = can.Message(arbitration_id=heartbeat_id(ids.master),
                                       data=heartbeat_data(STATE_OPERATIONAL),
                                       is_extended_id=False)
@@ -139,7 +144,7 @@ class CanRig:
             if msg is None:
                 break
             cob = msg.arbitration_id
-            if cob == self._drive_cob and len(msg.data) == cia402.TPDO.size:
+            if cob == self._drive_cob and len(msg.data) == self._tpdo_size:
                 j = self._drive_count.answers(msg.timestamp)
                 discarded += j == NONE or drive != NONE
                 if j != NONE:
@@ -166,7 +171,8 @@ class CanRig:
         r.drive_crossed = r.got_drive and drive < n
         r.encoder_crossed = r.got_encoder and encoder < n
         if r.got_drive:
-            sw, pos, torque = cia402.TPDO.unpack_from(drive_data)
+            tpdo = self._unpack_tpdo(drive_data)
+            sw, pos, torque = tpdo[self._sw_at], tpdo[self._pos_at], tpdo[self._torque_at]
             r.statusword, r.cart_t = sw, self.syncs.plant_time(drive)
             r.cart_due_t = self.syncs.due_time(drive)
             r.cart_m, r.torque_actual_Nm = self.units.cart_m(pos), self.units.torque_Nm(torque)
@@ -178,8 +184,11 @@ class CanRig:
     # -- write -----------------------------------------------------------------------------
     def write(self, controlword: int, torque_Nm: float, heartbeat: bool) -> None:
         """The drive's RPDO (applied at the next SYNC); the master's heartbeat if due."""
-        cia402.RPDO.pack_into(self._rpdo.data, 0, controlword,
-                              self.units.torque_per_mille(torque_Nm))
+        torque = self.units.torque_per_mille(torque_Nm)
+        if self._torque_first:
+            self._pack_rpdo(self._rpdo.data, 0, torque, controlword)
+        else:
+            self._pack_rpdo(self._rpdo.data, 0, controlword, torque)
         self.bus.send(self._rpdo)
         if heartbeat:
             self.bus.send(self._heartbeat)

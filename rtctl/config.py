@@ -467,6 +467,9 @@ class SimParams:
     cart_zero_offset_m: float = 0.0
     coulomb_friction_Nm: float = 0.0
     feed_constant_counts_per_rev: int = 0
+    # The drive the simulator plays, as its EDS/DCF (relative to this file): another make,
+    # its PDO maps fixed, say. "": the project's (drivers/eds/cia402_drive.eds).
+    drive_eds: str = ""
     # A plant other than [plant] says, for `rtctl identify` to find out: its masses, the
     # stick's half-length and the deadzone times these, and viscous friction at the cart.
     cart_mass_scale: float = 1.0
@@ -628,7 +631,7 @@ def load_config(path: str | Path | None = None) -> RigConfig:
     cfg = _build(RigConfig, data, str(path), defaulted)
     problems = check_config(cfg)
     cfg = dataclasses.replace(cfg, source=str(path.resolve()))
-    problems += [p for table in ("drive", "encoder") if (p := eds_problem(cfg, table))]
+    problems += [p for key in ("drive", "encoder", "sim") if (p := eds_problem(cfg, key))]
     problems += named_file_problems(cfg)
     if problems:
         raise ConfigError(f"{path}: " + "; ".join(problems))
@@ -717,16 +720,18 @@ def identity(dev: DeviceParams, table: str) -> Identity:
                     + ("" if dev.revision < 0 else ", revision"))
 
 
-def eds_problem(cfg: RigConfig, table: str) -> str:
-    """Why [table] eds cannot be read as an EDS/DCF, or "" (the project's needs no check)."""
-    dev: DeviceParams = getattr(cfg, table)
-    if not dev.eds:
+def eds_problem(cfg: RigConfig, key: str) -> str:
+    """Why `key`'s EDS/DCF ("drive", "encoder": [table] eds; "sim": [sim] drive_eds) cannot
+    be read, or "" (the project's own needs no check)."""
+    name = cfg.sim.drive_eds if key == "sim" else getattr(cfg, key).eds
+    if not name:
         return ""
-    path = device_eds(cfg, dev, "")
+    path = _beside_config(cfg, name)
+    shown = f"[sim] drive_eds = {name!r}" if key == "sim" else f"[{key}] eds = {name!r}"
     try:
         data = read_bounded(path, MAX_EDS_BYTES, "an EDS/DCF", ConfigError)
     except ConfigError as exc:
-        return f"[{table}] eds = {dev.eds!r}: cannot use {path} as an EDS/DCF: {exc}"
+        return f"{shown}: cannot use {path} as an EDS/DCF: {exc}"
     # Read from the bytes checked, not the path again; canopen takes the format from .name.
     # Only the ASCII structure is checked: a vendor's names in another encoding pass.
     text = io.StringIO(data.decode("utf-8", errors="replace"))
@@ -734,7 +739,7 @@ def eds_problem(cfg: RigConfig, table: str) -> str:
     try:
         canopen.import_od(text)
     except EDS_ERRORS as exc:
-        return f"[{table}] eds = {dev.eds!r}: cannot use {path} as an EDS/DCF: {exc}"
+        return f"{shown}: cannot use {path} as an EDS/DCF: {exc}"
     return ""
 
 
@@ -761,11 +766,19 @@ def named_file_problems(cfg: RigConfig) -> list[str]:
     return problems
 
 
+def _beside_config(cfg: RigConfig, name: str) -> str:
+    """A file a config names, relative to the config's directory."""
+    return str(Path(cfg.source).parent / name if cfg.source else Path(name))
+
+
 def device_eds(cfg: RigConfig, dev: DeviceParams, default: str) -> str:
     """The EDS/DCF a device is read with: the project's, or [..] eds from the config's dir."""
-    if not dev.eds:
-        return default
-    return str(Path(cfg.source).parent / dev.eds if cfg.source else Path(dev.eds))
+    return _beside_config(cfg, dev.eds) if dev.eds else default
+
+
+def sim_drive_eds(cfg: RigConfig) -> str:
+    """The EDS/DCF of the drive the simulator plays: [sim] drive_eds, else the project's."""
+    return _beside_config(cfg, cfg.sim.drive_eds) if cfg.sim.drive_eds else cia402.EDS
 
 
 def drive_setup(cfg: RigConfig) -> cia402.DriveSetup:

@@ -35,9 +35,9 @@ def layout() -> fl.Layout:
         plot("stick angle theta (rad)", ("/state.theta_rad", "theta (rad)"), y_label="rad"),
         plot("torque (N*m)", ("/command.torque_cmd_Nm", "commanded"),
              ("/command.torque_actual_Nm", "actual (0x6077)"), y_label="N*m"),
+        # tau_inv from /status (10 Hz) draws a line; /gains has one message per swap.
         plot("x'Px: the certified set is 1, the ultimate bound tau_inv",
-             ("/state.xPx", "x'Px (estimate)"), ("/gains.tau_inv", "tau_inv"),
-             y_min=0.0, y_max=1.0),
+             ("/state.xPx", "x'Px (estimate)"), ("/status.tau_inv", "tau_inv"), y_min=0.0),
         plot("loop wake error (us)", ("/timing.wake_error_us", "wake error (us)"),
              y_label="us"),
     ])

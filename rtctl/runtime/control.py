@@ -349,16 +349,19 @@ class ControlServer:
             sel.register(sock, selectors.EVENT_READ)
             if why:
                 conn.refused = True
-                refused.append(conn.peer)
-                self._reply(sel, conn, {"ok": False, "error": why})
-        # One line per wake-up, not per connection: a flood must not log a flood.
+                refused.append((conn, why))
+        # One line per wake-up, not per connection: a flood must not log a flood. Logged
+        # before the refusals are answered, so a refused client's answer means it is logged.
         if evicted:
             log.warning("event=control_evict evicted=%d connections=%d", evicted,
                         len(self._conns))
         if refused:
+            last = refused[-1][0].peer
             log.warning("event=control_refused refused=%d uid=%d pid=%d: not in group %s",
-                        len(refused), refused[-1].uid, refused[-1].pid,
-                        group_name(self.admission.gid))
+                        len(refused), last.uid, last.pid, group_name(self.admission.gid))
+        for conn, why in refused:
+            if conn.sock.fileno() != -1:  # not closed since by a flood of later refusals
+                self._reply(sel, conn, {"ok": False, "error": why})
 
     def _read(self, sel: selectors.BaseSelector, conn: _Conn, now: float) -> None:
         try:

@@ -68,6 +68,7 @@ from rtctl.runtime.supervisor import (
 from rtctl.runtime.update import ActiveGains, Update
 from rtctl.telemetry.process import TelemetryProcess
 from rtctl.telemetry.ring import Ring, RingWriter
+from rtctl_drivers import cia402
 from rtctl_drivers.bus import open_bus
 from rtctl_drivers.canopen_ids import SYNC_ID
 from rtctl_drivers.device import DeviceWatch
@@ -149,6 +150,12 @@ class Daemon:
             log.info("%s", line)
         self.devices = devices = Devices(self.cfg, lockstep=self.lockstep)
         rig = devices.rig(self._units(devices), max_lag=limits.stale_cycles)
+        log.info("drive PDOs: %s %s", "ours," if rig.pdos is cia402.PROJECT_PDOS else
+                 "the drive's own (its maps are fixed), used as they are:", rig.pdos.describe())
+        for dev in (devices.drive, devices.encoder):
+            if dev.dcf:
+                log.info("%s: its DCF's ParameterValues written: %s", dev.label, ", ".join(
+                    f"0x{i:04X}:{sub:02X} = {v}" for i, sub, v in dev.dcf))
         b, c = self.cfg.bus, self.cfg.control
         period, slowdown = 1.0 / self.rate, self.cfg.loop.slowdown
         update = Update(

@@ -90,7 +90,7 @@ class Devices:
                       units or driver_units(self.cfg.sensors, self.cfg.plant),
                       max_lag=max_lag or self.cfg.supervisor.stale_cycles,
                       plant_now=lambda: time.monotonic() / slowdown,
-                      bcm=self.cfg.loop.sync_source == "bcm")
+                      bcm=self.cfg.loop.sync_source == "bcm", pdos=self.drive.pdos)
 
     def start(self) -> None:
         """NMT start: both devices OPERATIONAL, their PDOs on."""

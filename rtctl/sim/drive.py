@@ -17,6 +17,7 @@ import canopen
 from canopen.sdo import SdoAbortedError
 
 from rtctl.sim.node import EMCY_LIMIT_SWITCH, EMCY_RPDO_TIMEOUT, EMCY_SYNC_LOST, SimNode
+from rtctl_drivers import cia402
 from rtctl_drivers.canopen_ids import STATE_OPERATIONAL, rpdo1_id
 from rtctl_drivers.cia402 import MODE_CST, STATUS_BITS, PowerState, command_of
 
@@ -31,8 +32,10 @@ ERR_REG_GENERIC, ERR_REG_CURRENT, ERR_REG_COMMUNICATION = 0x01, 0x02, 0x10
 
 class SimDrive(SimNode):
     def __init__(self, network: canopen.Network, node_id: int, master_id: int,
-                 clock: Callable[[], float], position_counts: Callable[[], int]) -> None:
-        super().__init__(network, node_id, "cia402_drive.eds", master_id, clock, "drive")
+                 clock: Callable[[], float], position_counts: Callable[[], int],
+                 eds: str = cia402.EDS) -> None:
+        """eds: the drive the config describes ([drive] eds), its maps fixed or not."""
+        super().__init__(network, node_id, eds, master_id, clock, "drive")
         self.position_counts = position_counts
         self.derated_Nm = math.inf  # the drive's own limit below 0x6072 (the `derate` fault)
         self.inputs = 0  # 0x60FD: bit 0 the negative limit switch, bit 1 the positive

@@ -29,7 +29,7 @@ import can
 import canopen
 import numpy as np
 
-from rtctl.config import PlantParams, RigConfig
+from rtctl.config import PlantParams, RigConfig, sim_drive_eds
 from rtctl.design.plant import force_per_torque
 from rtctl.lockstep import LockstepSchedule
 from rtctl.platform import platform_profile
@@ -174,7 +174,7 @@ class Simulator:
         self.handle_frame = canopen_handler(self.network, "simulator")  # for handle_in_sender
         b = cfg.bus
         self.drive = SimDrive(self.network, b.drive_node_id, b.master_node_id, self.now,
-                              self._cart_counts)
+                              self._cart_counts, sim_drive_eds(cfg))
         self.encoder = SimEncoder(self.network, b.encoder_node_id, b.master_node_id, self.now,
                                   self._stick_counts)
         self._configure_devices()

@@ -84,6 +84,7 @@ class Telemetry:
         self._last: dict[str, Any] | None = None
         self._lost_reported = 0
         self._gains_version = -1
+        self._tau_inv = 0.0  # the running gains', for /status (a line to plot x'Px against)
         # What the queryables answer: None until there is something (a reply_err then).
         self._replies: dict[str, bytes | None] = {
             "status": None, "gains": None, "config": schema.encode(self._standing["rtctl.config"])}
@@ -192,6 +193,7 @@ class Telemetry:
         path = next(iter(sorted(self.gains_dir.glob(f"{version:04d}-*.json"))), None)
         text = path.read_text() if path else ""
         msg = schema.gains(r["t_s"], r["utc_s"], version, text)  # the store's own file
+        self._tau_inv = float(msg["tau_inv"])
         self._replies["gains"] = text.encode() if text else None
         self._safe_record("/gains", r["t_s"], msg)
         gains_meta = {"version": str(version), "id": msg["id"], "file": text}
@@ -311,7 +313,8 @@ class Telemetry:
                "wake_error_p50_us": float(np.percentile(wake, 50)),
                "wake_error_p99_us": float(np.percentile(wake, 99)),
                "x_c_m": float(r["x_c_m"]), "theta_rad": float(r["theta_rad"]),
-               "torque_cmd_Nm": float(r["torque_cmd_Nm"]), "xPx": float(r["xPx"])}
+               "torque_cmd_Nm": float(r["torque_cmd_Nm"]), "xPx": float(r["xPx"]),
+               "tau_inv": self._tau_inv}
         self._replies["status"] = schema.encode(msg)
         if "status" in self._pubs:
             self._pubs["status"].put(self._replies["status"])

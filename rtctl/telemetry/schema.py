@@ -105,7 +105,9 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "wake_error_p99_us": number("99th percentile wake-up error, us"),
         "x_c_m": number("cart position estimate, m"),
         "theta_rad": number("stick angle estimate, rad"),
-        "torque_cmd_Nm": number("torque sent, N*m"), "xPx": number("x'Px of the estimate")}),
+        "torque_cmd_Nm": number("torque sent, N*m"), "xPx": number("x'Px of the estimate"),
+        "tau_inv": number("the running gains' ultimate bound (x'Px <= tau_inv in steady "
+                          "state); 0 before their file is read")}),
     "rtctl.Gains": _object("rtctl.Gains", "the running gain file, at each swap", {
         "version": integer("the gain store's version"), "id": string("name@sha256 (12 hex digits)"),
         "K": {"type": "array", "description": "the 1x4 gain, N*m per (m, m/s, rad, rad/s)"},

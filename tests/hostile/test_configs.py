@@ -236,11 +236,13 @@ def test_a_rig_name_that_is_not_one_zenoh_key_chunk_is_refused(tmp_path, name):
     assert "[rig] name must be 1 to 64 letters, digits, '-' or '_'" in text and repr(name) in text
 
 
-def test_an_eds_that_is_missing_or_not_an_eds_is_refused_when_the_config_loads(tmp_path):
+@pytest.mark.parametrize(("table", "key"), [("drive", "eds"), ("sim", "drive_eds")])
+def test_an_eds_that_is_missing_or_not_an_eds_is_refused_when_the_config_loads(tmp_path, table,
+                                                                               key):
     (tmp_path / "notes.eds").write_text("this is not an EDS\n")
     for eds, words in (("none.eds", "No such file"), ("notes.eds", "notes.eds as an EDS/DCF")):
-        text = refused(write(tmp_path, drive={"eds": eds}))
-        assert f"[drive] eds = {eds!r}: cannot use {tmp_path}/{eds} as an EDS/DCF" in text
+        text = refused(write(tmp_path, **{table: {key: eds}}))
+        assert f"[{table}] {key} = {eds!r}: cannot use {tmp_path}/{eds} as an EDS/DCF" in text
         assert words in text, text
 
 
