@@ -11,6 +11,7 @@ from __future__ import annotations
 NMT_ID = 0x000  # NMT commands: [command specifier, node id (0: all nodes)]
 SYNC_ID = 0x080  # SYNC: no data
 COB_ID_MASK = 0x7FF  # an 11-bit (standard) identifier
+PDO_INVALID = 0x80000000  # bit 31 of a PDO's COB-ID (sub 1): the PDO is off
 
 
 def emcy_id(node_id: int) -> int:

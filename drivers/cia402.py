@@ -18,6 +18,7 @@ from fractions import Fraction
 
 import canopen
 
+from rtctl_drivers import objects
 from rtctl_drivers.canopen_ids import rpdo1_id, tpdo1_id
 from rtctl_drivers.device import (
     SDO_TIMEOUT_S,
@@ -37,13 +38,16 @@ TPDO_MAP = [0x60410010, 0x60640020, 0x60770010]  # statusword u16, position i32,
 TPDO = struct.Struct("<Hih")
 RPDO = struct.Struct("<Hh")
 # What the loop reads from TPDO1 and writes in RPDO1: object → (name, struct code).
-TPDO_NEEDS = {0x6041: ("statusword", "H"), 0x6064: ("position actual value", "i"),
-              0x6077: ("torque actual value", "h")}
-RPDO_NEEDS = {0x6040: ("controlword", "H"), 0x6071: ("target torque", "h")}
+TPDO_NEEDS = {objects.STATUSWORD: ("statusword", "H"),
+              objects.POSITION_ACTUAL: ("position actual value", "i"),
+              objects.TORQUE_ACTUAL: ("torque actual value", "h")}
+RPDO_NEEDS = {objects.CONTROLWORD: ("controlword", "H"),
+              objects.TARGET_TORQUE: ("target torque", "h")}
 
 CW_DISABLE_VOLTAGE, CW_QUICK_STOP, CW_SHUTDOWN = 0x0000, 0x0002, 0x0006
 CW_SWITCH_ON, CW_ENABLE, CW_FAULT_RESET = 0x0007, 0x000F, 0x0080
 SW_FAULT = 0x0008
+SW_REMOTE, SW_INTERNAL_LIMIT, SW_TARGET_FOLLOWED = 0x0200, 0x0800, 0x1000  # bits 9, 11, 12
 
 # Targets the supervisor can ask for. DISABLED is READY TO SWITCH ON: power stage off.
 DISABLED, ENABLED, QUICK_STOP, DISABLE_NOW, FAULT_RESET = range(5)
@@ -173,15 +177,16 @@ class DrivePdos:
                               f"{_named(TPDO_NEEDS, missing)}: the loop reads "
                               f"{_named(TPDO_NEEDS, TPDO_NEEDS)} from it at every SYNC")
         rpdo = [_entry(e) for e in rpdo_map]
-        if sorted((i, s) for i, s, _ in rpdo) != [(0x6040, 0), (0x6071, 0)] or any(
-                b != 16 for _, _, b in rpdo):
+        wanted = [(objects.CONTROLWORD, 0), (objects.TARGET_TORQUE, 0)]
+        if sorted((i, s) for i, s, _ in rpdo) != wanted or any(b != 16 for _, _, b in rpdo):
             shown = ", ".join(f"0x{i:04X}:{s:02X} ({b} bits)" for i, s, b in rpdo) or "nothing"
             raise DeviceError(f"{where}: RPDO1 (0x1600, fixed by the drive) maps {shown}; the "
                               f"loop writes exactly {_named(RPDO_NEEDS, RPDO_NEEDS)}, 16 bits "
                               "each, and can fill nothing else")
-        torque_first = rpdo[0][0] == 0x6071
+        torque_first = rpdo[0][0] == objects.TARGET_TORQUE
         return cls(struct.Struct("<" + "".join(codes)),
-                   (read.index(0x6041), read.index(0x6064), read.index(0x6077)),
+                   (read.index(objects.STATUSWORD), read.index(objects.POSITION_ACTUAL),
+                    read.index(objects.TORQUE_ACTUAL)),
                    struct.Struct("<hH" if torque_first else "<Hh"), torque_first,
                    tuple(tpdo_map), tuple(rpdo_map))
 
@@ -212,20 +217,22 @@ def settings(setup: DriveSetup) -> list[Setting]:
     """The drive's start-up SDO writes that come from the config, in the order written."""
     s, rated_mNm = setup, setup.rated_torque_mNm
     return [
-        Setting(0x1006, 0, 1e6 / s.rate_hz, f"[control] rate_hz = {s.rate_hz:g} Hz"),
-        Setting(0x1400, 5, s.rpdo_timeout_ms,
+        Setting(objects.SYNC_PERIOD, 0, 1e6 / s.rate_hz, f"[control] rate_hz = {s.rate_hz:g} Hz"),
+        Setting(objects.RPDO1_COMMUNICATION, 5, s.rpdo_timeout_ms,
                 f"[bus] rpdo_timeout_ms = {s.rpdo_timeout_ms} ms"),
         # 0x6072 is per mille of the rated torque 0x6076.
-        Setting(0x6072, 0, s.torque_limit_Nm / rated_mNm * 1e6,
+        Setting(objects.MAX_TORQUE, 0, s.torque_limit_Nm / rated_mNm * 1e6,
                 f"[control] torque_limit_Nm = {s.torque_limit_Nm:g} N*m (per mille of "
                 f"[sensors] rated_torque_mNm = {rated_mNm} mN*m)"),
         *heartbeat_settings(s.heartbeats, watches_master=True),
     ]
 
 
-SCALING_OBJECTS = ((0x608F, "position encoder resolution", "increments per motor revolution"),
-                   (0x6091, "gear ratio", "motor revolutions per shaft revolution"),
-                   (0x6092, "feed constant", "position units per shaft revolution"))
+SCALING_OBJECTS = (
+    (objects.POSITION_ENCODER_RESOLUTION, "position encoder resolution",
+     "increments per motor revolution"),
+    (objects.GEAR_RATIO, "gear ratio", "motor revolutions per shaft revolution"),
+    (objects.FEED_CONSTANT, "feed constant", "position units per shaft revolution"))
 
 
 @dataclass(frozen=True)
@@ -262,7 +269,7 @@ class Cia402Drive(Device):
         """The drive's factor group, each object where its EDS has one."""
         od = self.node.object_dictionary
         return Scaling(*(Fraction(self.read(i, 1), self.read(i, 2) or 1) if i in od else None
-                         for i in (0x608F, 0x6091, 0x6092)))
+                         for i, _, _ in SCALING_OBJECTS))
 
     def check_scaling(self, counts_per_rev: int) -> Scaling:
         """The loop reads 0x6064 as encoder increments, counts_per_rev of them per turn of
@@ -287,18 +294,19 @@ class Cia402Drive(Device):
         writes = settings(setup)
         self.check(writes)
         self.check_identity(setup.identity)
-        self.expect(0x1000, 0, lambda v: v & 0xFFFF == 402, "a CiA 402 drive (low word 402)")
-        self.expect(0x6502, 0, lambda v: bool(v & (1 << (MODE_CST - 1))),
+        self.expect(objects.DEVICE_TYPE, 0, lambda v: v & 0xFFFF == 402,
+                    "a CiA 402 drive (low word 402)")
+        self.expect(objects.SUPPORTED_DRIVE_MODES, 0, lambda v: bool(v & (1 << (MODE_CST - 1))),
                     "bit 9 set: cyclic synchronous torque supported")
         rated_torque_Nm = setup.rated_torque_mNm / 1000.0
-        rated = self.read(0x6076) / 1000.0
+        rated = self.read(objects.RATED_TORQUE) / 1000.0
         if abs(rated - rated_torque_Nm) > 1e-9:
             raise DeviceError(f"{self.where(0x6076)}: motor rated torque is {rated:g} N*m but "
                               f"[sensors] rated_torque_mNm says {rated_torque_Nm:g} N*m")
         self.dcf = self.apply_dcf()
-        self.ensure(0x6060, 0, MODE_CST)
-        self.ensure(0x6007, 0, 3)  # abort connection: quick stop
-        self.ensure(0x605A, 0, 2)  # quick stop, then SWITCH ON DISABLED
+        self.ensure(objects.MODES_OF_OPERATION, 0, MODE_CST)
+        self.ensure(objects.ABORT_CONNECTION, 0, 3)  # abort connection: quick stop
+        self.ensure(objects.QUICK_STOP_OPTION, 0, 2)  # quick stop, then SWITCH ON DISABLED
         self.apply(writes)
         self.pdos = self.use_pdos()
 
@@ -307,9 +315,11 @@ class Cia402Drive(Device):
         drive's own, read with python-canopen's PDO API and used as they are. Either way
         both go out at every SYNC on their default COB-IDs."""
         od = self.node.object_dictionary
-        if od[0x1600][1].writable and od[0x1A00][1].writable:
-            self.ensure_pdo(0x1400, 0x1600, rpdo1_id(self.id), RPDO_MAP)
-            self.ensure_pdo(0x1800, 0x1A00, tpdo1_id(self.id), TPDO_MAP)
+        rpdo, tpdo = ((objects.RPDO1_COMMUNICATION, objects.RPDO1_MAPPING, rpdo1_id(self.id)),
+                      (objects.TPDO1_COMMUNICATION, objects.TPDO1_MAPPING, tpdo1_id(self.id)))
+        if od[objects.RPDO1_MAPPING][1].writable and od[objects.TPDO1_MAPPING][1].writable:
+            self.ensure_pdo(*rpdo, RPDO_MAP)
+            self.ensure_pdo(*tpdo, TPDO_MAP)
             return PROJECT_PDOS
         maps = []
         for pdo in (self.node.tpdo[1], self.node.rpdo[1]):
@@ -320,7 +330,7 @@ class Cia402Drive(Device):
                                   f"{exc}") from None
             maps.append([(v.index << 16) | (v.subindex << 8) | v.length for v in pdo.map])
         pdos = DrivePdos.of_maps(*maps, where=f"{self.label} (node {self.id})")
-        for comm, cob_id in ((0x1400, rpdo1_id(self.id)), (0x1800, tpdo1_id(self.id))):
+        for comm, _, cob_id in (rpdo, tpdo):
             self.ensure(comm, 2, 1)
             self.ensure(comm, 1, cob_id)
         return pdos

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import canopen
 
+from rtctl_drivers import objects
 from rtctl_drivers.canopen_ids import tpdo1_id
 from rtctl_drivers.device import (
     SDO_TIMEOUT_S,
@@ -36,7 +37,8 @@ class EncoderSetup:
 def settings(setup: EncoderSetup) -> list[Setting]:
     """The encoder's start-up SDO writes that come from the config, in the order written."""
     cpr = setup.stick_counts_per_rev
-    return [Setting(0x6001, 0, cpr, f"[sensors] stick_counts_per_rev = {cpr} counts/rev"),
+    return [Setting(objects.MEASURING_UNITS_PER_REVOLUTION, 0, cpr,
+                    f"[sensors] stick_counts_per_rev = {cpr} counts/rev"),
             *heartbeat_settings(setup.heartbeats, watches_master=False)]
 
 
@@ -50,7 +52,9 @@ class Cia406Encoder(Device):
         writes = settings(setup)
         self.check(writes)
         self.check_identity(setup.identity)
-        self.expect(0x1000, 0, lambda v: v & 0xFFFF == 406, "a CiA 406 encoder (low word 406)")
+        self.expect(objects.DEVICE_TYPE, 0, lambda v: v & 0xFFFF == 406,
+                    "a CiA 406 encoder (low word 406)")
         self.dcf = self.apply_dcf()
         self.apply(writes)
-        self.ensure_pdo(0x1800, 0x1A00, tpdo1_id(self.id), TPDO_MAP)
+        self.ensure_pdo(objects.TPDO1_COMMUNICATION, objects.TPDO1_MAPPING, tpdo1_id(self.id),
+                        TPDO_MAP)

@@ -14,6 +14,8 @@ import canopen
 from canopen.objectdictionary import ODArray, ODRecord, ODVariable
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
+from rtctl_drivers import objects
+from rtctl_drivers.canopen_ids import PDO_INVALID
 from rtctl_drivers.errors import DriverError
 
 EDS_DIR = Path(__file__).resolve().parent / "eds"
@@ -198,12 +200,12 @@ class Device:
     def identity(self) -> list[int]:
         """0x1018 as the device reports it: vendor id, product code, revision and, where its
         EDS has one, serial number."""
-        subs = 4 if 4 in self.node.object_dictionary[0x1018] else 3
-        return [self.read(0x1018, sub) for sub in range(1, subs + 1)]
+        subs = 4 if 4 in self.node.object_dictionary[objects.IDENTITY] else 3
+        return [self.read(objects.IDENTITY, sub) for sub in range(1, subs + 1)]
 
     def check_identity(self, expected: Identity) -> None:
         """Refuse a device that is not the one the config (and its EDS) describe."""
-        got = [self.read(0x1018, sub) for sub in range(1, 1 + len(expected.values()))]
+        got = [self.read(objects.IDENTITY, sub) for sub in range(1, 1 + len(expected.values()))]
         if got != expected.values():
             raise DeviceError(f"{self.where(0x1018)} identity: the device says "
                               f"{identity_text(got)}; {expected.key} expect "
@@ -223,7 +225,7 @@ class Device:
                 and self.read(mapping, 0) == len(entries)
                 and [self.read(mapping, i) for i in range(1, len(entries) + 1)] == entries):
             return
-        self.write(comm, 1, cob_id | 0x80000000)
+        self.write(comm, 1, cob_id | PDO_INVALID)
         self.write(mapping, 0, 0)
         for i, entry in enumerate(entries, start=1):
             self.write(mapping, i, entry)
@@ -240,7 +242,7 @@ class Device:
         EDS gives none), PDO parameters aside: those are `ensure_pdo`'s or the drive's."""
         out = []
         for obj in self.node.object_dictionary.values():
-            if 0x1400 <= obj.index < 0x1C00:
+            if obj.index in objects.PDO_PARAMETERS:
                 continue
             subs = obj.values() if isinstance(obj, ODRecord | ODArray) else [obj]
             out += [(v.index, v.subindex, v.value) for v in subs
@@ -269,9 +271,10 @@ class Heartbeats:
 
 def heartbeat_settings(hb: Heartbeats, watches_master: bool) -> list[Setting]:
     """0x1017 (this device's heartbeat) and, if it watches the master's, 0x1016:01."""
-    out = [Setting(0x1017, 0, hb.heartbeat_ms, f"[bus] heartbeat_ms = {hb.heartbeat_ms} ms")]
+    out = [Setting(objects.PRODUCER_HEARTBEAT, 0, hb.heartbeat_ms,
+                   f"[bus] heartbeat_ms = {hb.heartbeat_ms} ms")]
     if watches_master:
-        out.append(Setting(0x1016, 1, hb.heartbeat_timeout_ms,
+        out.append(Setting(objects.CONSUMER_HEARTBEAT, 1, hb.heartbeat_timeout_ms,
                            f"[bus] heartbeat_timeout_ms = {hb.heartbeat_timeout_ms} ms",
                            bits=16, above=hb.master_node_id << 16))
     return out

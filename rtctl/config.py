@@ -1,3 +1,4 @@
+# Over 450 lines: the one module of the format; bounds on the fields would shrink it (issue 29).
 """TOML configuration → frozen dataclasses.
 
 This is the one module that knows the config file format. Every key carries its unit in
@@ -23,7 +24,7 @@ import canopen
 
 from rtctl.errors import RtctlError
 from rtctl.files import open_regular, read_bounded
-from rtctl_drivers import cia402, cia406
+from rtctl_drivers import cia402, cia406, objects
 from rtctl_drivers.bus import bits_per_cycle
 from rtctl_drivers.device import EDS_ERRORS, Heartbeats, Identity, out_of_range, value_range
 from rtctl_drivers.units import Units
@@ -695,7 +696,7 @@ def check_config(cfg: RigConfig) -> list[str]:
                         "1000000 bit/s")
     # 0x6072 holds the limit, but torque is commanded through 0x6071: both must reach it.
     per_mille = c.torque_limit_Nm / cfg.sensors.rated_torque_mNm * 1e6
-    kind, _, hi = value_range(cia402.EDS, 0x6071)
+    kind, _, hi = value_range(cia402.EDS, objects.TARGET_TORQUE)
     if per_mille > hi:
         problems.append(f"[control] torque_limit_Nm = {c.torque_limit_Nm:g} N*m is "
                         f"{per_mille:.6g} per mille of [sensors] rated_torque_mNm = "

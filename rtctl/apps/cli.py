@@ -1,528 +1,36 @@
-"""`rtctl …` sub-commands: parse the arguments, call the library, print the result.
-
-Each command imports what it needs when it runs: `rtctl status` or `rtctl arm` on a
-small lab PC (or in the HIL suite's slow VM) should not wait for numpy and scipy.
+"""`rtctl …`: the parser of every sub-command and the entry point. What each one does is
+its handler's (`rtctl/apps/handlers.py`); argument types and the options commands share
+are `rtctl/apps/py`'s. An error a user can fix is one line and its exit status;
+anything else is a bug, with its traceback and status 70.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
-import math
-import shlex
 import signal
 import sys
 import traceback
 from pathlib import Path
 
 from rtctl import __version__
-from rtctl.config import DEFAULT_CONFIG, EstimatorKind, load_config
+from rtctl.apps import handlers
+from rtctl.apps.arguments import (
+    add_config,
+    add_estimator,
+    add_socket,
+    add_zenoh_client,
+    install_timeout,
+    port,
+    positive,
+    positive_int,
+    timing_fault,
+    weights,
+)
 from rtctl.errors import USER_ERRORS, ExitStatus, describe_exit_statuses, exit_status_of
-from rtctl.runtime import control
 from rtctl.runtime.commands import CommandName
 from rtctl.sim.faults import Fault
 from rtctl.telemetry.keyspace import ROUTER_ENDPOINT
 from rtctl.telemetry.watch import FORGET_AFTER_S, MAX_RIGS
-
-
-def _weights(text: str) -> list[float]:
-    try:
-        weights = [float(x) for x in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected two comma-separated numbers w_tau_inv,w_Y, got {text!r}") from None
-    if len(weights) != 2 or not all(math.isfinite(w) and w >= 0 for w in weights):
-        raise argparse.ArgumentTypeError(
-            f"expected two finite numbers >= 0, w_tau_inv,w_Y, got {text!r}")
-    return weights
-
-
-def _positive(unit: str, zero_ok: bool = False):
-    """An argparse type: a finite number > 0 (>= 0 if zero_ok), in `unit` (negatives, nan and
-    inf refused)."""
-    least = ">= 0" if zero_ok else "> 0"
-
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number in {unit}, got {text!r}") from None
-        if not (math.isfinite(value) and (value > 0 or (zero_ok and value == 0))):
-            raise argparse.ArgumentTypeError(f"must be a finite number {least} {unit}, got "
-                                             f"{text!r}")
-        return value
-    return parse
-
-
-def _positive_int(unit: str, top: int = 100_000):
-    """An argparse type: a whole number 1..top of `unit`."""
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a whole number of {unit}, got "
-                                             f"{text!r}") from None
-        if not 1 <= value <= top:
-            raise argparse.ArgumentTypeError(f"must be 1..{top} {unit}, got {text!r}")
-        return value
-    return parse
-
-
-def _port(text: str) -> int:
-    """An argparse type: a TCP port, 0 (any free one) to 65535."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a TCP port number, got {text!r}") from None
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"a TCP port is 0..65535, got {text!r}")
-    return value
-
-
-def _timing_fault(kind: str):
-    """`AT_S:N` for the demo's --master-stall (N periods) or --late-cycle (N: a fraction)."""
-    form = ("AT_S:PERIODS (plant s, then whole SYNC periods >= 1)" if kind == "stall"
-            else "AT_S:FRACTION (plant s, then a fraction of a period in (0, 1))")
-
-    def parse(text: str):
-        from rtctl.lockstep import LateCycle, MasterStall
-
-        at, _, n = text.partition(":")
-        try:
-            at_s, value = float(at), (int(n) if kind == "stall" else float(n))
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected {form}, got {text!r}") from None
-        if not math.isfinite(at_s) or at_s < 0:
-            raise argparse.ArgumentTypeError(f"AT_S must be a plant time >= 0 s, got {at!r}")
-        try:
-            return MasterStall(at_s, value) if kind == "stall" else LateCycle(at_s, value)
-        except ValueError as exc:
-            raise argparse.ArgumentTypeError(f"{exc} (in {text!r})") from None
-    return parse
-
-
-def _install_timeout(text: str) -> float:
-    """--timeout-s: > 0 and no further ahead than the daemon takes a deadline."""
-    from rtctl.runtime.control import MAX_DEADLINE_S
-
-    value = _positive("s")(text)
-    if value > MAX_DEADLINE_S:
-        raise argparse.ArgumentTypeError(f"at most {MAX_DEADLINE_S:g} s (the daemon refuses a "
-                                         f"deadline further ahead), got {text!r}")
-    return value
-
-
-def _add_socket(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--socket", type=Path, default=None, metavar="PATH",
-                   help="the daemon's control socket (default: [paths] control_socket)")
-
-
-def _add_estimator(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--estimator", default="observer", choices=[str(k) for k in EstimatorKind],
-                   help="the estimator stored with K and certified with it: observer (a "
-                        "steady-state Kalman filter at the config's rate, from [estimator]'s "
-                        "noise; the default), filtered ([estimator] cutoff_hz) or "
-                        "finite_difference (the paper's)")
-
-
-def _add_zenoh_client(p: argparse.ArgumentParser) -> None:
-    """How a command reaches the rigs' Zenoh router, and for how long it stays."""
-    p.add_argument("--connect", default=ROUTER_ENDPOINT, metavar="tcp/HOST:PORT",
-                   help=f"the Zenoh router (default {ROUTER_ENDPOINT}: `rtctl router` here)")
-    p.add_argument("--seconds", type=_positive("s"), metavar="S", help="stop after S seconds")
-    p.add_argument("--user", metavar="NAME",
-                   help="log in to a router started with --credentials as this user")
-    p.add_argument("--password-file", type=Path, metavar="FILE",
-                   help="with --user: the file whose first line is its password")
-    p.add_argument("--tls-root-ca", type=Path, metavar="PEM",
-                   help="for --connect tls/HOST:PORT: the certificate that signed the "
-                        "router's")
-
-
-def _add_config(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", type=Path, default=None, metavar="F",
-                   help=f"rig config TOML (default: {DEFAULT_CONFIG})")
-
-
-def cmd_gains_synth(args: argparse.Namespace) -> int:
-    from rtctl.design import gains
-    from rtctl.design.plant import rig_polytope
-    from rtctl.design.workflow import (
-        checks_record,
-        describe_polytope,
-        design_estimator,
-        design_record,
-        encoder_counts,
-        format_judgement,
-        judge,
-        load_synth,
-    )
-
-    cfg = load_config(args.config)
-    model = rig_polytope(cfg)
-    synth = load_synth()
-    weights = args.weights or [cfg.design.weight_tau_inv, cfg.design.weight_Y]
-    opts = synth.SynthOptions(
-        gamma0=args.gamma0 if args.gamma0 is not None else cfg.design.gamma0,
-        weight_tau_inv=weights[0], weight_Y=weights[1], track=not args.no_track,
-        torque_limit_Nm=args.torque_limit, margin=cfg.design.lmi_margin, solver=args.solver,
-    )
-    print(describe_polytope(cfg, model))
-    if args.free_disturbance:
-        d = synth.synthesize_free_disturbance(model, opts)
-        w = ", ".join(f"[{lo:.4g}, {hi:.4g}]" for lo, hi in zip(d.w_lower, d.w_upper, strict=True))
-        print(f"problem (15): certified disturbance bounds per channel {w} "
-              f"(design bounds {model.w_upper.tolist()})")
-    else:
-        d = synth.synthesize(model, opts)
-    print(f"problem {d.problem}: {d.solver} {d.status}, objective {d.objective:.4f}, "
-          f"synthesis time {d.wall_s:.3f} s (canonicalization + solve; solver {d.solve_s:.3f} s)")
-    print("K = [" + " ".join(f"{k:.4f}" for k in d.K.ravel()) + "]"
-          f"  tau_inv = {d.cert.tau_inv:.4f}  eps = {d.cert.eps:.4g}")
-    gain = gains.GainFile(
-        K=d.K, cert=d.cert, name=args.name,
-        description=f"problem {d.problem} on rig '{cfg.rig.name}'",
-        design=design_record(cfg, model, d.problem, opts, d.w_upper, d.w_lower),
-        solver={"name": d.solver, "status": d.status, "objective": d.objective,
-                "wall_s": d.wall_s, "solve_s": d.solve_s},
-        estimator=design_estimator(cfg, model, args.estimator),
-    )
-    rate = cfg.control.rate_hz
-    print(f"estimator: {gain.estimator.describe()}")
-    j = judge(model, gain, rate, cfg.control.torque_limit_Nm, cfg.design.check_tol,
-              est=gain.estimator, counts=encoder_counts(cfg))
-    if not j.report.passed:
-        print(format_judgement(j))
-        failed = "; ".join(c.name for c in j.report.failed())
-        print(f"rtctl gains synth: the solver said {d.status}, but the result fails: {failed};"
-              f" {args.output} not written", file=sys.stderr)
-        return ExitStatus.FAILED
-    gain.checks = checks_record(j)
-    sha = gains.save(gain, args.output)
-    print(f"certified at {rate:g} Hz with the {args.estimator} estimator (minimum safe rate "
-          f"{j.report.min_stable_rate_hz:.0f} Hz, disturbance margin {j.alpha:.3f}, sampled "
-          f"{j.report.sampled_margin:.2f}); wrote {args.output} (sha256 {sha[:12]})")
-    return ExitStatus.OK
-
-
-def cmd_gains_verify(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from rtctl.design import gains
-    from rtctl.design.gain_text import read_stream
-    from rtctl.design.plant import rig_polytope
-    from rtctl.design.workflow import encoder_counts, estimator_for, format_judgement, judge
-
-    cfg = load_config(args.config)
-    model = rig_polytope(cfg)
-    source = str(args.file)
-    gain = (gains.parse(read_stream(sys.stdin.buffer), "<stdin>") if source == "-"
-            else gains.load(args.file))
-    rate = args.rate if args.rate is not None else cfg.control.rate_hz
-    torque = args.torque_limit if args.torque_limit is not None else cfg.control.torque_limit_Nm
-    est = estimator_for(gain, cfg)
-    if not args.json:
-        print(f"{source}: {gain.id}  K = " + str(np.round(gain.K, 4).tolist()))
-        print(f"estimator: {est.describe()}"
-              + ("" if gain.estimator is not None else " (from the config: the file names none)"))
-    j = judge(model, gain, rate, torque, cfg.design.check_tol,
-              with_margin=not args.no_margin, est=est, counts=encoder_counts(cfg),
-              min_rate=not args.no_min_rate)
-    if args.json:
-        print(json.dumps({"passed": j.report.passed,
-                          "failed": [c.name for c in j.report.failed()],
-                          "timing_holds": j.timing_holds,
-                          "min_stable_rate_hz": j.report.min_stable_rate_hz,
-                          "report": format_judgement(j)}))
-        return ExitStatus.OK if j.report.passed else ExitStatus.FAILED
-    print(format_judgement(j))
-    # Verified as stored, never redesigned: the daemon's install runs this very check at
-    # its rate, then runs the file's observer matrices as they are.
-    if est.observer is not None and est.observer.rate_hz != rate and source != "-":
-        out = args.file.with_name(f"{args.file.stem}-{rate:g}hz.json")
-        config = [] if args.config is None else ["--config", str(args.config)]
-        print(f"a file for {rate:g} Hz, its observer designed for that rate and certified: "
-              + shlex.join(["rtctl", "gains", "estimator", source, "--rate", f"{rate:g}",
-                            *config, "-o", str(out)]))
-    return ExitStatus.OK if j.report.passed else ExitStatus.FAILED
-
-
-def cmd_gains_estimator(args: argparse.Namespace) -> int:
-    from rtctl.design import gains
-    from rtctl.design.plant import rig_polytope
-    from rtctl.design.workflow import format_judgement, with_estimator
-
-    cfg = load_config(args.config)
-    if args.rate is not None:  # the estimator designed and certified for that loop rate
-        cfg = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control,
-                                                                   rate_hz=args.rate))
-    model = rig_polytope(cfg)
-    new, j = with_estimator(cfg, model, gains.load(args.file), args.estimator, args.name)
-    print(f"estimator: {new.estimator.describe()}")
-    print(format_judgement(j))
-    if not j.report.passed:
-        print(f"rtctl gains estimator: {new.name} fails with this estimator; {args.output} "
-              "not written", file=sys.stderr)
-        return ExitStatus.FAILED
-    sha = gains.save(new, args.output)
-    print(f"wrote {args.output} ({new.name}, sha256 {sha[:12]})")
-    return ExitStatus.OK
-
-
-def cmd_gains_timing(args: argparse.Namespace) -> int:
-    from rtctl.design import gains, timing
-    from rtctl.design.plant import rig_polytope
-    from rtctl.design.workflow import check_shape, with_timing
-
-    cfg = load_config(args.config)
-    model = rig_polytope(cfg)
-    gain = gains.load(args.file)
-    check_shape(model, gain.K, str(args.file))
-    limit = args.spacing_limit or timing.SPACING_LIMIT_CYCLES
-    new, cert = with_timing(cfg, model, gain, limit)
-    if cert is None:
-        print(f"rtctl gains timing: {gain.id}: not even one lost reply or a one-period stall "
-              f"is certified with events {limit} cycles apart at "
-              f"{cfg.control.rate_hz:g} Hz; {args.output} not written", file=sys.stderr)
-        return ExitStatus.FAILED
-    limits = timing.supervisor_limits(cert)
-    print(f"timing faults certified: {cert.describe()}")
-    print(f"  events at least {1000 * timing.spacing_s(cert):g} ms apart; the supervisor's "
-          f"limits: stale_cycles {limits['stale_cycles']}, overrun_streak "
-          f"{limits['overrun_streak']}")
-    sha = gains.save(new, args.output)
-    print(f"wrote {args.output} ({new.name}, sha256 {sha[:12]})")
-    return ExitStatus.OK
-
-
-def _socket(args: argparse.Namespace) -> Path:
-    if args.socket is not None:
-        return args.socket
-    return Path(load_config(args.config).paths.control_socket)
-
-
-def _print_reply(reply: dict) -> int:
-    if not reply.get("ok"):
-        print(f"rtctl: {reply.get('error', 'refused')}", file=sys.stderr)
-        if reply.get("report"):
-            print(reply["report"], file=sys.stderr)
-        return ExitStatus.FAILED
-    for key in ("message",):
-        if key in reply:
-            print(reply[key])
-    return ExitStatus.OK
-
-
-def cmd_control(args: argparse.Namespace) -> int:
-    """status / arm / stop / reset over the control socket."""
-    request = {"cmd": args.command,
-               **({"percentiles": True} if args.command == CommandName.STATUS else {})}
-    reply = control.call(_socket(args), request)
-    if args.command == CommandName.STATUS and reply.get("ok"):
-        if args.json:
-            print(json.dumps(reply, indent=2))
-            return ExitStatus.OK
-        print(format_status(reply))
-        return ExitStatus.OK
-    return _print_reply(reply)
-
-
-def format_status(r: dict) -> str:
-    s = r["state"]
-    lp = r["loop"]
-    wake = lp.get("wake_error_us") or {}
-    lines = [
-        f"mode {r['mode']}" + (f"  fault {r['cause']}: {r['cause_text']}"
-                               + (f" ({r['cause_figures']})" if r.get("cause_figures") else "")
-                               if r["cause"] != "NONE" else ""),
-        f"gains {r['gains']} (version {r['gains_version']}), {r['rate_hz']:g} Hz, "
-        f"cycle {r['cycle']}",
-        f"x_c {s['x_c_m']:+.4f} m  xdot_c {s['xdot_c_mps']:+.4f} m/s  theta "
-        f"{s['theta_rad']:+.4f} rad  thetadot {s['thetadot_radps']:+.4f} rad/s",
-        f"x'Px {r['xPx']:.3f} (capture <= 1, ultimate bound {r['tau_inv']:.3g}); torque "
-        f"{r['torque_cmd_Nm']:+.3f} N*m; drive {r['drive_state']} ({r['statusword']})",
-        f"loop: {lp['cycles']} cycles, {lp['late']} late, TPDOs missing "
-        f"{lp['drive_tpdo_missing']}/{lp['encoder_tpdo_missing']} (drive/encoder), replies "
-        f"crossed into the next cycle {lp['replies_crossed']}, discarded "
-        f"{lp['replies_discarded']}"
-        + (f"; wake error p50 {wake['p50']:.0f} us p99 {wake['p99']:.0f} us max "
-           f"{wake['max']:.0f} us" if wake else ""),
-        f"saturated cycles {r['saturated_cycles']}, left the certified set "
-        f"{r['left_set_events']} time(s)",
-    ]
-    if r.get("realtime"):
-        lines.append(f"realtime: {r['realtime']}")
-    if r.get("commissioning"):
-        lines.append(f"commissioning: {r['commissioning']}")
-    return "\n".join(lines)
-
-
-def cmd_gains_install(args: argparse.Namespace) -> int:
-    from rtctl.design.gain_text import read_stream, read_text
-
-    if args.offline:
-        return install_offline(args)
-    text = read_stream(sys.stdin.buffer) if str(args.file) == "-" else read_text(args.file)
-    reply = control.call(_socket(args), {"cmd": CommandName.GAINS_INSTALL, "file": text,
-                                         "name": str(args.file)}, timeout=args.timeout_s)
-    if reply.get("ok"):
-        print(f"installed as version {reply['version']}: {reply['message']}")
-        return ExitStatus.OK
-    return _print_reply(reply)
-
-
-def install_offline(args: argparse.Namespace) -> int:
-    """Provisioning a stopped rig: verify here, write the store directly."""
-    from rtctl.design import gains
-    from rtctl.design.plant import rig_polytope
-    from rtctl.design.workflow import estimator_for, format_judgement, judge
-    from rtctl.runtime.gain_store import GainStore
-
-    cfg = load_config(args.config)
-    model = rig_polytope(cfg)
-    gain = gains.load(args.file)
-    j = judge(model, gain, cfg.control.rate_hz, cfg.control.torque_limit_Nm,
-              cfg.design.check_tol, with_margin=False, est=estimator_for(gain, cfg),
-              min_rate=False)
-    if not j.report.passed:
-        print(format_judgement(j), file=sys.stderr)
-        print(f"rtctl: {args.file} refused at {cfg.control.rate_hz:g} Hz; the store is "
-              "unchanged", file=sys.stderr)
-        return ExitStatus.FAILED
-    store = GainStore(Path(args.state_dir or cfg.paths.state_dir) / "gains")
-    version = store.add(gain)
-    store.activate(version)
-    print(f"installed {gain.id} as version {version} in {store.root} (offline)")
-    return ExitStatus.OK
-
-
-def cmd_gains_list(args: argparse.Namespace) -> int:
-    reply = control.call(_socket(args), {"cmd": CommandName.GAINS_LIST})
-    if not reply.get("ok"):
-        return _print_reply(reply)
-    for v in reply["versions"]:
-        mark = "*" if v["version"] == reply["current"] else " "
-        print(f"{mark} {v['version']:4d}  {v['file']}")
-    return ExitStatus.OK
-
-
-def cmd_gains_rollback(args: argparse.Namespace) -> int:
-    reply = control.call(_socket(args), {"cmd": CommandName.GAINS_ROLLBACK}, timeout=180)
-    if reply.get("ok"):
-        print(f"rolled back to version {reply['version']}: {reply['message']}")
-        return ExitStatus.OK
-    return _print_reply(reply)
-
-
-def cmd_run(args: argparse.Namespace) -> int:
-    from rtctl.runtime.service import run_daemon
-
-    return run_daemon(args)
-
-
-def cmd_identify(args: argparse.Namespace) -> int:
-    from rtctl.apps.identify import run
-
-    return run(args)
-
-
-def cmd_commission(args: argparse.Namespace) -> int:
-    from rtctl.apps.commission import run
-
-    return run(args)
-
-
-def cmd_demo(args: argparse.Namespace) -> int:
-    from rtctl.apps.demo import run_demo
-
-    timing = [*args.master_stall, *args.late_cycle]
-    if timing and args.realtime:
-        print("rtctl demo: --master-stall and --late-cycle replay the master's timing in "
-              "lockstep; on the clock the host makes its own", file=sys.stderr)
-        return ExitStatus.USAGE
-    return run_demo(args.seconds, args.gains, args.realtime, quiet=args.quiet,
-                    encoder_noise_counts=args.encoder_noise_counts, timing=timing)
-
-
-def cmd_sim(args: argparse.Namespace) -> int:
-    from rtctl.sim.service import run_simulator
-
-    return run_simulator(args)
-
-
-def _zenoh_client(args: argparse.Namespace, command: str
-                  ) -> tuple[tuple[str, str] | None, str | None] | None:
-    """`_add_zenoh_client`'s options: (login, root CA PEM); None (said) if they do not go
-    together."""
-    from rtctl.telemetry.credentials import pem, read_password
-
-    if (args.user is None) != (args.password_file is None):
-        print(f"rtctl {command}: --user and --password-file go together: the login of a "
-              "router started with --credentials", file=sys.stderr)
-        return None
-    login = None if args.user is None else (args.user, read_password(args.password_file))
-    root_ca = None if args.tls_root_ca is None else pem(args.tls_root_ca, "--tls-root-ca")
-    return login, root_ca
-
-
-def cmd_watch(args: argparse.Namespace) -> int:
-    from rtctl.telemetry.watch import watch
-
-    if (client := _zenoh_client(args, "watch")) is None:
-        return ExitStatus.USAGE
-    return watch(args.rig, args.connect, args.seconds, args.max_rigs, args.forget_after_s,
-                 *client)
-
-
-def cmd_foxglove(args: argparse.Namespace) -> int:
-    from rtctl.telemetry.foxglove import RigView
-
-    try:
-        from rtctl.telemetry.live import serve
-    except ImportError as exc:
-        if exc.name != "foxglove":
-            raise
-        print("rtctl foxglove needs foxglove-sdk, which the daemon's install leaves out: "
-              "pip install 'rtctl[live]'", file=sys.stderr)
-        return ExitStatus.UNAVAILABLE
-    if (client := _zenoh_client(args, "foxglove")) is None:
-        return ExitStatus.USAGE
-    cfg = load_config(args.config)
-    print(f"the scene's sizes and platform profile: {cfg.source or '(defaults)'}", flush=True)
-    return serve(args.rig, args.connect, args.host, args.port, RigView.of(cfg), *client,
-                 seconds=args.seconds)
-
-
-def cmd_router(args: argparse.Namespace) -> int:
-    from rtctl.telemetry.router import run_router
-
-    if (args.tls_certificate is None) != (args.tls_key is None):
-        print("rtctl router: --tls-certificate and --tls-key go together", file=sys.stderr)
-        return ExitStatus.USAGE
-    tls = None if args.tls_key is None else (args.tls_certificate, args.tls_key)
-    return run_router(args.listen or [ROUTER_ENDPOINT], args.credentials, tls)
-
-
-def cmd_plot(args: argparse.Namespace) -> int:
-    from rtctl.telemetry.report import plot
-
-    out = args.output or args.recording.with_suffix(".png")
-    print(f"wrote {plot(args.recording, out, load_config(args.config).supervisor)}")
-    return ExitStatus.OK
-
-
-def cmd_record_info(args: argparse.Namespace) -> int:
-    from rtctl.telemetry.report import info
-
-    print(info(args.recording))
-    return ExitStatus.OK
-
-
-def cmd_bench(args: argparse.Namespace) -> int:
-    from rtctl.apps.bench.run import run_bench
-
-    return run_bench(args.quick, args.output, args.seconds)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -545,22 +53,22 @@ def build_parser() -> argparse.ArgumentParser:
         description="Solve problem (33) (or (15) with --free-disturbance) with cvxpy + Clarabel, "
                     "re-check the result with numpy, and write a K.json only if it is certified.",
     )
-    _add_config(s)
+    add_config(s)
     s.add_argument("-o", "--output", type=Path, required=True, metavar="K.json")
-    s.add_argument("--weights", type=_weights, metavar="W_TAU,W_Y",
+    s.add_argument("--weights", type=weights, metavar="W_TAU,W_Y",
                    help="objective weights of tau_inv and ||Y|| (default from config: 50,1)")
-    s.add_argument("--gamma0", type=_positive("m"),
+    s.add_argument("--gamma0", type=positive("m"),
                    help="bound on the ultimate set's major semi-axis, m")
     s.add_argument("--free-disturbance", action="store_true",
                    help="problem (15): the disturbance bounds become decision variables")
-    s.add_argument("--torque-limit", type=_positive("N*m"), metavar="N_M",
+    s.add_argument("--torque-limit", type=positive("N*m"), metavar="N_M",
                    help="also require |Kx| <= N_M (N*m) on the certified set")
     s.add_argument("--no-track", action="store_true",
                    help="drop the track constraint (32): Theorem 1 alone")
     s.add_argument("--solver", default="CLARABEL", choices=["CLARABEL", "SCS"])
-    _add_estimator(s)
+    add_estimator(s)
     s.add_argument("--name", default="synthesized", help="name stored in the gain file")
-    s.set_defaults(func=cmd_gains_synth)
+    s.set_defaults(func=handlers.cmd_gains_synth)
 
     e = gsub.add_parser(
         "estimator", help="give a certified K.json another estimator, certified with it",
@@ -568,14 +76,14 @@ def build_parser() -> argparse.ArgumentParser:
                     "(an observer from [estimator]'s noise), certify the sampled loop with it, "
                     "and write the result only if it passes.",
     )
-    _add_config(e)
+    add_config(e)
     e.add_argument("file", type=Path, metavar="K.json", help="a gain file with a certificate")
     e.add_argument("-o", "--output", type=Path, required=True, metavar="OUT.json")
-    _add_estimator(e)
+    add_estimator(e)
     e.add_argument("--name", help="name stored in the new file (default: <name>-<estimator>)")
-    e.add_argument("--rate", type=_positive("Hz"), metavar="HZ",
+    e.add_argument("--rate", type=positive("Hz"), metavar="HZ",
                    help="loop rate to design and certify the estimator for (default: config)")
-    e.set_defaults(func=cmd_gains_estimator)
+    e.set_defaults(func=handlers.cmd_gains_estimator)
 
     t = gsub.add_parser(
         "timing", help="certify a K.json's tolerance of master stalls and lost replies",
@@ -586,13 +94,13 @@ def build_parser() -> argparse.ArgumentParser:
                     "result; `rtctl gains verify` re-checks it and the supervisor's "
                     "stale_cycles and overrun_streak follow it.",
     )
-    _add_config(t)
+    add_config(t)
     t.add_argument("file", type=Path, metavar="K.json", help="a gain file")
     t.add_argument("-o", "--output", type=Path, required=True, metavar="OUT.json")
-    t.add_argument("--spacing-limit", type=_positive_int("cycles"), metavar="CYCLES",
+    t.add_argument("--spacing-limit", type=positive_int("cycles"), metavar="CYCLES",
                    help="the most normal cycles between events a tolerance may need "
                         "(default 100)")
-    t.set_defaults(func=cmd_gains_timing)
+    t.set_defaults(func=handlers.cmd_gains_timing)
 
     v = gsub.add_parser(
         "verify", help="check a K.json: LMI certificate, discrete loop at the rate, track",
@@ -600,11 +108,11 @@ def build_parser() -> argparse.ArgumentParser:
                     "certificate a solver finds for that fixed K. The sampled loop is checked "
                     "with the file's estimator (printed), or the config's where it names none.",
     )
-    _add_config(v)
+    add_config(v)
     v.add_argument("file", type=Path, metavar="K.json", help="the gain file; - reads stdin")
-    v.add_argument("--rate", type=_positive("Hz"), metavar="HZ",
+    v.add_argument("--rate", type=positive("Hz"), metavar="HZ",
                    help="loop rate to check (default: config)")
-    v.add_argument("--torque-limit", type=_positive("N*m"), metavar="N_M",
+    v.add_argument("--torque-limit", type=positive("N*m"), metavar="N_M",
                    help="torque limit |Kx| on the certified set must keep to (default: config)")
     v.add_argument("--no-margin", action="store_true",
                    help="skip the disturbance-margin solve")
@@ -612,7 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="skip the scan for the lowest safe rate (seconds of loop designs): the "
                         "checks at --rate only, as the daemon runs them for an install")
     v.add_argument("--json", action="store_true", help="machine-readable verdict on stdout")
-    v.set_defaults(func=cmd_gains_verify)
+    v.set_defaults(func=handlers.cmd_gains_verify)
 
     i = gsub.add_parser(
         "install", help="hand a K.json to the running daemon (verified, then swapped)",
@@ -620,25 +128,25 @@ def build_parser() -> argparse.ArgumentParser:
                     "it with the failing check named (the running gains stay), or stores it "
                     "and swaps at a cycle boundary. --offline writes the store of a stopped rig.",
     )
-    _add_config(i)
-    _add_socket(i)
+    add_config(i)
+    add_socket(i)
     i.add_argument("file", type=Path, metavar="K.json")
     i.add_argument("--offline", action="store_true",
                    help="no daemon: verify here and write the gain store directly")
     i.add_argument("--state-dir", type=Path, metavar="DIR",
                    help="with --offline: the state directory (default: [paths] state_dir)")
-    i.add_argument("--timeout-s", type=_install_timeout, default=180.0, metavar="S",
+    i.add_argument("--timeout-s", type=install_timeout, default=180.0, metavar="S",
                    help="how long the daemon may take to verify and swap, s (default 180, "
                         "at most 600; the daemon verifies for at most 120 s x its slowdown)")
-    i.set_defaults(func=cmd_gains_install)
+    i.set_defaults(func=handlers.cmd_gains_install)
     li = gsub.add_parser("list", help="the gain store's versions; * marks the running one")
-    _add_config(li)
-    _add_socket(li)
-    li.set_defaults(func=cmd_gains_list)
+    add_config(li)
+    add_socket(li)
+    li.set_defaults(func=handlers.cmd_gains_list)
     rb = gsub.add_parser("rollback", help="re-verify and swap back to the previous version")
-    _add_config(rb)
-    _add_socket(rb)
-    rb.set_defaults(func=cmd_gains_rollback)
+    add_config(rb)
+    add_socket(rb)
+    rb.set_defaults(func=handlers.cmd_gains_rollback)
 
     for name, text in (
             (CommandName.STATUS, "mode, fault, gains, state and loop figures of the daemon"),
@@ -646,22 +154,22 @@ def build_parser() -> argparse.ArgumentParser:
             (CommandName.STOP, "controlled stop: zero torque, drive disabled, IDLE"),
             (CommandName.RESET, "clear a latched fault (refused while its cause persists)")):
         c = sub.add_parser(name, help=text, description=text)
-        _add_config(c)
-        _add_socket(c)
+        add_config(c)
+        add_socket(c)
         if name == CommandName.STATUS:
             c.add_argument("--json", action="store_true", help="the raw status object")
-        c.set_defaults(func=cmd_control)
+        c.set_defaults(func=handlers.cmd_control)
 
     r = sub.add_parser(
         "run", help="the control daemon (systemd runs this)",
         description="Configure the drive and encoder, then run the fixed-rate loop until "
                     "SIGTERM/SIGINT, which stops the pendulum under control first.",
     )
-    _add_config(r)
+    add_config(r)
     r.add_argument("--gains", type=Path, metavar="K.json",
                    help="install this file at start (default: the store's current version)")
     r.add_argument("--state-dir", type=Path, metavar="DIR", help="default: [paths] state_dir")
-    _add_socket(r)
+    add_socket(r)
     r.add_argument("--lockstep", action="store_true",
                    help="for tests against `rtctl sim --lockstep`: no clock, no sleeping")
     r.add_argument("--arm", action="store_true", help="arm as soon as the loop runs")
@@ -673,7 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--embedded-sim", action="store_true",
                    help="run the simulated rig in this process on the host-local bus "
                         "(rtctl_local; no rig, no vcan): for trying the daemon and for tests")
-    r.set_defaults(func=cmd_run)
+    r.set_defaults(func=handlers.cmd_run)
 
     co = sub.add_parser(
         "commission", help="the first day on a rig: cart homing, breakaway torque, stick zero",
@@ -690,7 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("step", nargs="?", default="all", choices=["all", "home", "breakaway",
                                                                "stick", "show"],
                     help="one step, or all three in order (default), or show the record")
-    _add_config(co)
+    add_config(co)
     co.add_argument("--socket", type=Path, default=None, metavar="PATH",
                     help="the daemon's control socket: if a daemon answers there, commissioning "
                          "refuses to start (default: [paths] control_socket)")
@@ -701,7 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--embedded-sim", action="store_true",
                     help="against the simulated rig in this process, in lockstep ([sim] says "
                          "how it is wrong); its hand holds and tilts the stick")
-    co.set_defaults(func=cmd_commission)
+    co.set_defaults(func=handlers.cmd_commission)
 
     idf = sub.add_parser(
         "identify", help="the rig's masses, length, deadzone and friction from recordings",
@@ -721,34 +229,34 @@ def build_parser() -> argparse.ArgumentParser:
                     "synth, verify and balance on the embedded simulator.")
     idf.add_argument("recordings", nargs="*", type=Path, metavar="RUN.mcap",
                      help="recordings of balancing runs (rtctl run records every run)")
-    _add_config(idf)
+    add_config(idf)
     idf.add_argument("-o", "--output", type=Path, metavar="F.toml",
                      help="the config to write (default: identified.toml)")
     idf.add_argument("--plot", type=Path, metavar="F.png",
                      help="the plot to write (default: the output's name, .png)")
     idf.add_argument("--no-plot", action="store_true", help="write no plot")
-    idf.add_argument("--cart-mass-kg", type=_positive("kg"), metavar="KG",
+    idf.add_argument("--cart-mass-kg", type=positive("kg"), metavar="KG",
                      help="the cart as weighed: the efficiency is then fitted instead")
     idf.add_argument("--excite", action="store_true",
                      help="ask the running daemon (--socket) for a PRBS torque while it "
                           "balances, for --seconds, and say where it is recorded")
-    idf.add_argument("--amplitude-Nm", type=_positive("N*m"), metavar="NM",
+    idf.add_argument("--amplitude-Nm", type=positive("N*m"), metavar="NM",
                      help="with --excite: the PRBS amplitude (default: 0.8 of what the "
                           "running gains allow; more is refused)")
-    idf.add_argument("--bit-s", type=_positive("s"), metavar="S",
+    idf.add_argument("--bit-s", type=positive("s"), metavar="S",
                      help="with --excite: how long each PRBS level is held (default 0.1 s: "
                           "power up to ~4 Hz around the pendulum's ~1 Hz; longer holds "
                           "move the cart further each way)")
-    idf.add_argument("--seconds", type=_positive("s"), metavar="S",
+    idf.add_argument("--seconds", type=positive("s"), metavar="S",
                      help="with --excite or --round-trip: how long to excite (default 60 s)")
-    _add_socket(idf)
+    add_socket(idf)
     idf.add_argument("--round-trip", action="store_true",
                      help="on the embedded simulator: record, identify, synth, verify, "
                           "balance (--config: configs/sim-identify.toml)")
     idf.add_argument("--out-dir", type=Path, metavar="DIR",
                      help="with --round-trip: where its files go (default: "
                           "./identify-round-trip)")
-    idf.set_defaults(func=cmd_identify)
+    idf.set_defaults(func=handlers.cmd_identify)
 
     w = sub.add_parser(
         "watch", help="live view of every rig (or some) over Zenoh: one row per rig",
@@ -760,14 +268,14 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--rig", action="append", metavar="NAME",
                    help="follow only this rig ([rig] name; the simulator's is 'sim'); "
                         "repeatable (default: every rig)")
-    _add_zenoh_client(w)
-    w.add_argument("--max-rigs", type=_positive_int("rigs"), default=MAX_RIGS, metavar="N",
+    add_zenoh_client(w)
+    w.add_argument("--max-rigs", type=positive_int("rigs"), default=MAX_RIGS, metavar="N",
                    help=f"rows kept at most (default {MAX_RIGS}): a new rig takes the row of "
                         "the one gone longest, else its messages are ignored and counted")
-    w.add_argument("--forget-after-s", type=_positive("s"), default=FORGET_AFTER_S,
+    w.add_argument("--forget-after-s", type=positive("s"), default=FORGET_AFTER_S,
                    metavar="S", help="a rig gone this long loses its row (default "
                                      f"{FORGET_AFTER_S:g} s)")
-    w.set_defaults(func=cmd_watch)
+    w.set_defaults(func=handlers.cmd_watch)
     fx = sub.add_parser(
         "foxglove", help="one rig live in Foxglove: a Foxglove WebSocket server fed from Zenoh",
         description="Follows one rig through the Zenoh router and serves it to Foxglove "
@@ -779,14 +287,14 @@ def build_parser() -> argparse.ArgumentParser:
                     "if anything of the rig was served, 1 if nothing was.")
     fx.add_argument("--rig", default="sim", metavar="NAME",
                     help="the rig to follow ([rig] name; default 'sim', the simulator's)")
-    _add_zenoh_client(fx)
-    _add_config(fx)
+    add_zenoh_client(fx)
+    add_config(fx)
     fx.add_argument("--host", default="127.0.0.1", metavar="ADDR",
                     help="address to serve on (default 127.0.0.1, this machine only; 0.0.0.0 "
                          "for the lab network)")
-    fx.add_argument("--port", type=_port, default=8765, metavar="PORT",
+    fx.add_argument("--port", type=port, default=8765, metavar="PORT",
                     help="TCP port to serve on (default 8765, Foxglove's; 0: any free one)")
-    fx.set_defaults(func=cmd_foxglove)
+    fx.set_defaults(func=handlers.cmd_foxglove)
     ro = sub.add_parser(
         "router", help="the Zenoh router that rigs and watchers meet at (one per host or lab)",
         description="A router-mode Zenoh session of the eclipse-zenoh package (zenohd is not "
@@ -806,17 +314,17 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the certificate tls/ endpoints present (with --tls-key): the "
                          "logins and telemetry then cross the lab network encrypted")
     ro.add_argument("--tls-key", type=Path, metavar="PEM", help="its private key")
-    ro.set_defaults(func=cmd_router)
+    ro.set_defaults(func=handlers.cmd_router)
     pl = sub.add_parser("plot", help="the paper's Figure 4 for a recorded run (PNG)")
-    _add_config(pl)
+    add_config(pl)
     pl.add_argument("recording", type=Path, metavar="RUN.mcap")
     pl.add_argument("-o", "--output", type=Path, metavar="fig.png")
-    pl.set_defaults(func=cmd_plot)
+    pl.set_defaults(func=handlers.cmd_plot)
     rec = sub.add_parser("record", help="recordings (MCAP)")
     rsub = rec.add_subparsers(dest="record_command", required=True, metavar="ACTION")
     ri = rsub.add_parser("info", help="duration, topics, message counts, faults")
     ri.add_argument("recording", type=Path, metavar="RUN.mcap")
-    ri.set_defaults(func=cmd_record_info)
+    ri.set_defaults(func=handlers.cmd_record_info)
 
     b = sub.add_parser(
         "bench", help="performance against this machine's own limit (cyclictest)",
@@ -827,11 +335,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true",
                    help="10 s runs (about 2 minutes in all); the full run takes 60 s runs and "
                         "a 10-minute telemetry soak (about 15 minutes)")
-    b.add_argument("--seconds", type=_positive("s"), metavar="S",
+    b.add_argument("--seconds", type=positive("s"), metavar="S",
                    help="plant seconds per timed run instead of --quick's 10 or the full 60")
     b.add_argument("-o", "--output", type=Path, default=Path("bench-report.json"),
                    metavar="FILE.json")
-    b.set_defaults(func=cmd_bench)
+    b.set_defaults(func=handlers.cmd_bench)
 
     d = sub.add_parser(
         "demo", help="the simulated rig and the daemon in one process: the paper's scenario",
@@ -850,22 +358,22 @@ def build_parser() -> argparse.ArgumentParser:
                    help="gain file (default: configs/gains/paper-observer.json, the paper's K* "
                         "with the observer; configs/gains/paper.json is K* with the paper's "
                         "finite differences)")
-    d.add_argument("--encoder-noise-counts", type=_positive("counts", zero_ok=True), default=0.0,
+    d.add_argument("--encoder-noise-counts", type=positive("counts", zero_ok=True), default=0.0,
                    metavar="SIGMA", help="Gaussian noise on both encoders, 1 sigma in counts "
                                          "(default 0: quantization only)")
     d.add_argument("--realtime", action="store_true",
                    help="the loop on the wall clock at the configured rate, not lockstep")
     d.add_argument("--quiet", action="store_true", help="no live status line")
-    d.add_argument("--master-stall", type=_timing_fault("stall"), action="append", default=[],
+    d.add_argument("--master-stall", type=timing_fault("stall"), action="append", default=[],
                    metavar="AT_S:PERIODS",
                    help="lockstep only, repeatable: the loop misses PERIODS SYNC periods from "
                         "plant time AT_S s (a stalled process), the plant running on with the "
                         "torque held, e.g. 2.0:3")
-    d.add_argument("--late-cycle", type=_timing_fault("late"), action="append", default=[],
+    d.add_argument("--late-cycle", type=timing_fault("late"), action="append", default=[],
                    metavar="AT_S:FRACTION",
                    help="lockstep only, repeatable: the SYNC due at AT_S s goes out FRACTION "
                         "(0..1) of a period late, e.g. 2.0:0.6")
-    d.set_defaults(func=cmd_demo)
+    d.set_defaults(func=handlers.cmd_demo)
 
     m = sub.add_parser(
         "sim", help="run the simulated rig (CiA 402 drive + CiA 406 encoder) on a CAN bus",
@@ -895,7 +403,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "`rtctl run --slowdown F`: for slow VMs (default: [loop] slowdown, 1)")
     m.add_argument("--seconds", type=float, metavar="S",
                    help="stop after S seconds of simulated time (default: run until signalled)")
-    m.set_defaults(func=cmd_sim)
+    m.set_defaults(func=handlers.cmd_sim)
     return parser
 
 

@@ -1,3 +1,4 @@
+# Over 450 lines: the commissioning sequence, each step with its question and measurement.
 """`rtctl commission`: the first day on a real rig, one step at a time (DESIGN.md §11).
 
 With the daemon stopped it opens the two devices itself, the drive's torque limit 0x6072 at

@@ -23,15 +23,15 @@ import numpy as np
 from rtctl.config import configs_dir, load_config
 from rtctl.errors import ExitStatus
 from rtctl.lockstep import LockstepSchedule, TimingFault
+from rtctl.ring import RingReader
 from rtctl.runtime.commands import CommandName
 from rtctl.runtime.daemon import Daemon
 from rtctl.runtime.loop import ControlLoop, stats_line
 from rtctl.runtime.service import GIL_SWITCH_INTERVAL_S
-from rtctl.runtime.supervisor import Mode
 from rtctl.sim.service import SIM_CONFIG
 from rtctl.sim.simulator import Simulator, on_local_bus
 from rtctl.telemetry.report import entered_at
-from rtctl.telemetry.ring import RingReader
+from rtctl.vocabulary import Mode
 
 PAPER_GAINS = configs_dir() / "gains" / "paper.json"  # K*, the paper's finite differences
 DEMO_GAINS = configs_dir() / "gains" / "paper-observer.json"  # K*, with the observer

@@ -15,7 +15,6 @@ from pathlib import Path
 from rtctl.apps.demo import balance
 from rtctl.config import PlantParams, configs_dir, load_config
 from rtctl.design.identify import PARAMETERS, Identification, IdentificationError
-from rtctl.errors import ExitStatus
 from rtctl.sim.simulator import true_plant
 
 ROUND_TRIP_CONFIG = configs_dir() / "sim-identify.toml"
@@ -44,8 +43,9 @@ class RoundTrip:
 def round_trip(config: Path | None, out_dir: Path, seconds: float) -> RoundTrip:
     """Record, identify, synth, verify, balance on the embedded simulator of `config`,
     printing each step; stops at the first step that fails."""
-    from rtctl.apps import cli
     from rtctl.apps.identify import identify_files
+    from rtctl.design import gains
+    from rtctl.design.workflow import format_judgement, synth_for_rig, verify_for_rig
 
     config = config or ROUND_TRIP_CONFIG
     cfg = load_config(config)
@@ -86,15 +86,22 @@ def round_trip(config: Path | None, out_dir: Path, seconds: float) -> RoundTrip:
               + (" (held)" if e.held else "" if inside else "  OUTSIDE its interval"))
 
     print(f"== 3/5 synth over the identified intervals: {identified}")
+    rig = load_config(identified)
     # The torque limit as a constraint: with twice the deadzone, (33) alone asks for more.
-    if cli.main(["gains", "synth", "--config", str(identified), "-o", str(gain),
-                 "--name", "identified", "--torque-limit",
-                 repr(cfg.control.torque_limit_Nm)]) != ExitStatus.OK:
+    s = synth_for_rig(rig, "identified", torque_limit_Nm=cfg.control.torque_limit_Nm)
+    print("\n".join(s.lines))
+    if not s.passed:
+        print(format_judgement(s.judgement))
+        print("round trip: the design fails its checks; stopped")
         return result
+    sha = gains.save(s.gain, gain)
+    print(f"wrote {gain} (sha256 {sha[:12]})")
     result.synthesized = True
 
     print(f"== 4/5 verify {gain} against {identified}")
-    if cli.main(["gains", "verify", str(gain), "--config", str(identified)]) != ExitStatus.OK:
+    j = verify_for_rig(rig, s.model, gains.load(gain))
+    print(format_judgement(j))
+    if not j.report.passed:
         return result
     result.verified = True
 

@@ -1,3 +1,4 @@
+# Over 450 lines: every check a gain file must pass, side by side, so one report names them all.
 """Checks of a state-feedback gain that need no solver: numpy (and scipy's expm) only.
 
 A gain is judged on three things, each a list of named checks with a margin:

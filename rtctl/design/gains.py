@@ -1,3 +1,4 @@
+# Over 450 lines: the rtctl.gains/1 parser and writer together, so they cannot drift.
 """The `rtctl.gains/1` gain file (K.json): strict parsing, canonical hashing, atomic writes.
 
 A gain file holds K (m×n) with the names and units of its state and input, the Lyapunov

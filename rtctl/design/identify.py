@@ -1,3 +1,4 @@
+# Over 450 lines: the fit, its information-matrix diagnosis and its refusals: one argument.
 """The rig's physical parameters from its recordings: eqs. (21)–(22) fitted to the encoders'
 positions and the drive's torque (DESIGN.md §12).
 

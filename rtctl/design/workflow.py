@@ -17,7 +17,7 @@ from rtctl.design import certify, timing
 from rtctl.design.estimator_model import EstimatorSpec
 from rtctl.design.gains import GainFile
 from rtctl.design.observer import design_observer, redesign_at, sensor_sigma
-from rtctl.design.plant import BAND_KEYS, Polytope
+from rtctl.design.plant import BAND_KEYS, Polytope, rig_polytope
 from rtctl.errors import RtctlError, UnavailableError
 
 
@@ -267,3 +267,82 @@ def format_judgement(j: Judgement) -> str:
                  f"NOT VERIFIED: {len(failed)} check(s) failed: "
                  + "; ".join(c.name for c in failed))
     return "\n".join(lines)
+
+
+def verify_for_rig(cfg: RigConfig, model: Polytope, gain: GainFile,
+                   rate_hz: float | None = None, torque_limit_Nm: float | None = None, *,
+                   with_margin: bool = True, min_rate: bool = True) -> Judgement:
+    """A gain file judged on this rig, as stored (never redesigned): at `rate_hz` (default
+    [control] rate_hz) and `torque_limit_Nm` (default [control]'s), with the estimator it
+    carries (else the config's). The CLI's verify, the daemon's start-up and its installs'
+    verifier all judge with this."""
+    return judge(model, gain, cfg.control.rate_hz if rate_hz is None else rate_hz,
+                 cfg.control.torque_limit_Nm if torque_limit_Nm is None else torque_limit_Nm,
+                 cfg.design.check_tol, with_margin=with_margin, est=estimator_for(gain, cfg),
+                 counts=encoder_counts(cfg), min_rate=min_rate)
+
+
+def verdict(j: Judgement) -> dict:
+    """A judgement as the verifier process reports it (one JSON object)."""
+    return {"passed": j.report.passed, "failed": [c.name for c in j.report.failed()],
+            "timing_holds": j.timing_holds, "min_stable_rate_hz": j.report.min_stable_rate_hz,
+            "report": format_judgement(j)}
+
+
+@dataclass
+class Synthesis:
+    """A gain designed for a rig and judged there; `gain.checks` is filled only if it
+    passed (`passed`), and only then should it be stored."""
+
+    model: Polytope
+    design: object  # synth.Design: K, the certificate, the solver's status and times
+    gain: GainFile
+    judgement: Judgement
+    lines: list[str]  # what was designed, as the CLI prints it
+
+    @property
+    def passed(self) -> bool:
+        return self.judgement.report.passed
+
+
+def synth_for_rig(cfg: RigConfig, name: str, estimator: str = "observer", *,
+                  gamma0: float | None = None, weights: tuple[float, float] | None = None,
+                  track: bool = True, torque_limit_Nm: float | None = None,
+                  solver: str = "CLARABEL", free_disturbance: bool = False) -> Synthesis:
+    """Problem (33) (or (15) with `free_disturbance`) over the config's polytope ([plant],
+    [plant_intervals], [platform]), the estimator designed with it, all checks at the
+    config's rate: the synthesize → certify half of the workflow; storing is the caller's.
+    `torque_limit_Nm`: the torque limit as a constraint of the LMIs (default none)."""
+    model = rig_polytope(cfg)
+    synth = load_synth()
+    w = weights or (cfg.design.weight_tau_inv, cfg.design.weight_Y)
+    opts = synth.SynthOptions(
+        gamma0=cfg.design.gamma0 if gamma0 is None else gamma0, weight_tau_inv=w[0],
+        weight_Y=w[1], track=track, torque_limit_Nm=torque_limit_Nm,
+        margin=cfg.design.lmi_margin, solver=solver)
+    lines = [describe_polytope(cfg, model)]
+    if free_disturbance:
+        d = synth.synthesize_free_disturbance(model, opts)
+        bounds = ", ".join(f"[{lo:.4g}, {hi:.4g}]" for lo, hi in zip(d.w_lower, d.w_upper,
+                                                                     strict=True))
+        lines.append(f"problem (15): certified disturbance bounds per channel {bounds} "
+                     f"(design bounds {model.w_upper.tolist()})")
+    else:
+        d = synth.synthesize(model, opts)
+    lines.append(f"problem {d.problem}: {d.solver} {d.status}, objective {d.objective:.4f}, "
+                 f"synthesis time {d.wall_s:.3f} s (canonicalization + solve; solver "
+                 f"{d.solve_s:.3f} s)")
+    lines.append("K = [" + " ".join(f"{k:.4f}" for k in d.K.ravel()) + "]"
+                 f"  tau_inv = {d.cert.tau_inv:.4f}  eps = {d.cert.eps:.4g}")
+    gain = GainFile(
+        K=d.K, cert=d.cert, name=name, description=f"problem {d.problem} on rig '{cfg.rig.name}'",
+        design=design_record(cfg, model, d.problem, opts, d.w_upper, d.w_lower),
+        solver={"name": d.solver, "status": d.status, "objective": d.objective,
+                "wall_s": d.wall_s, "solve_s": d.solve_s},
+        estimator=design_estimator(cfg, model, estimator))
+    lines.append(f"estimator: {gain.estimator.describe()}")
+    j = judge(model, gain, cfg.control.rate_hz, cfg.control.torque_limit_Nm,
+              cfg.design.check_tol, est=gain.estimator, counts=encoder_counts(cfg))
+    if j.report.passed:
+        gain.checks = checks_record(j)
+    return Synthesis(model, d, gain, j, lines)

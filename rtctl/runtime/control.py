@@ -1,3 +1,4 @@
+# Over 450 lines: one selector loop, its connection states, its admission, and the client.
 """The local control socket: the daemon's only command path (DESIGN.md §8).
 
 A Unix stream socket (0660), one JSON object per line each way: `{"cmd": "status"}` →

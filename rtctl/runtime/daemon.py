@@ -1,3 +1,4 @@
+# Over 450 lines: assembly, dispatch, installs, excitation: to split along them (issue 29).
 """`rtctl run`: the control daemon, assembled (DESIGN.md §3–§6, §8).
 
 Start-up: open two sockets on the bus, one for the loop (kernel-filtered to the two TPDOs)
@@ -37,10 +38,12 @@ from rtctl.design.workflow import (
     encoder_counts,
     estimator_for,
     format_judgement,
-    judge,
+    verify_for_rig,
 )
 from rtctl.errors import ExitStatus, RtctlError
 from rtctl.lockstep import LockstepSchedule
+from rtctl.processes import ordinary
+from rtctl.ring import Ring, RingWriter
 from rtctl.runtime.commands import LOOP_COMMANDS, CommandName
 from rtctl.runtime.commissioning import CommissioningStore, Record
 from rtctl.runtime.control import ControlServer
@@ -54,12 +57,9 @@ from rtctl.runtime.excitation import (
 )
 from rtctl.runtime.gain_store import GainStore, StoredGain
 from rtctl.runtime.loop import ControlLoop
-from rtctl.runtime.realtime import RealtimeState, enter_realtime, freeze_heap, ordinary
+from rtctl.runtime.realtime import RealtimeState, enter_realtime, freeze_heap
 from rtctl.runtime.supervisor import (
-    DESCRIPTIONS,
     TIMING_KEYS,
-    Cause,
-    Mode,
     Supervisor,
     TimingLimits,
     TimingLimitsError,
@@ -67,7 +67,7 @@ from rtctl.runtime.supervisor import (
 )
 from rtctl.runtime.update import ActiveGains, Update
 from rtctl.telemetry.process import TelemetryProcess
-from rtctl.telemetry.ring import Ring, RingWriter
+from rtctl.vocabulary import DESCRIPTIONS, Cause, Mode
 from rtctl_drivers import cia402
 from rtctl_drivers.bus import open_bus
 from rtctl_drivers.canopen_ids import SYNC_ID
@@ -283,10 +283,8 @@ class Daemon:
     def _verify_in_process(self, gain: gainfile.GainFile) -> bool:
         """Start-up only (no loop yet): the same checks the install subprocess runs; whether
         the gains' timing certificate holds."""
-        check_shape(self.model, gain.K, gain.name or "gain")
-        j = judge(self.model, gain, self.rate, self.cfg.control.torque_limit_Nm,
-                  self.cfg.design.check_tol, with_margin=False, min_rate=False,
-                  est=estimator_for(gain, self.cfg))
+        j = verify_for_rig(self.cfg, self.model, gain, self.rate, with_margin=False,
+                           min_rate=False)
         if not j.report.passed:
             raise GainsRefusedError(f"gains {gain.id} refused at {self.rate:g} Hz: "
                                + "; ".join(c.name for c in j.report.failed())
@@ -516,8 +514,7 @@ class Daemon:
             raise GainsRefusedError("the request's deadline leaves no time to verify; nothing "
                                     "changed")
         nice = ["nice", "-n", "10"] if shutil.which("nice") else []
-        args = [*nice, sys.executable, "-m", "rtctl.apps.cli", "gains", "verify", "-",
-                "--json", "--no-margin", "--no-min-rate", "--rate", repr(self.rate),
+        args = [*nice, sys.executable, "-m", "rtctl.design.verifier", "--rate", repr(self.rate),
                 "--torque-limit", repr(self.cfg.control.torque_limit_Nm)]
         if self.config_path is not None:
             args += ["--config", str(self.config_path)]

@@ -28,12 +28,7 @@ from typing import Any
 import numpy as np
 
 from rtctl.lockstep import LockstepSchedule
-from rtctl.runtime.commands import MODE_COMMANDS, CommandName
-from rtctl.runtime.estimator import Estimator, Observer
-from rtctl.runtime.excitation import Excitation
-from rtctl.runtime.supervisor import DESCRIPTIONS, Cause, Mode, Request
-from rtctl.runtime.update import ActiveGains, Update
-from rtctl.telemetry.ring import (
+from rtctl.ring import (
     FLAG_DISCARDED,
     FLAG_DRIVE_CROSSED,
     FLAG_DRIVE_MISSING,
@@ -43,6 +38,12 @@ from rtctl.telemetry.ring import (
     FLAG_SATURATED,
     RingWriter,
 )
+from rtctl.runtime.commands import MODE_COMMANDS, CommandName
+from rtctl.runtime.estimator import Estimator, Observer
+from rtctl.runtime.excitation import Excitation
+from rtctl.runtime.supervisor import Request
+from rtctl.runtime.update import ActiveGains, Update
+from rtctl.vocabulary import DESCRIPTIONS, Cause, Mode
 from rtctl_drivers import cia402
 from rtctl_drivers.device import DeviceWatch
 from rtctl_drivers.rig import CanRig, Reading

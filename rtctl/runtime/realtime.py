@@ -14,7 +14,6 @@ import ctypes
 import ctypes.util
 import gc
 import os
-import shutil
 import struct
 import threading
 from dataclasses import dataclass, field
@@ -104,11 +103,6 @@ def _other_threads_fifo(priority: int, notes: list[str]) -> int:
         except OSError as exc:
             notes.append(f"thread {tid} not made SCHED_FIFO {priority} ({exc.strerror})")
     return done
-
-
-def ordinary(argv: list[str]) -> list[str]:
-    """argv to run SCHED_OTHER: a child started from a SCHED_FIFO thread inherits FIFO."""
-    return ["chrt", "--other", "0", *argv] if shutil.which("chrt") else argv
 
 
 def freeze_heap() -> None:

@@ -15,7 +15,8 @@ import numpy as np
 from rtctl.design.estimator_model import PAPER_ESTIMATOR, EstimatorSpec
 from rtctl.runtime.estimator import Estimator, Observer, make_estimator
 from rtctl.runtime.excitation import Excitation
-from rtctl.runtime.supervisor import Mode, Slots, Supervisor, TimingLimits
+from rtctl.runtime.supervisor import Slots, Supervisor, TimingLimits
+from rtctl.vocabulary import Mode
 from rtctl_drivers import cia402
 from rtctl_drivers.rig import Reading
 from rtctl_drivers.units import Units

@@ -17,13 +17,21 @@ import canopen
 from canopen.sdo import SdoAbortedError
 
 from rtctl.sim.node import EMCY_LIMIT_SWITCH, EMCY_RPDO_TIMEOUT, EMCY_SYNC_LOST, SimNode
-from rtctl_drivers import cia402
+from rtctl_drivers import cia402, objects
 from rtctl_drivers.canopen_ids import STATE_OPERATIONAL, rpdo1_id
-from rtctl_drivers.cia402 import MODE_CST, STATUS_BITS, PowerState, command_of
+from rtctl_drivers.cia402 import (
+    CW_FAULT_RESET,
+    MODE_CST,
+    STATUS_BITS,
+    SW_INTERNAL_LIMIT,
+    SW_REMOTE,
+    SW_TARGET_FOLLOWED,
+    PowerState,
+    command_of,
+)
 
 log = logging.getLogger("rtctl.sim")
 
-SW_REMOTE, SW_INTERNAL_LIMIT, SW_TARGET_FOLLOWED = 0x0200, 0x0800, 0x1000  # bits 9, 11, 12
 
 # Abort connection option code 0x6007.
 ABORT_NONE, ABORT_FAULT, ABORT_DISABLE_VOLTAGE, ABORT_QUICK_STOP = 0, 1, 2, 3
@@ -56,14 +64,14 @@ class SimDrive(SimNode):
 
     # -- what the drive does ---------------------------------------------------------------
     def rated_Nm(self) -> float:
-        return self.get(0x6076) / 1000.0
+        return self.get(objects.RATED_TORQUE) / 1000.0
 
     def torque_Nm(self) -> float:
         """The torque the drive applies now: target clamped to 0x6072, zero unless enabled."""
-        if self.power != PowerState.ENABLED or self.get(0x6060) != MODE_CST:
+        if self.power != PowerState.ENABLED or self.get(objects.MODES_OF_OPERATION) != MODE_CST:
             self.clamped = False
             return 0.0
-        limit = min(self.get(0x6072), self.derated_Nm * 1000.0 / self.rated_Nm())
+        limit = min(self.get(objects.MAX_TORQUE), self.derated_Nm * 1000.0 / self.rated_Nm())
         pm = max(-limit, min(limit, self._target_pm))
         self.clamped = pm != self._target_pm
         return pm * self.rated_Nm() / 1000.0
@@ -84,12 +92,14 @@ class SimDrive(SimNode):
         return sw
 
     def live_objects(self) -> dict[int, Callable[[int], int]]:
-        return {0x6041: lambda _sub: self.statusword(),
-                0x6064: lambda _sub: self.position_counts(),
-                0x6077: lambda _sub: round(self.torque_Nm() * 1000.0 / self.rated_Nm()),
-                0x60FD: lambda _sub: self.inputs,
-                0x6061: lambda _sub: self.get(0x6060),
-                0x6071: lambda _sub: self._target_pm}
+        return {objects.STATUSWORD: lambda _sub: self.statusword(),
+                objects.POSITION_ACTUAL: lambda _sub: self.position_counts(),
+                objects.TORQUE_ACTUAL:
+                    lambda _sub: round(self.torque_Nm() * 1000.0 / self.rated_Nm()),
+                objects.DIGITAL_INPUTS: lambda _sub: self.inputs,
+                objects.MODES_OF_OPERATION_DISPLAY:
+                    lambda _sub: self.get(objects.MODES_OF_OPERATION),
+                objects.TARGET_TORQUE: lambda _sub: self._target_pm}
 
     def _set_power(self, state: PowerState, why: str) -> None:
         if state != self.power:
@@ -101,12 +111,12 @@ class SimDrive(SimNode):
     def controlword(self, cw: int) -> None:
         """Apply a controlword (from the RPDO at SYNC, or at once from an SDO write)."""
         cmd = command_of(cw)
-        rising_reset = bool(cw & 0x80) and not self._last_cw & 0x80
+        rising_reset = bool(cw & CW_FAULT_RESET) and not self._last_cw & CW_FAULT_RESET
         self._last_cw = cw
         p = self.power
         if p == PowerState.FAULT:
             if rising_reset and not self.fault_cause_active:
-                self.set(0x603F, 0, 0)
+                self.set(objects.ERROR_CODE, 0, 0)
                 self.send_emcy(0x0000, 0)
                 self._set_power(PowerState.SWITCH_ON_DISABLED, "fault reset")
             return
@@ -130,20 +140,20 @@ class SimDrive(SimNode):
             self._set_power(PowerState.ENABLED, "enable operation")
 
     def on_sdo_write(self, index: int, sub: int, value: int) -> None:
-        if index == 0x6060 and value not in (0, MODE_CST):
+        if index == objects.MODES_OF_OPERATION and value not in (0, MODE_CST):
             raise SdoAbortedError(0x06090030)  # value range exceeded: mode 10 only
-        if index == 0x6040:
+        if index == objects.CONTROLWORD:
             self.controlword(value)
-        elif index == 0x6071:
+        elif index == objects.TARGET_TORQUE:
             self._target_pm = value
 
     # -- bus events ------------------------------------------------------------------------
     def _on_rpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if self.deaf or self.state != STATE_OPERATIONAL:
             return
-        if len(data) != self._layout(0x1600)[0].size:
+        if len(data) != self._layout(objects.RPDO1_MAPPING)[0].size:
             return  # a PDO of the wrong length is not processed (CiA 301)
-        self._pending = self.unpack_pdo(0x1600, bytes(data))
+        self._pending = self.unpack_pdo(objects.RPDO1_MAPPING, bytes(data))
         self._last_rpdo = self.clock()
 
     def on_sync(self) -> bytes | None:
@@ -153,20 +163,21 @@ class SimDrive(SimNode):
             return None
         if self._pending is not None:
             values, self._pending = self._pending, None
-            if 0x6071 in values:
-                self._target_pm = values[0x6071]
-            if 0x6040 in values:
-                self.controlword(values[0x6040])
+            if objects.TARGET_TORQUE in values:
+                self._target_pm = values[objects.TARGET_TORQUE]
+            if objects.CONTROLWORD in values:
+                self.controlword(values[objects.CONTROLWORD])
         return super().on_sync()
 
     def tick(self) -> None:
         super().tick()
         now = self.clock()
-        if self.power == PowerState.QUICK_STOP and self.get(0x605A) in (0, 1, 2, 3, 4):
+        if (self.power == PowerState.QUICK_STOP
+                and self.get(objects.QUICK_STOP_OPTION) in (0, 1, 2, 3, 4)):
             self._set_power(PowerState.SWITCH_ON_DISABLED, "quick stop complete, torque zero")
         if self.power == PowerState.FAULT_REACTION:
             self._set_power(PowerState.FAULT, "fault reaction complete, torque zero")
-        deadline_ms = self.get(0x1400, 5)
+        deadline_ms = self.get(objects.RPDO1_COMMUNICATION, 5)
         if (deadline_ms and self.state == STATE_OPERATIONAL and not self._lost_reported
                 and self.power in (PowerState.SWITCHED_ON, PowerState.ENABLED)):
             limit = deadline_ms / 1000.0
@@ -177,7 +188,7 @@ class SimDrive(SimNode):
 
     def on_connection_lost(self, what: str, emcy_code: int) -> None:
         self._lost_reported = True
-        option = self.get(0x6007)
+        option = self.get(objects.ABORT_CONNECTION)
         log.warning("drive node %d: %s lost; 0x6007 = %d", self.id, what, option)
         self.send_emcy(emcy_code, ERR_REG_GENERIC | ERR_REG_COMMUNICATION)
         if option == ABORT_FAULT:
@@ -192,7 +203,7 @@ class SimDrive(SimNode):
 
     def fault(self, code: int, register: int = ERR_REG_GENERIC, send: bool = True) -> None:
         """A drive fault: FAULT REACTION ACTIVE → FAULT, 0x603F = code, EMCY."""
-        self.set(0x603F, 0, code)
+        self.set(objects.ERROR_CODE, 0, code)
         if send:
             self.send_emcy(code, register)
         if self.power not in (PowerState.FAULT, PowerState.FAULT_REACTION):

@@ -7,6 +7,7 @@ from collections.abc import Callable
 import canopen
 
 from rtctl.sim.node import SimNode
+from rtctl_drivers import objects
 
 
 class SimEncoder(SimNode):
@@ -17,5 +18,8 @@ class SimEncoder(SimNode):
         self.position_counts = position_counts
 
     def live_objects(self) -> dict[int, Callable[[int], int]]:
-        return {0x6004: lambda _sub: (self.position_counts(self.get(0x6001)) + self.get(0x6003))
-                % (1 << 32)}
+        return {objects.POSITION_VALUE: lambda _sub: self._position_value()}
+
+    def _position_value(self) -> int:
+        counts = self.position_counts(self.get(objects.MEASURING_UNITS_PER_REVOLUTION))
+        return (counts + self.get(objects.PRESET_VALUE)) % (1 << 32)

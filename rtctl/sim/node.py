@@ -16,12 +16,15 @@ from collections.abc import Callable
 import canopen
 from canopen.sdo import SdoAbortedError
 
+from rtctl_drivers import objects
 from rtctl_drivers.canopen_ids import (
+    COB_ID_MASK,
     NMT_PRE_OPERATIONAL,
     NMT_RESET_COMMUNICATION,
     NMT_RESET_NODE,
     NMT_START,
     NMT_STOP,
+    PDO_INVALID,
     STATE_INITIALISING,
     STATE_OPERATIONAL,
     STATE_PRE_OPERATIONAL,
@@ -110,7 +113,7 @@ class SimNode:
 
     def _written(self, index: int, sub: int, value: int) -> None:
         self._values[(index, sub)] = value
-        if 0x1400 <= index <= 0x1BFF:
+        if index in objects.PDO_PARAMETERS:
             self._maps.clear()
             self._layouts.clear()
 
@@ -149,7 +152,7 @@ class SimNode:
         if reset_application:
             store.clear()
         else:  # reset communication: only the communication profile area 0x1000–0x1FFF
-            for index in [i for i in store if 0x1000 <= i <= 0x1FFF]:
+            for index in [i for i in store if i in objects.COMMUNICATION_AREA]:
                 del store[index]
         self.state = STATE_INITIALISING
         self._sync_count = 0
@@ -190,9 +193,9 @@ class SimNode:
 
     def heartbeat_timeout_s(self) -> float | None:
         """From 0x1016:01 when it watches the master (node id in bits 16–23), else None."""
-        if 0x1016 not in self.od_node.object_dictionary:
+        if objects.CONSUMER_HEARTBEAT not in self.od_node.object_dictionary:
             return None
-        entry = self.get(0x1016, 1)
+        entry = self.get(objects.CONSUMER_HEARTBEAT, 1)
         ms = entry & 0xFFFF
         if ms == 0 or (entry >> 16) & 0xFF != self.master_id:
             return None
@@ -201,7 +204,7 @@ class SimNode:
     def tick(self) -> None:
         """Time-driven duties: produce the heartbeat, watch the master's."""
         now = self.clock()
-        period_ms = self.get(0x1017)
+        period_ms = self.get(objects.PRODUCER_HEARTBEAT)
         if (period_ms and now >= self._next_heartbeat and self.state != STATE_INITIALISING
                 and not self.heartbeat_silent):
             self.send(heartbeat_id(self.id), bytes([self.state]))
@@ -223,15 +226,15 @@ class SimNode:
         if self.state != STATE_OPERATIONAL:
             return None
         self._sync_count += 1
-        kind = self.get(0x1800, 2)
+        kind = self.get(objects.TPDO1_COMMUNICATION, 2)
         if not 1 <= kind <= 240 or self._sync_count % kind:
             return None
-        return self.pack_pdo(0x1A00)
+        return self.pack_pdo(objects.TPDO1_MAPPING)
 
     def tpdo_cob_id(self) -> int | None:
         """TPDO1's COB-ID from 0x1800:01; None while its bit 31 (invalid) is set."""
-        cob = self.get(0x1800, 1)
-        return None if cob & 0x80000000 else cob & 0x7FF
+        cob = self.get(objects.TPDO1_COMMUNICATION, 1)
+        return None if cob & PDO_INVALID else cob & COB_ID_MASK
 
     def mapped(self, map_index: int) -> list[tuple[int, int]]:
         """(index, subindex) of each object a PDO maps, from its mapping parameter."""
@@ -268,7 +271,7 @@ class SimNode:
                                                           strict=True)}
 
     def send_emcy(self, code: int, register: int) -> None:
-        self.set(0x1001, 0, register)
+        self.set(objects.ERROR_REGISTER, 0, register)
         self.send(emcy_id(self.id), code.to_bytes(2, "little") + bytes([register]) + bytes(5))
 
     def send(self, cob_id: int, data: bytes) -> None:

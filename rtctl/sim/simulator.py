@@ -1,3 +1,4 @@
+# Over 450 lines: one lock and one clock hold the devices, the physics and the faults.
 """The simulated rig on a python-can bus: physics + the CiA 402 drive + the CiA 406 encoder.
 
 Two ways to keep time:
@@ -40,6 +41,7 @@ from rtctl.sim.faults import Fault, Step
 from rtctl.sim.localbus import INTERFACE, LocalBus, canopen_handler
 from rtctl.sim.node import EMCY_LIMIT_SWITCH
 from rtctl.sim.physics import ActuatorBand, Physics
+from rtctl_drivers import objects
 from rtctl_drivers.canopen_ids import SYNC_ID
 from rtctl_drivers.cia402 import PowerState
 
@@ -183,12 +185,14 @@ class Simulator:
     def _configure_devices(self) -> None:
         """The simulated rig's own settings, as the devices' factory defaults would be."""
         sn = self.cfg.sensors
-        self.drive.od_node.object_dictionary[0x6076].default = sn.rated_torque_mNm
-        self.drive.od_node.object_dictionary[0x608F][1].default = sn.cart_counts_per_rev
+        drive = self.drive.od_node.object_dictionary
+        encoder = self.encoder.od_node.object_dictionary
+        drive[objects.RATED_TORQUE].default = sn.rated_torque_mNm
+        drive[objects.POSITION_ENCODER_RESOLUTION][1].default = sn.cart_counts_per_rev
         # Feed constant: by default one position unit (0x6064) per encoder increment.
         feed = self.cfg.sim.feed_constant_counts_per_rev or sn.cart_counts_per_rev
-        self.drive.od_node.object_dictionary[0x6092][1].default = feed
-        self.encoder.od_node.object_dictionary[0x6001].default = sn.stick_counts_per_rev
+        drive[objects.FEED_CONSTANT][1].default = feed
+        encoder[objects.MEASURING_UNITS_PER_REVOLUTION].default = sn.stick_counts_per_rev
 
     # -- time ------------------------------------------------------------------------------
     def now(self) -> float:
@@ -220,7 +224,7 @@ class Simulator:
         """0x6064: the ballscrew's turns in position units of the drive's feed constant."""
         sn, p, s = self.cfg.sensors, self.cfg.plant, self.cfg.sim
         turns = (self.physics.x.item(0) - s.cart_zero_offset_m) / p.ballscrew_pitch_m_per_rev
-        feed = self.drive.get(0x6092, 1) / self.drive.get(0x6092, 2)
+        feed = self.drive.get(objects.FEED_CONSTANT, 1) / self.drive.get(objects.FEED_CONSTANT, 2)
         return self._reading("drive", sn.cart_sign * turns * feed + sn.cart_zero_counts)
 
     def _stick_counts(self, counts_per_rev: int) -> int:
@@ -229,6 +233,10 @@ class Simulator:
         exact = sign * self.physics.x.item(2) / (2 * math.pi) * counts_per_rev
         return self._reading("encoder", exact + sn.stick_zero_counts + s.stick_zero_offset_counts)
 
+    def _stick_counts_now(self) -> int:
+        """0x6004 at the encoder's own resolution now (a master may have changed it)."""
+        return self._stick_counts(self.encoder.get(objects.MEASURING_UNITS_PER_REVOLUTION))
+
     def true_zero_counts(self) -> tuple[int, int]:
         """What commissioning should find: 0x6064 with the cart at the track's centre, and
         0x6004 with the stick upright (noise and faults aside)."""
@@ -236,7 +244,7 @@ class Simulator:
             x, self.physics.x = self.physics.x, np.zeros(4)
             noise, self.encoder_noise_counts = self.encoder_noise_counts, 0.0
             try:
-                return self._cart_counts(), self._stick_counts(self.encoder.get(0x6001))
+                return self._cart_counts(), self._stick_counts_now()
             finally:
                 self.physics.x, self.encoder_noise_counts = x, noise
 
@@ -414,7 +422,7 @@ class Simulator:
                 ch.drop_left = p["count"]
             elif step.fault == Fault.FREEZE:
                 ch.frozen_counts = (self._cart_counts() if p["node"] == "drive"
-                                    else self._stick_counts(self.encoder.get(0x6001)))
+                                    else self._stick_counts_now())
                 ch.frozen_until = ends_at
             elif step.fault == Fault.JUMP:
                 if p["over_s"] > 0:

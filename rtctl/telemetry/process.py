@@ -32,10 +32,8 @@ from rtctl import __version__
 from rtctl.config import MAX_ZENOH_CONFIG_BYTES, ConfigError, RigConfig, load_config
 from rtctl.files import read_bounded
 from rtctl.journal import setup_logging
-from rtctl.runtime.realtime import ordinary
-from rtctl.telemetry import foxglove, keyspace, schema
-from rtctl.telemetry.recorder import Recorder
-from rtctl.telemetry.ring import (
+from rtctl.processes import ordinary
+from rtctl.ring import (
     FLAG_DISCARDED,
     FLAG_DRIVE_CROSSED,
     FLAG_DRIVE_MISSING,
@@ -45,6 +43,8 @@ from rtctl.telemetry.ring import (
     Ring,
     RingReader,
 )
+from rtctl.telemetry import foxglove, keyspace, schema
+from rtctl.telemetry.recorder import Recorder
 
 log = logging.getLogger("rtctl.telemetry")
 POLL_S = 0.01  # of plant time: x --slowdown on a slowed rig

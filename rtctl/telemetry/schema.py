@@ -16,8 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from rtctl.runtime.supervisor import Cause, Mode
-from rtctl.telemetry.ring import (
+from rtctl.ring import (
     FLAG_DISCARDED,
     FLAG_DRIVE_CROSSED,
     FLAG_DRIVE_MISSING,
@@ -26,6 +25,7 @@ from rtctl.telemetry.ring import (
     FLAG_LATE,
     FLAG_SATURATED,
 )
+from rtctl.vocabulary import Cause, Mode
 
 
 def _field(kind: str, description: str) -> dict[str, str]:
@@ -58,8 +58,8 @@ def _object(title: str, description: str, props: dict[str, Any]) -> dict[str, An
 
 
 SEQ = integer("the loop's cycle number, from 1; / [control] rate_hz: plant time since start")
-MODE = string("IDLE, ARMED, RUNNING, STOPPING or FAULT (rtctl.runtime.supervisor.Mode)")
-CAUSE = string("why the last trip happened, NONE if none (rtctl.runtime.supervisor.Cause)")
+MODE = string("IDLE, ARMED, RUNNING, STOPPING or FAULT (rtctl.vocabulary.Mode)")
+CAUSE = string("why the last trip happened, NONE if none (rtctl.vocabulary.Cause)")
 SCHEMAS: dict[str, dict[str, Any]] = {
     "rtctl.State": _object("rtctl.State", "one cycle's state estimate and readings", {
         "seq": SEQ, "x_c_m": number("cart position estimate, m from the track's centre"),

@@ -14,8 +14,8 @@ from rtctl.design import certify, gains
 from rtctl.design.plant import polytope
 from rtctl.design.workflow import judge
 from rtctl.runtime import control
-from rtctl.runtime.supervisor import Mode
 from rtctl.sim.service import SIM_CONFIG
+from rtctl.vocabulary import Mode
 
 from ..conftest import PAPER_GAINS
 

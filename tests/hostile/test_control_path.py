@@ -24,7 +24,7 @@ from rtctl.runtime.control import (
     ControlServer,
 )
 from rtctl.runtime.notify import Notifier
-from rtctl.runtime.supervisor import Mode
+from rtctl.vocabulary import Mode
 
 from ..conftest import PAPER_GAINS, ROOT
 from .conftest import make_rig

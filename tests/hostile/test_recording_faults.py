@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from rtctl.ring import Ring, RingWriter
 from rtctl.runtime.control import call
 from rtctl.telemetry.process import RECORDING_RETRY_S, Telemetry
-from rtctl.telemetry.ring import Ring, RingWriter
 
 from ..conftest import PAPER_GAINS, ROOT
 from ..notify_socket import NotifySocket

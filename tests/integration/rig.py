@@ -12,12 +12,12 @@ import numpy as np
 
 from rtctl.config import RigConfig, load_config
 from rtctl.lockstep import LockstepSchedule, TimingFault
+from rtctl.ring import RingReader
 from rtctl.runtime.daemon import Daemon
 from rtctl.runtime.service import GIL_SWITCH_INTERVAL_S
 from rtctl.sim.faults import parse_step
 from rtctl.sim.service import SIM_CONFIG
 from rtctl.sim.simulator import Simulator
-from rtctl.telemetry.ring import RingReader
 
 from ..host_clock import HostClock
 

@@ -21,8 +21,8 @@ from rtctl.apps.commission import Ask, CommissionError, commission
 from rtctl.runtime.commissioning import CommissioningStore
 from rtctl.runtime.daemon import Daemon
 from rtctl.runtime.devices import Devices
-from rtctl.runtime.supervisor import Mode
 from rtctl.sim.simulator import Simulator
+from rtctl.vocabulary import Mode
 
 from ..conftest import PAPER_GAINS, ROOT
 from .rig import sim_config

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rtctl.runtime.supervisor import Mode
+from rtctl.vocabulary import Mode
 
 from ..conftest import PAPER_GAINS
 

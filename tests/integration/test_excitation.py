@@ -6,7 +6,7 @@ import pytest
 
 from rtctl.runtime.commands import CommandName
 from rtctl.runtime.excitation import ExcitationError
-from rtctl.runtime.supervisor import Mode
+from rtctl.vocabulary import Mode
 
 RATE = 1000
 UPRIGHT = (0.0, 0.0, 0.0, 0.0)  # no release transient: x'Px stays well inside the set

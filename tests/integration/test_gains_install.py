@@ -15,7 +15,7 @@ from rtctl.design import gains
 from rtctl.errors import ExitStatus
 from rtctl.runtime import control
 from rtctl.runtime.estimator import Estimator, Observer
-from rtctl.runtime.supervisor import Mode
+from rtctl.vocabulary import Mode
 
 from ..conftest import PAPER_GAINS, ROOT
 

@@ -12,8 +12,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rtctl.runtime.supervisor import Cause, Mode
-from rtctl.telemetry.ring import FLAG_ENCODER_MISSING
+from rtctl.ring import FLAG_ENCODER_MISSING
+from rtctl.vocabulary import Cause, Mode
 from rtctl_drivers import cia402
 
 QUICK_STOP, DISABLE = cia402.CW_QUICK_STOP, cia402.CW_DISABLE_VOLTAGE

@@ -10,9 +10,9 @@ from rtctl.config import load_config
 from rtctl.design import gains as gains_file
 from rtctl.lockstep import LateCycle, MasterStall
 from rtctl.runtime.commands import CommandName
-from rtctl.runtime.supervisor import Cause, Mode
 from rtctl.sim.drive import PowerState
 from rtctl.sim.service import SIM_CONFIG
+from rtctl.vocabulary import Cause, Mode
 
 from ..conftest import PAPER_GAINS
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from rtctl.runtime.commissioning import CommissioningStore, Record
-from rtctl.runtime.supervisor import Cause, Mode
+from rtctl.vocabulary import Cause, Mode
 
 from ..conftest import PAPER_GAINS
 from .wrong_rig import WRONG, commission_the_wrong_rig

@@ -28,8 +28,8 @@ import time
 import numpy as np
 
 from rtctl.config import load_config
-from rtctl.runtime.supervisor import Cause, Mode
 from rtctl.sim.service import SIM_CONFIG
+from rtctl.vocabulary import Cause, Mode
 
 CENTRED_X0 = (0.0, *load_config(SIM_CONFIG).sim.x0[1:])
 

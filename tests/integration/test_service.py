@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from rtctl.runtime.supervisor import Mode
+from rtctl.vocabulary import Mode
 
 from ..conftest import PAPER_GAINS, ROOT
 from ..notify_socket import NotifySocket
@@ -156,10 +156,11 @@ def test_the_start_up_log_gives_the_defaults_in_effect_once(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines = []
     try:
-        # The recording's line comes once the telemetry process has read its config.
+        # Ready comes after the recording's line, which comes once the telemetry process has
+        # read its config: everything the test reads is out by then.
         for line in proc.stdout:
             lines.append(line)
-            if "event=recording state=on" in line:
+            if "event=info: ready:" in line:
                 break
         proc.send_signal(signal.SIGTERM)
         lines += proc.communicate(timeout=30)[0].splitlines()

@@ -20,10 +20,10 @@ import time
 import numpy as np
 import pytest
 
+from rtctl.ring import FLAG_LATE
 from rtctl.runtime import control
 from rtctl.runtime.service import GIL_SWITCH_INTERVAL_S
-from rtctl.runtime.supervisor import Mode
-from rtctl.telemetry.ring import FLAG_LATE
+from rtctl.vocabulary import Mode
 from rtctl_drivers import cia402
 
 from ..conftest import PAPER_GAINS, ROOT

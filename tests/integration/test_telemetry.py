@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rtctl.runtime.supervisor import Mode
 from rtctl.telemetry.recorder import read_recording
 from rtctl.telemetry.report import info, plot
+from rtctl.vocabulary import Mode
 
 from ..zenoh_peer import free_port, zenoh_json5
 

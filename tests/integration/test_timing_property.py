@@ -24,7 +24,7 @@ from hypothesis import strategies as st
 from rtctl.design import gains as gains_file
 from rtctl.lockstep import LateCycle, MasterStall
 from rtctl.runtime.commands import CommandName
-from rtctl.runtime.supervisor import Cause, Mode
+from rtctl.vocabulary import Cause, Mode
 
 from ..conftest import PAPER_GAINS
 from .rig import Rig, sim_config

@@ -32,9 +32,9 @@ def test_a_usage_error_is_argparse_s_2():
 
 def test_a_bug_keeps_its_traceback_and_exits_70_not_1():
     """1 means "the answer is no": an uncaught exception must not look like a failed check."""
-    r = run("import sys\nfrom rtctl.apps import cli\n"
+    r = run("import sys\nfrom rtctl.apps import cli, handlers\n"
             "def boom(args):\n    raise RuntimeError('boom')\n"
-            "cli.cmd_record_info = boom\n"
+            "handlers.cmd_record_info = boom\n"
             "sys.exit(cli.main(['record', 'info', 'x.mcap']))\n")
     assert r.returncode == ExitStatus.BUG == 70, r.stderr
     assert "Traceback" in r.stderr and "RuntimeError: boom" in r.stderr

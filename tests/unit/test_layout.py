@@ -84,12 +84,15 @@ def test_every_file_under_rtctl_configs_ships_as_package_data():
 
 # Who may not import whom: the offline design and the simulated rig know nothing of the
 # runtime, and nothing but the applications knows the applications.
+# Runtime and telemetry share the words below both (rtctl/vocabulary.py, rtctl/ring.py,
+# rtctl/processes.py), so neither imports the other's package for them.
 LAYERS = {
     "design": ("rtctl.runtime", "rtctl.apps", "rtctl.sim", "rtctl.telemetry"),
     "sim": ("rtctl.runtime", "rtctl.apps", "rtctl.design.synth", "rtctl.design.certify"),
     "runtime": ("rtctl.apps",),
-    "telemetry": ("rtctl.apps",),
+    "telemetry": ("rtctl.apps", "rtctl.runtime"),
 }
+SHARED = ("vocabulary.py", "ring.py", "processes.py", "platform.py")
 
 
 @pytest.mark.parametrize("package", LAYERS)
@@ -97,6 +100,56 @@ def test_each_package_imports_only_the_layers_below_it(package):
     paths = sorted((ROOT / "rtctl" / package).rglob("*.py"))
     assert paths, f"no rtctl/{package}"
     assert not imports_of(paths, LAYERS[package])
+
+
+def test_the_shared_modules_import_no_package_of_rtctl():
+    paths = [ROOT / "rtctl" / name for name in SHARED]
+    assert not imports_of(paths, tuple(f"rtctl.{p}" for p in (*LAYERS, "apps")))
+
+
+def test_only_the_entry_points_import_the_cli():
+    """The workflows are functions (rtctl/design/workflow.py): nothing drives the CLI by argv,
+    so there is no circle through it (round_trip → cli → identify → round_trip)."""
+    others = [p for p in (ROOT / "rtctl").rglob("*.py")
+              if p.relative_to(ROOT).as_posix() not in ("rtctl/apps/cli.py", "rtctl/__main__.py")]
+    assert not imports_of(others, ("rtctl.apps.cli",))
+
+
+def test_no_process_of_the_runtime_design_or_telemetry_runs_an_application():
+    """A daemon that verifies by running `python -m rtctl.apps.cli gains verify` depends on
+    the CLI where no import shows it: no string in those packages names rtctl.apps."""
+    found = []
+    for package in ("runtime", "design", "telemetry"):
+        for path in sorted((ROOT / "rtctl" / package).rglob("*.py")):
+            found += [f"{path.relative_to(ROOT)}:{node.lineno} {node.value!r}"
+                      for node in ast.walk(ast.parse(path.read_text()))
+                      if isinstance(node, ast.Constant) and isinstance(node.value, str)
+                      and re.search(r"\brtctl\.apps\b", node.value)]
+    assert not found
+
+
+def od_index_literals(path: Path) -> list[str]:
+    """"line: literal" of each hex literal of four digits in the CiA 301 communication area
+    (0x1000..0x1FFF) or the CiA 402/406 device profile area (0x6000..0x67FF): object
+    indices, which outside drivers/ are named (rtctl_drivers.objects)."""
+    text = path.read_text()
+    return [f"{node.lineno}: {seg}" for node in ast.walk(ast.parse(text))
+            if isinstance(node, ast.Constant) and type(node.value) is int
+            and re.fullmatch(r"0[xX][0-9a-fA-F]{4}", seg := ast.get_source_segment(text, node)
+                             or "")
+            and (0x1000 <= node.value <= 0x1FFF or 0x6000 <= node.value <= 0x67FF)]
+
+
+def test_no_object_dictionary_index_is_a_bare_number_outside_drivers():
+    assert not [f"{p.relative_to(ROOT)}:{hit}" for p in sorted((ROOT / "rtctl").rglob("*.py"))
+                for hit in od_index_literals(p)]
+
+
+def test_the_od_index_pattern_catches_what_it_should(tmp_path):
+    probe = tmp_path / "probe.py"
+    probe.write_text("a = 0x6040\nb = 0x1A00\nc = 0x60400010\nd = 0x0200\ne = 4096\n"
+                     "f = '0x6041'\n")
+    assert od_index_literals(probe) == ["1: 0x6040", "2: 0x1A00"]
 
 
 # A hex literal of a CAN id's size, 0x0..0x7FF, as a whole token (not 0x6064 or 0x80000000).
@@ -155,3 +208,15 @@ def test_constraints_pin_every_dependency_and_extra_and_tools_test_installs_with
     assert len(set(pins)) == len(pins), pins
     assert {name(r) for r in wanted} <= set(pins)
     assert "-c constraints.txt" in (ROOT / "tools" / "test").read_text()
+
+
+MAX_LINES = 450
+
+
+def test_a_module_over_450_lines_says_why_on_its_first_line():
+    long = {p.relative_to(ROOT).as_posix(): p.read_text().splitlines()
+            for p in (*(ROOT / "rtctl").rglob("*.py"), *(ROOT / "drivers").glob("*.py"))}
+    unexplained = [f"{name} ({len(lines)} lines)" for name, lines in sorted(long.items())
+                   if len(lines) > MAX_LINES
+                   and not re.fullmatch(r"# Over 450 lines: .{10,}\.", lines[0])]
+    assert not unexplained, "a module that long needs a one-line reason at its top"

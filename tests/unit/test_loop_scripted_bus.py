@@ -26,10 +26,11 @@ import numpy as np
 import pytest
 
 from rtctl.config import SupervisorParams
+from rtctl.ring import Ring, RingWriter
 from rtctl.runtime.loop import ControlLoop, stats_line
-from rtctl.runtime.supervisor import Cause, Mode, Request, Supervisor
+from rtctl.runtime.supervisor import Request, Supervisor
 from rtctl.runtime.update import ActiveGains, Update
-from rtctl.telemetry.ring import Ring, RingWriter
+from rtctl.vocabulary import Cause, Mode
 from rtctl_drivers import cia402, cia406
 from rtctl_drivers.canopen_ids import SYNC_ID
 from rtctl_drivers.rig import CanRig, RigIds

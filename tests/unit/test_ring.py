@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 
-from rtctl.telemetry.ring import FIELDS, Ring, RingReader, RingWriter
+from rtctl.ring import FIELDS, Ring, RingReader, RingWriter
 
 CAPACITY = 8  # small: the writer laps the reader all the time
 WRITES = 400_000

@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 
 from rtctl.config import SupervisorParams
-from rtctl.runtime.supervisor import Cause, Mode, Request, Slots, Supervisor
+from rtctl.runtime.supervisor import Request, Slots, Supervisor
+from rtctl.vocabulary import Cause, Mode
 from rtctl_drivers import cia402
 
 ENABLED_SW, READY_SW, FAULT_SW = 0x1237, 0x0231, 0x0218

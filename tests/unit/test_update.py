@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from rtctl.config import PlantParams, SensorParams, SupervisorParams, driver_units
-from rtctl.runtime.supervisor import Cause, Mode, Request, Supervisor
+from rtctl.runtime.supervisor import Request, Supervisor
 from rtctl.runtime.update import ActiveGains, Update
+from rtctl.vocabulary import Cause, Mode
 from rtctl_drivers import cia402
 from rtctl_drivers.rig import Reading
 

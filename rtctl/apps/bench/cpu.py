@@ -25,10 +25,10 @@ from rtctl.apps.demo import DEMO_GAINS
 from rtctl.config import load_config
 from rtctl.runtime.commands import CommandName
 from rtctl.runtime.daemon import Daemon
-from rtctl.runtime.supervisor import Mode
 from rtctl.sim.localbus import INTERFACE
 from rtctl.sim.service import SIM_CONFIG
 from rtctl.sim.simulator import Simulator, on_local_bus
+from rtctl.vocabulary import Mode
 
 MODES = ("lockstep", "realtime", "realtime_sim_process")
 SIM_READY_TIMEOUT_S = 30.0

@@ -21,10 +21,10 @@ import numpy as np
 
 from rtctl.apps.bench.cpu import cpu_section
 from rtctl.config import RigConfig, configs_dir, load_config
+from rtctl.ring import Ring, RingReader, RingWriter, record_values
 from rtctl.runtime.commands import CommandName
 from rtctl.runtime.daemon import Daemon
 from rtctl.sim.simulator import Simulator, on_local_bus
-from rtctl.telemetry.ring import Ring, RingReader, RingWriter, record_values
 from rtctl_drivers.bus import CYCLE_FRAMES, bits_per_cycle
 
 PAPER_GAINS = configs_dir() / "gains" / "paper.json"
