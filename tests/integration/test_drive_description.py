@@ -6,6 +6,7 @@ ParameterValues are written at start-up, under rtctl's own settings."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import logging
@@ -48,6 +49,23 @@ def test_a_drive_with_fixed_maps_in_another_order_balances_on_them(tmp_path, mon
     assert summary.max_abs_xc_m < 0.13 and not summary.faults
 
 
+@contextlib.contextmanager
+def simulated_rig(cfg):
+    """`cfg`'s simulated rig on a fresh host-local channel, and a master's canopen network on
+    it: (cfg on that channel, simulator, network)."""
+    channel = f"rtctl-drive-description-{id(cfg)}"
+    cfg = dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, interface="rtctl_local",
+                                                           channel=channel))
+    sim = Simulator(cfg, can.Bus(interface="rtctl_local", channel=channel), lockstep=True).start()
+    net = canopen.Network(can.Bus(interface="rtctl_local", channel=channel))
+    net.connect()
+    try:
+        yield cfg, sim, net
+    finally:
+        net.disconnect()
+        sim.stop()
+
+
 @pytest.mark.parametrize(("tpdo", "rpdo", "named"), [
     ([0x60410010, 0x60640020, 0x60610008], list(RPDO_OBJECTS), "lacks 0x6077 torque actual"),
     ([0x60640020, 0x60770010], list(RPDO_OBJECTS), "lacks 0x6041 statusword"),
@@ -57,22 +75,13 @@ def test_a_drive_with_fixed_maps_in_another_order_balances_on_them(tmp_path, mon
 def test_fixed_maps_without_what_the_loop_needs_are_refused_naming_it(tmp_path, tpdo, rpdo,
                                                                       named):
     cfg = load_config(fixed_drive_config(tmp_path, tpdo, rpdo))
-    channel = f"rtctl-fixed-pdo-{id(cfg)}"
-    cfg = dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, interface="rtctl_local",
-                                                           channel=channel))
-    sim = Simulator(cfg, can.Bus(interface="rtctl_local", channel=channel), lockstep=True).start()
-    net = canopen.Network(can.Bus(interface="rtctl_local", channel=channel))
-    net.connect()
-    try:
+    with simulated_rig(cfg) as (cfg, sim, net):
         drive = Cia402Drive(net, cfg.bus.drive_node_id, eds=device_eds(cfg, cfg.drive, ""))
         with pytest.raises(DeviceError) as exc:
             drive.configure(drive_setup(cfg))
         assert named in str(exc.value) and "fixed by the drive" in str(exc.value)
         assert sim.drive.mapped(0x1A00) == [(e >> 16, (e >> 8) & 0xFF) for e in tpdo]
         assert sim.drive.power.name == "SWITCH_ON_DISABLED"  # never enabled
-    finally:
-        net.disconnect()
-        sim.stop()
 
 
 def test_a_dcf_s_parameter_values_are_written_at_start_up_and_rtctl_s_own_settings_win(
@@ -88,14 +97,7 @@ def test_a_dcf_s_parameter_values_are_written_at_start_up_and_rtctl_s_own_settin
         text = text.replace(f"[{section}]\n", f"[{section}]\nParameterValue={value}\n", 1)
     dcf = tmp_path / "drive.dcf"
     dcf.write_text(text)
-    cfg = load_config(SIM_CONFIG)
-    channel = f"rtctl-dcf-{id(cfg)}"
-    cfg = dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, interface="rtctl_local",
-                                                           channel=channel))
-    sim = Simulator(cfg, can.Bus(interface="rtctl_local", channel=channel), lockstep=True).start()
-    net = canopen.Network(can.Bus(interface="rtctl_local", channel=channel))
-    net.connect()
-    try:
+    with simulated_rig(load_config(SIM_CONFIG)) as (cfg, sim, net):
         before = sim.drive.get(0x6092, 1)
         drive = Cia402Drive(net, cfg.bus.drive_node_id, eds=str(dcf))
         drive.configure(drive_setup(cfg))
@@ -103,6 +105,3 @@ def test_a_dcf_s_parameter_values_are_written_at_start_up_and_rtctl_s_own_settin
         assert before != 8192 and sim.drive.get(0x6092, 1) == 8192
         assert sim.drive.get(0x1017) == cfg.bus.heartbeat_ms != 250  # rtctl's contract
         assert "0x6092 feed constant 8192/1" in drive.scaling().describe()
-    finally:
-        net.disconnect()
-        sim.stop()
