@@ -29,7 +29,13 @@ from typing import Any
 import numpy as np
 
 from rtctl import __version__
-from rtctl.config import MAX_ZENOH_CONFIG_BYTES, ConfigError, RigConfig, load_config
+from rtctl.config import (
+    MAX_ZENOH_CONFIG_BYTES,
+    ConfigError,
+    RigConfig,
+    TelemetryParams,
+    load_config,
+)
 from rtctl.files import read_bounded
 from rtctl.journal import setup_logging
 from rtctl.processes import ordinary
@@ -56,8 +62,10 @@ FIRST_LINE_TIMEOUT_S = 20.0
 
 class Telemetry:
     def __init__(self, ring: Ring, rig: str, zenoh_config: str | None, record_dir: Path | None,
-                 gains_dir: Path, state_batch: int = 20, status_hz: float = 10.0,
-                 rotate_bytes: int = 256 << 20, chunk_bytes: int = 256 << 10,
+                 gains_dir: Path, state_batch: int = TelemetryParams.state_batch,
+                 status_hz: float = TelemetryParams.status_hz,
+                 rotate_bytes: int = int(TelemetryParams.rotate_mb * 2**20),
+                 chunk_bytes: int = int(TelemetryParams.chunk_kb * 2**10),
                  skip_backlog: bool = False, config: RigConfig | None = None) -> None:
         self.reader = RingReader(ring)
         # A restarted process starts at the head: the one before it recorded the rest.
@@ -339,10 +347,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--gains-dir", type=Path, required=True)
     p.add_argument("--zenoh-config", help="json5 file, or inline json5; none: no Zenoh")
     p.add_argument("--record-dir", type=Path, help="MCAP directory; none: no recording")
-    p.add_argument("--state-batch", type=int, default=20)
-    p.add_argument("--status-hz", type=float, default=10.0)
-    p.add_argument("--rotate-mb", type=float, default=256.0)
-    p.add_argument("--chunk-kb", type=float, default=256.0)
+    # The daemon passes its [telemetry] (with what it changed in memory); the defaults are
+    # the config's own, declared once there.
+    t = TelemetryParams()
+    p.add_argument("--state-batch", type=int, default=t.state_batch)
+    p.add_argument("--status-hz", type=float, default=t.status_hz)
+    p.add_argument("--rotate-mb", type=float, default=t.rotate_mb)
+    p.add_argument("--chunk-kb", type=float, default=t.chunk_kb)
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING"])
     p.add_argument("--slowdown", type=float, default=1.0,
                    help="the loop's wall s per plant s: the ring is polled every 10 ms and "
