@@ -65,8 +65,8 @@ from rtctl.runtime.supervisor import (
     TimingLimitsError,
     timing_limits,
 )
+from rtctl.runtime.telemetry_child import TelemetryProcess
 from rtctl.runtime.update import ActiveGains, Update
-from rtctl.telemetry.process import TelemetryProcess
 from rtctl.vocabulary import DESCRIPTIONS, Cause, Mode
 from rtctl_drivers import cia402
 from rtctl_drivers.bus import open_bus
