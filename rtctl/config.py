@@ -51,13 +51,16 @@ MAX_ZENOH_CONFIG_BYTES = 1 << 20
 MAX_PLATFORM_PROFILE_BYTES = 64 << 20  # rows of t_s,x_p_m,z_p_m: hours of motion at 1 kHz
 
 
+RIG_NAME = r"[A-Za-z0-9_-]{1,64}"  # [rig] name: one Zenoh key chunk, no wildcard
+
+
 @dataclass(frozen=True)
 class RigInfo:
     # One chunk of a Zenoh key (rtctl/<name>/status): letters, digits, "-" and "_".
     name: str = "pendulum"
 
     def __post_init__(self) -> None:
-        if not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", self.name):
+        if not re.fullmatch(RIG_NAME, self.name):
             raise ConfigError(f"[rig] name must be 1 to 64 letters, digits, '-' or '_' (it "
                               f"names the rig's Zenoh keys rtctl/<name>/...), got {self.name!r}")
 

@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 from pathlib import Path
 
-from rtctl.config import DEFAULT_CONFIG, EstimatorKind
+from rtctl.config import DEFAULT_CONFIG, RIG_NAME, EstimatorKind
 from rtctl.telemetry.keyspace import ROUTER_ENDPOINT
 
 
@@ -52,6 +53,15 @@ def positive_int(unit: str, top: int = 100_000):
             raise argparse.ArgumentTypeError(f"must be 1..{top} {unit}, got {text!r}")
         return value
     return parse
+
+
+def rig_name(text: str) -> str:
+    """An argparse type: a [rig] name, one Zenoh key chunk (so never a wildcard that would
+    follow every rig as one)."""
+    if not re.fullmatch(RIG_NAME, text):
+        raise argparse.ArgumentTypeError(f"a rig's name is 1 to 64 letters, digits, '-' or "
+                                         f"'_' ([rig] name), got {text!r}")
+    return text
 
 
 def port(text: str) -> int:

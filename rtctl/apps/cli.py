@@ -23,6 +23,7 @@ from rtctl.apps.arguments import (
     port,
     positive,
     positive_int,
+    rig_name,
     timing_fault,
     weights,
 )
@@ -285,7 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "and its frames (/scene, /tf) at 50 Hz, events, status, gains. Runs on any "
                     "machine that reaches the router; sends nothing to the rig. Exit status 0 "
                     "if anything of the rig was served, 1 if nothing was.")
-    fx.add_argument("--rig", default="sim", metavar="NAME",
+    fx.add_argument("--rig", type=rig_name, default="sim", metavar="NAME",
                     help="the rig to follow ([rig] name; default 'sim', the simulator's)")
     add_zenoh_client(fx)
     add_config(fx)

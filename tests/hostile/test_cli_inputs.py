@@ -1,5 +1,6 @@
-"""`rtctl gains verify | install | synth` given bad files and arguments: one clear line on
-stderr, a non-zero exit, never a traceback, and the store left as it was."""
+"""`rtctl gains verify | install | synth` and `rtctl foxglove` given bad files and
+arguments: one clear line on stderr, a non-zero exit, never a traceback, and the store left
+as it was."""
 
 from __future__ import annotations
 
@@ -139,3 +140,23 @@ def test_a_driver_error_is_one_line_too():
     r = rtctl("sim", "--interface", "socketcan", "--channel", "rtctl-nosuch0", "--seconds", "1")
     assert r.returncode == ExitStatus.RIG, r.stderr
     assert r.stderr.splitlines()[-1].startswith("rtctl: cannot open CAN socketcan rtctl-nosuch0")
+
+
+@pytest.mark.parametrize(("args", "words"), [
+    (("--rig", "*"), "argument --rig: a rig's name is 1 to 64 letters"),
+    (("--rig", "a/b"), "argument --rig:"),
+    (("--rig", "**"), "argument --rig:"),
+    (("--rig", ""), "argument --rig:"),
+    (("--rig", "x" * 65), "argument --rig:"),
+    (("--port", "70000"), "argument --port: a TCP port is 0..65535"),
+    (("--port", "-1"), "argument --port:"),
+    (("--port", "http"), "argument --port: expected a TCP port number"),
+    (("--user", "x"), "--user and --password-file go together"),
+], ids=["wildcard", "two chunks", "double wildcard", "empty", "too long", "port high",
+        "port negative", "port word", "user alone"])
+def test_rtctl_foxglove_refuses_what_would_follow_the_wrong_keys_or_serve_nowhere(args,
+                                                                                    words):
+    """A wildcard rig would merge every rig's state into one scene: refused at the start."""
+    r = rtctl("foxglove", "--seconds", "1", "--port", "0", *args)
+    assert r.returncode == ExitStatus.USAGE, r.stdout + r.stderr
+    assert words in r.stderr and "serving" not in r.stdout
