@@ -108,9 +108,37 @@ def install_timeout(text: str) -> float:
     return value
 
 
-def add_socket(p: argparse.ArgumentParser) -> None:
+def add_socket(p: argparse.ArgumentParser,
+               what: str = "the daemon's control socket") -> None:
     p.add_argument("--socket", type=Path, default=None, metavar="PATH",
-                   help="the daemon's control socket (default: [paths] control_socket)")
+                   help=f"{what} (default: [paths] control_socket)")
+
+
+def add_state_dir(p: argparse.ArgumentParser, when: str = "") -> None:
+    p.add_argument("--state-dir", type=Path, metavar="DIR",
+                   help=f"{when}the state directory (default: [paths] state_dir)")
+
+
+def add_lockstep(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--lockstep", action="store_true", help=f"{what}: no clock, no sleeping")
+
+
+def slowdown(text: str) -> float:
+    """--slowdown: wall seconds per plant second, >= 1 (a rig never runs faster than life)."""
+    value = positive("wall s per plant s")(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1 wall s per plant s, got {text!r}")
+    return value
+
+
+def add_slowdown(p: argparse.ArgumentParser, other: str) -> None:
+    p.add_argument("--slowdown", type=slowdown, metavar="F",
+                   help=f"F wall seconds per plant second (>= 1), with `{other} --slowdown F`: "
+                        "for slow VMs (default: [loop] slowdown, 1)")
+
+
+def add_embedded_sim(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--embedded-sim", action="store_true", help=what)
 
 
 def add_estimator(p: argparse.ArgumentParser) -> None:
@@ -135,6 +163,6 @@ def add_zenoh_client(p: argparse.ArgumentParser) -> None:
                         "router's")
 
 
-def add_config(p: argparse.ArgumentParser) -> None:
+def add_config(p: argparse.ArgumentParser, default: str = str(DEFAULT_CONFIG)) -> None:
     p.add_argument("--config", type=Path, default=None, metavar="F",
-                   help=f"rig config TOML (default: {DEFAULT_CONFIG})")
+                   help=f"rig config TOML (default: {default})")

@@ -16,8 +16,12 @@ from rtctl import __version__
 from rtctl.apps import handlers
 from rtctl.apps.arguments import (
     add_config,
+    add_embedded_sim,
     add_estimator,
+    add_lockstep,
+    add_slowdown,
     add_socket,
+    add_state_dir,
     add_zenoh_client,
     install_timeout,
     port,
@@ -134,8 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("file", type=Path, metavar="K.json")
     i.add_argument("--offline", action="store_true",
                    help="no daemon: verify here and write the gain store directly")
-    i.add_argument("--state-dir", type=Path, metavar="DIR",
-                   help="with --offline: the state directory (default: [paths] state_dir)")
+    add_state_dir(i, "with --offline: ")
     i.add_argument("--timeout-s", type=install_timeout, default=180.0, metavar="S",
                    help="how long the daemon may take to verify and swap, s (default 180, "
                         "at most 600; the daemon verifies for at most 120 s x its slowdown)")
@@ -169,18 +172,14 @@ def build_parser() -> argparse.ArgumentParser:
     add_config(r)
     r.add_argument("--gains", type=Path, metavar="K.json",
                    help="install this file at start (default: the store's current version)")
-    r.add_argument("--state-dir", type=Path, metavar="DIR", help="default: [paths] state_dir")
+    add_state_dir(r)
     add_socket(r)
-    r.add_argument("--lockstep", action="store_true",
-                   help="for tests against `rtctl sim --lockstep`: no clock, no sleeping")
+    add_lockstep(r, "for tests against `rtctl sim --lockstep`")
     r.add_argument("--arm", action="store_true", help="arm as soon as the loop runs")
     r.add_argument("--no-realtime", action="store_true",
                    help="do not try SCHED_FIFO, mlockall or cpu_dma_latency")
-    r.add_argument("--slowdown", type=float, metavar="F",
-                   help="F wall seconds per plant second, with `rtctl sim --slowdown F`: for "
-                        "slow VMs (default: [loop] slowdown, 1)")
-    r.add_argument("--embedded-sim", action="store_true",
-                   help="run the simulated rig in this process on the host-local bus "
+    add_slowdown(r, "rtctl sim")
+    add_embedded_sim(r, "run the simulated rig in this process on the host-local bus "
                         "(rtctl_local; no rig, no vcan): for trying the daemon and for tests")
     r.set_defaults(func=handlers.cmd_run)
 
@@ -200,15 +199,13 @@ def build_parser() -> argparse.ArgumentParser:
                                                                "stick", "show"],
                     help="one step, or all three in order (default), or show the record")
     add_config(co)
-    co.add_argument("--socket", type=Path, default=None, metavar="PATH",
-                    help="the daemon's control socket: if a daemon answers there, commissioning "
-                         "refuses to start (default: [paths] control_socket)")
-    co.add_argument("--state-dir", type=Path, metavar="DIR", help="default: [paths] state_dir")
+    add_socket(co, "the daemon's control socket: if a daemon answers there, commissioning "
+                   "refuses to start")
+    add_state_dir(co)
     co.add_argument("--yes", action="store_true",
                     help="do not wait for a confirmation that the track is clear (the stick "
                          "step still asks for a person)")
-    co.add_argument("--embedded-sim", action="store_true",
-                    help="against the simulated rig in this process, in lockstep ([sim] says "
+    add_embedded_sim(co, "against the simulated rig in this process, in lockstep ([sim] says "
                          "how it is wrong); its hand holds and tilts the stick")
     co.set_defaults(func=handlers.cmd_commission)
 
@@ -354,7 +351,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "busy machine the supervisor may rightly stop the run for late or missing "
                     "frames (the HIL suite runs them as separate processes).",
     )
-    d.add_argument("--seconds", type=float, default=20.0, help="plant time to run (default 20)")
+    d.add_argument("--seconds", type=positive("s"), default=20.0, metavar="S",
+                   help="plant time to run, s (default 20)")
     d.add_argument("--gains", type=Path, metavar="K.json",
                    help="gain file (default: configs/gains/paper-observer.json, the paper's K* "
                         "with the observer; configs/gains/paper.json is K* with the paper's "
@@ -385,8 +383,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "held; derate:torque_Nm=T: the drive's own torque limit falls to T N*m, "
                     "below 0x6072, as its I2t protection does).",
     )
-    m.add_argument("--config", type=Path, default=None, metavar="F",
-                   help="simulated rig config TOML (default: configs/sim.toml)")
+    add_config(m, "configs/sim.toml, the simulated rig")
     m.add_argument("--interface", help="python-can interface (default: config [bus])")
     m.add_argument("--channel", help="CAN channel, e.g. vcan0 (default: config [bus])")
     m.add_argument("--scenario", type=Path, metavar="F", help="fault scenario TOML")
@@ -395,14 +392,11 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--faults-from-stdin", action="store_true",
                    help="also take steps from stdin while running, one per line: "
                         "FAULT[:name=value,...] now, or FAULT@AT_S[:...]")
-    m.add_argument("--lockstep", action="store_true",
-                   help="advance one loop period per SYNC instead of following the wall clock")
-    m.add_argument("--rate", type=float, metavar="HZ",
+    add_lockstep(m, "advance one loop period per SYNC instead of following the wall clock")
+    m.add_argument("--rate", type=positive("Hz"), metavar="HZ",
                    help="loop rate the lockstep period and physics thread use (default: config)")
-    m.add_argument("--slowdown", type=float, metavar="F",
-                   help="stretch simulated time: F wall seconds per plant second, with "
-                        "`rtctl run --slowdown F`: for slow VMs (default: [loop] slowdown, 1)")
-    m.add_argument("--seconds", type=float, metavar="S",
+    add_slowdown(m, "rtctl run")
+    m.add_argument("--seconds", type=positive("s"), metavar="S",
                    help="stop after S seconds of simulated time (default: run until signalled)")
     m.set_defaults(func=handlers.cmd_sim)
     return parser

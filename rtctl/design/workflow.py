@@ -12,12 +12,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rtctl.config import EstimatorKind, RigConfig, driver_units
+from rtctl.config import EstimatorKind, RigConfig
 from rtctl.design import certify, timing
 from rtctl.design.estimator_model import EstimatorSpec
 from rtctl.design.gains import GainFile
 from rtctl.design.observer import design_observer, redesign_at, sensor_sigma
 from rtctl.design.plant import BAND_KEYS, Polytope, rig_polytope
+from rtctl.driver_setup import driver_units
 from rtctl.errors import RtctlError, UnavailableError
 
 

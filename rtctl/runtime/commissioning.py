@@ -19,7 +19,8 @@ from fractions import Fraction
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from rtctl.config import RigConfig, driver_units
+from rtctl.config import RigConfig
+from rtctl.driver_setup import driver_units
 from rtctl.errors import RtctlError
 from rtctl.files import read_bounded, write_atomically
 from rtctl.runtime.store import VersionedStore

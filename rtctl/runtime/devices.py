@@ -12,7 +12,8 @@ import time
 import can
 import canopen
 
-from rtctl.config import RigConfig, device_eds, drive_setup, driver_units, encoder_setup
+from rtctl.config import RigConfig
+from rtctl.driver_setup import device_eds, drive_setup, driver_units, encoder_setup
 from rtctl.errors import RtctlError
 from rtctl.runtime.commissioning import DeviceId, SeenRig
 from rtctl.sim.localbus import LocalBus, canopen_handler

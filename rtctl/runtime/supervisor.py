@@ -13,7 +13,7 @@ from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 from enum import IntEnum
 
-from rtctl.config import SupervisorParams
+from rtctl.config import BusParams, SupervisorParams
 from rtctl.errors import RtctlError
 from rtctl.vocabulary import Cause, Mode
 from rtctl_drivers import cia402
@@ -132,9 +132,10 @@ class Supervisor:
 
     ARM_TIMEOUT_CYCLES = 500  # ARMED this long with the drive not enabled: DRIVE_NOT_ENABLED
 
-    def __init__(self, params: SupervisorParams, period_s: float, torque_limit_Nm: float
-                 ) -> None:
+    def __init__(self, params: SupervisorParams, period_s: float, torque_limit_Nm: float,
+                 heartbeat_timeout_ms: int = BusParams.heartbeat_timeout_ms) -> None:
         self.p = params
+        self.heartbeat_timeout_s = heartbeat_timeout_ms / 1000  # [bus]'s, as the devices'
         # The timing interlocks: the config's, or the running gains' timing certificate's.
         self.stale_cycles, self.overrun_streak = params.stale_cycles, params.overrun_streak
         self.period_s = period_s
@@ -194,7 +195,7 @@ class Supervisor:
             return f"|theta| = {abs(s.theta):.3f} rad >= {p.stick_angle_rad} rad"
         if c == Cause.ENCODER_STALE and (s.drive_missing or s.encoder_missing):
             return "TPDOs still missing"
-        if c == Cause.HEARTBEAT_LOST and s.heartbeat_age_s > p.heartbeat_timeout_ms / 1000:
+        if c == Cause.HEARTBEAT_LOST and s.heartbeat_age_s > self.heartbeat_timeout_s:
             return f"no heartbeat for {s.heartbeat_age_s * 1000:.0f} ms"
         return ""
 
@@ -257,7 +258,7 @@ class Supervisor:
             return Cause.ENCODER_IMPLAUSIBLE
         if s.statusword & cia402.SW_FAULT:
             return Cause.DRIVE_FAULT
-        if s.heartbeat_age_s > p.heartbeat_timeout_ms / 1000:
+        if s.heartbeat_age_s > self.heartbeat_timeout_s:
             return Cause.HEARTBEAT_LOST
         if s.emcy_count != self._emcy_seen:
             self._emcy_seen = s.emcy_count
@@ -308,7 +309,7 @@ class Supervisor:
             return f"{s.late_streak} late cycles in a row (limit {self.overrun_streak})"
         if cause == Cause.HEARTBEAT_LOST:
             return (f"no heartbeat for {s.heartbeat_age_s * 1000:.0f} ms (limit "
-                    f"{p.heartbeat_timeout_ms} ms)")
+                    f"{self.heartbeat_timeout_s * 1000:.0f} ms)")
         if cause == Cause.MODEL_MISMATCH:
             return (f"innovations over about {p.mismatch_window_cycles} cycles, beyond a "
                     f"limit {self._mismatch_streak} cycles in a row: cart "

@@ -30,8 +30,9 @@ import can
 import canopen
 import numpy as np
 
-from rtctl.config import PlantParams, RigConfig, sim_drive_eds
+from rtctl.config import PlantParams, RigConfig
 from rtctl.design.plant import force_per_torque
+from rtctl.driver_setup import sim_drive_eds
 from rtctl.lockstep import LockstepSchedule
 from rtctl.platform import platform_profile
 from rtctl.sim.clock import PlantClock

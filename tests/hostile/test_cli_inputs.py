@@ -41,7 +41,17 @@ def test_rate_that_is_not_a_positive_finite_number_of_Hz_is_refused(rate):
     (("gains", "synth", "-o", "K.json", "--gamma0=0"), "argument --gamma0:"),
     (("gains", "synth", "-o", "K.json", "--weights=50,nan"), "argument --weights:"),
     (("gains", "synth", "-o", "K.json", "--weights=50"), "expected two finite numbers"),
-], ids=["torque-limit", "gamma0", "weights nan", "weights one"])
+    # The simulator's and daemon's clocks: a slowdown below 1 would run the rig faster than
+    # life, a negative rate or run length none at all.
+    (("run", "--embedded-sim", "--slowdown=0.5"), "argument --slowdown:"),
+    (("run", "--embedded-sim", "--slowdown=nan"), "argument --slowdown:"),
+    (("sim", "--lockstep", "--slowdown=-1"), "argument --slowdown:"),
+    (("sim", "--lockstep", "--rate=-5"), "argument --rate:"),
+    (("sim", "--lockstep", "--seconds=inf"), "argument --seconds:"),
+    (("demo", "--seconds=-1"), "argument --seconds:"),
+], ids=["torque-limit", "gamma0", "weights nan", "weights one", "run slowdown 0.5",
+        "run slowdown nan", "sim slowdown -1", "sim rate -5", "sim seconds inf",
+        "demo seconds -1"])
 def test_other_numeric_arguments_are_refused_with_their_name(args, words):
     r = rtctl(*args)
     assert r.returncode == 2 and words in r.stderr

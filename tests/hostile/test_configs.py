@@ -16,14 +16,8 @@ import tomli_w
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rtctl.config import (
-    ConfigError,
-    RigConfig,
-    defaults_line,
-    drive_setup,
-    load_config,
-    with_slowdown,
-)
+from rtctl.config import ConfigError, RigConfig, defaults_line, load_config, with_slowdown
+from rtctl.driver_setup import drive_setup
 from rtctl.sim.service import SIM_CONFIG
 from rtctl.sim.simulator import Simulator
 from rtctl_drivers.cia402 import Cia402Drive
@@ -107,6 +101,12 @@ def test_heartbeat_timeout_above_65535_ms_is_refused_not_spilled_into_the_node_i
 def test_heartbeat_timeout_not_above_the_heartbeat_period_is_refused(tmp_path):
     text = refused(write(tmp_path, bus={"heartbeat_ms": 300}))
     assert "[bus] heartbeat_timeout_ms = 300 ms must exceed [bus] heartbeat_ms = 300 ms" in text
+
+
+def test_an_older_config_s_supervisor_heartbeat_timeout_is_refused_saying_where_it_went(
+        tmp_path):
+    text = refused(write(tmp_path, supervisor={"heartbeat_timeout_ms": 300}))
+    assert "heartbeat_timeout_ms is now [bus] heartbeat_timeout_ms" in text
 
 
 def test_nan_and_inf_are_refused_naming_the_key(tmp_path):
@@ -221,9 +221,11 @@ def test_load_config_of_mutated_sim_toml_returns_a_config_or_names_the_key(mutat
 
 @pytest.mark.parametrize(("keys", "words"), [
     ({"kind": "observer"}, "an observer comes in its gain file"),
-    ({"kind": "kalman"}, "[estimator] kind must be 'finite_difference' or 'filtered'"),
+    ({"kind": "kalman"}, "[estimator] kind must be one of 'finite_difference', 'filtered', "
+                         "got 'kalman'"),
     ({"extra_sensor_noise_counts": -1.0}, "[estimator] extra_sensor_noise_counts must be in"),
-    ({"process_noise_scale": 0.0}, "[estimator] process_noise_scale must be in 1e-6..1e6, not 0"),
+    ({"process_noise_scale": 0.0},
+     "[estimator] process_noise_scale must be in [1e-06, 1e+06], got 0"),
     ({"cutoff_hz": -50.0}, "[estimator] cutoff_hz must be > 0"),
 ], ids=["observer", "unknown kind", "negative noise", "zero scale", "negative cutoff"])
 def test_bad_estimator_tables_are_refused_naming_the_key(tmp_path, keys, words):
@@ -263,4 +265,4 @@ def test_bad_plant_intervals_are_refused_naming_the_key(tmp_path, intervals, wor
 
 def test_negative_friction_in_plant_is_refused(tmp_path):
     text = refused(write(tmp_path, plant={"viscous_friction_N_per_mps": -2.0}))
-    assert "[plant] viscous_friction_N_per_mps must be a finite number >= 0" in text
+    assert "[plant] viscous_friction_N_per_mps must be >= 0 N/(m/s), got " in text

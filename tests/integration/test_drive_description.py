@@ -17,7 +17,8 @@ import canopen
 import pytest
 
 from rtctl.apps.demo import DEMO_GAINS, balance
-from rtctl.config import device_eds, drive_setup, load_config
+from rtctl.config import load_config
+from rtctl.driver_setup import device_eds, drive_setup
 from rtctl.sim.simulator import Simulator
 from rtctl_drivers.cia402 import Cia402Drive, DeviceError
 

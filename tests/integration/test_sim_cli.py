@@ -61,8 +61,14 @@ def test_sim_takes_the_configs_slowdown_and_refuses_a_bad_one(tmp_path):
     assert "stopped at t=0.1" in out  # 0.1 s of plant time, 0.4 s of wall time
     p = start("--config", str(config), "--slowdown", "0.5")
     out, _ = p.communicate(timeout=30)
+    assert p.returncode == ExitStatus.USAGE
+    assert "argument --slowdown: must be >= 1 wall s per plant s" in out and "Traceback" not in out
+    config.write_text((ROOT / "configs/sim.toml").read_text().replace(
+        "[loop]\n", "[loop]\nslowdown = 0.5\n"))
+    p = start("--config", str(config))
+    out, _ = p.communicate(timeout=30)
     assert p.returncode == ExitStatus.BAD_INPUT
-    assert "[loop] slowdown must be >= 1" in out and "Traceback" not in out
+    assert "[loop] slowdown must be >= 1, got 0.5 (wall s per plant s)" in out
 
 
 def test_faults_typed_on_stdin_are_injected_now():

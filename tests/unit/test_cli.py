@@ -107,7 +107,7 @@ def test_bad_config_is_named(tmp_path):
     cfg.write_text("[plant]\ncart_mass_kg = -1\n")
     r = rtctl("gains", "verify", str(PAPER_GAINS), "--config", str(cfg))
     assert r.returncode == ExitStatus.BAD_INPUT, r.stderr
-    assert "[plant] cart_mass_kg must be a finite number > 0" in r.stderr
+    assert "[plant] cart_mass_kg must be > 0 kg, got -1" in r.stderr
     cfg.write_text("[plant]\ncart_mass = 5\n")
     r = rtctl("gains", "verify", str(PAPER_GAINS), "--config", str(cfg))
     assert r.returncode == ExitStatus.BAD_INPUT and "unknown key(s) ['cart_mass']" in r.stderr

@@ -6,7 +6,8 @@ import math
 
 import pytest
 
-from rtctl.config import PlantParams, SensorParams, driver_units
+from rtctl.config import PlantParams, SensorParams
+from rtctl.driver_setup import driver_units
 from rtctl_drivers import cia402
 
 

@@ -9,7 +9,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rtctl.config import PlantParams, SensorParams, SupervisorParams, driver_units
+from rtctl.config import PlantParams, SensorParams, SupervisorParams
+from rtctl.driver_setup import driver_units
 from rtctl.runtime.supervisor import Request, Supervisor
 from rtctl.runtime.update import ActiveGains, Update
 from rtctl.vocabulary import Cause, Mode
