@@ -179,7 +179,7 @@ def balance(seconds: float, gains: Path | None, lockstep: bool = True, quiet: bo
         arm = loop.submit(CommandName.ARM, timeout=10)
         if excite is not None:
             loop.submit(CommandName.START_EXCITATION, timeout=10,
-                        excitation=daemon.excitation(excite))
+                        excitation=daemon.excitations.of(excite, daemon.loop.gains))
         # The process is the demo's alone: on the clock every thread goes SCHED_FIFO (as under
         # `rtctl run`), so no thread holding the GIL waits behind another process.
         # In lockstep the controlled stop comes at the same cycle every run, so does the

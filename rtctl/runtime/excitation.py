@@ -10,13 +10,19 @@ RUNNING or x̂ leaves the certified set x'Px <= 1: the supervisor stays in charg
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from rtctl.config import RigConfig
 from rtctl.design.certify import sampled_bounds
 from rtctl.design.estimator_model import EstimatorSpec
 from rtctl.design.plant import Polytope
+from rtctl.design.workflow import encoder_counts
 from rtctl.errors import RtctlError
+
+if TYPE_CHECKING:  # update.py imports this module
+    from rtctl.runtime.update import ActiveGains
 
 # The PRBS holds each level this long: power from ~0.1 Hz to ~4 Hz, around the pendulum's
 # own ~1 Hz, where the stick's mass and length show apart from the cart's.
@@ -93,3 +99,57 @@ class Excitation:
         done = min(max(self.k - self.delay_cycles, 0), self.cycles)
         return {"amplitude_Nm": self.amplitude_Nm, "cycles": self.cycles, "done_cycles": done,
                 "ended": self.ended}
+
+
+class Excitations:
+    """What an "excite" request becomes with the running gain: the allowance it leaves
+    (computed once per gain: seconds of numpy) and the bounded `Excitation`."""
+
+    def __init__(self, cfg: RigConfig, model: Polytope, rate_hz: float) -> None:
+        self.cfg, self.model, self.rate = cfg, model, rate_hz
+        self.last: tuple[str, float] = ("", 0.0)  # (gains id, N*m) of the last allowance
+
+    def allowance_Nm(self, g: ActiveGains) -> float:
+        if self.last[0] != g.id:
+            m_count, rad_count = encoder_counts(self.cfg)
+            self.last = (g.id, allowance_Nm(
+                self.model, np.reshape(g.K, (1, -1)), self.rate, g.estimator,
+                (0.5 * m_count, 0.5 * rad_count), self.cfg.supervisor.soft_track_m))
+        return self.last[1]
+
+    def of(self, request: dict[str, Any], g: ActiveGains) -> Excitation:
+        """{"seconds": S, "amplitude_Nm": A (default 0.8 of what the gain allows),
+        "delay_s": D, "seed": N, "bit_s": B (each PRBS level held, default BIT_S)} → the
+        bounded excitation; ExcitationError names what is wrong or too much."""
+        seconds = _number(request, "seconds", 1.0, 600.0)
+        delay_s = _number(request, "delay_s", 0.0, 60.0, default=0.0)
+        bit_s = _number(request, "bit_s", 0.005, 10.0, default=BIT_S)
+        seed = request.get("seed", 0)
+        if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
+            raise ExcitationError("\"seed\" must be an integer 0..2^32-1")
+        limit = self.allowance_Nm(g)
+        if limit <= 0:
+            raise ExcitationError(
+                f"gains {g.id} leave no room for an excitation: their sampled loop's "
+                "disturbance margin against [supervisor] soft_track_m is used up by the "
+                "design's disturbance bounds")
+        amplitude = _number(request, "amplitude_Nm", 1e-6, 10.0, default=DEFAULT_FRACTION * limit)
+        if amplitude > limit:
+            raise ExcitationError(
+                f"+/-{amplitude:.4g} N*m is more than gains {g.id} allow: +/-{limit:.4g} N*m "
+                f"keeps |x_c| within [supervisor] soft_track_m = "
+                f"{self.cfg.supervisor.soft_track_m:g} m on top of the design's disturbance "
+                "bounds (the sampled loop's disturbance margin)")
+        return Excitation(amplitude, round(seconds * self.rate), round(delay_s * self.rate), seed,
+                          max(1, round(bit_s * self.rate)))
+
+
+def _number(request: dict[str, Any], key: str, low: float, high: float,
+            default: float | None = None) -> float:
+    """request[key] as a number in [low, high], or `default` when it is absent."""
+    value = request.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not (
+            low <= value <= high):
+        raise ExcitationError(f"\"{key}\" must be a number in {low:g}..{high:g}"
+                              + ("" if default is None else " or left out"))
+    return float(value)

@@ -255,7 +255,7 @@ def test_stop_and_status_answer_while_an_install_verifies_and_a_second_install_i
     installer.start()
     try:
         end = time.monotonic() + 30
-        while live_rig.daemon._verifier is None:
+        while live_rig.daemon.installer.verifier is None:
             assert installer.is_alive(), f"the install ended before it was seen: {results}"
             assert time.monotonic() < end, "no verification subprocess within 30 s"
             time.sleep(0.005)
@@ -264,7 +264,7 @@ def test_stop_and_status_answer_while_an_install_verifies_and_a_second_install_i
         status_ok(path, timeout_s=2.0)
         took_s = time.monotonic() - t0
         second = control.call(path, {"cmd": "gains_install", "file": text}, timeout=2.0)
-        verifying = live_rig.daemon._verifier is not None
+        verifying = live_rig.daemon.installer.verifier is not None
     finally:
         installer.join(timeout=130)
     assert not installer.is_alive(), "the install did not end within 130 s"

@@ -53,7 +53,7 @@ def test_gain_without_certificate_is_refused_and_current_and_history_stay(idle_r
     again = Daemon(idle_rig.cfg, state_dir=tmp_path / "state", lockstep=True,
                    control_socket=tmp_path / "again.sock", realtime=False)
     try:
-        stored, _ = again._initial_gains()
+        stored, _ = again.installer.initial(None)
         assert stored.gain.sha256 == gains.load(PAPER_GAINS).sha256
     finally:
         again.close()

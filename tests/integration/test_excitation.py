@@ -12,23 +12,27 @@ RATE = 1000
 UPRIGHT = (0.0, 0.0, 0.0, 0.0)  # no release transient: x'Px stays well inside the set
 
 
+def excitation(rig, request: dict):
+    """What the daemon makes of an "excite" request with its running gains."""
+    return rig.daemon.excitations.of(request, rig.daemon.loop.gains)
+
+
 def start(rig, **request) -> dict:
-    return rig.request(CommandName.START_EXCITATION,
-                       excitation=rig.daemon.excitation(request))
+    return rig.request(CommandName.START_EXCITATION, excitation=excitation(rig, request))
 
 
 def test_the_allowance_is_the_sampled_margin_left_above_the_band_and_more_is_refused(
         rig_factory):
     rig = rig_factory(sim={"platform_scale": 0.0})
-    limit = rig.daemon.excitation_allowance_Nm()
+    limit = rig.daemon.excitations.allowance_Nm(rig.daemon.loop.gains)
     # The paper's K*: its sampled loop keeps |x_c| within the soft limit for ~4.7 times the
     # design's band of 0.0228 N*m, which leaves ~3.7 bands for the excitation.
     assert 0.05 < limit < 0.12, limit
     with pytest.raises(ExcitationError, match=r"more than gains paper-K-star@\w+ allow: \+/-0\.1"):
-        rig.daemon.excitation({"seconds": 5.0, "amplitude_Nm": limit * 1.01})
-    assert rig.daemon.excitation({"seconds": 5.0}).amplitude_Nm == pytest.approx(0.8 * limit)
-    assert rig.daemon.excitation({"seconds": 5.0}).bit_cycles == 100  # 0.1 s at 1 kHz
-    assert rig.daemon.excitation({"seconds": 5.0, "bit_s": 0.25}).bit_cycles == 250
+        excitation(rig, {"seconds": 5.0, "amplitude_Nm": limit * 1.01})
+    assert excitation(rig, {"seconds": 5.0}).amplitude_Nm == pytest.approx(0.8 * limit)
+    assert excitation(rig, {"seconds": 5.0}).bit_cycles == 100  # 0.1 s at 1 kHz
+    assert excitation(rig, {"seconds": 5.0, "bit_s": 0.25}).bit_cycles == 250
     assert rig.loop.update.excitation is None
 
 
@@ -43,7 +47,7 @@ def test_the_allowance_is_the_sampled_margin_left_above_the_band_and_more_is_ref
 def test_a_bad_excitation_request_names_its_key_and_starts_nothing(rig_factory, request_, key):
     rig = rig_factory()
     with pytest.raises(ExcitationError, match=f'"{key}"'):
-        rig.daemon.excitation(request_)
+        excitation(rig, request_)
     assert rig.loop.update.excitation is None
 
 
@@ -110,11 +114,11 @@ def test_the_control_socket_request_starts_one_or_refuses_with_the_allowance(rig
     # requests below are handled (it did once, at about 10 kHz).
     runner = rig.run_async()
     deadline = time.monotonic() + 60
-    too_much = rig.daemon.handle({"cmd": "excite", "seconds": 1.0, "amplitude_Nm": 1.0,
+    too_much = rig.daemon.requests.handle({"cmd": "excite", "seconds": 1.0, "amplitude_Nm": 1.0,
                                   "deadline_s": deadline})
     assert not too_much["ok"] and "nothing started" in too_much["error"], too_much
     assert too_much["allowance_Nm"] > 0 and rig.loop.update.excitation is None
-    reply = rig.daemon.handle({"cmd": "excite", "seconds": 1.0, "deadline_s": deadline})
+    reply = rig.daemon.requests.handle({"cmd": "excite", "seconds": 1.0, "deadline_s": deadline})
     assert reply["ok"], reply
     assert "PRBS for 1000 cycles" in reply["message"]
     while time.monotonic() < deadline and not rig.loop.update.excitation.status()["ended"]:

@@ -148,13 +148,13 @@ def test_a_swap_to_gains_with_less_room_stops_the_running_excitation(rig_factory
                                                                       little_room_gains):
     # Upright and still: nothing but the swap ends the excitation.
     rig = running_rig(rig_factory, sim={"platform_scale": 0.0}, x0=(0.0, 0.0, 0.0, 0.0))
-    room = rig.daemon.excitation_allowance_Nm()
-    started = rig.daemon.handle({"cmd": "excite", "seconds": 600.0, "amplitude_Nm": room,
+    room = rig.daemon.excitations.allowance_Nm(rig.daemon.loop.gains)
+    started = rig.daemon.requests.handle({"cmd": "excite", "seconds": 600.0, "amplitude_Nm": room,
                                  "deadline_s": time.monotonic() + 60})
     assert started["ok"], started
     reply = install(rig, little_room_gains.read_text())
     assert reply["ok"], reply
-    smaller = rig.daemon.excitation_allowance_Nm()  # now the new gain's
+    smaller = rig.daemon.excitations.allowance_Nm(rig.daemon.loop.gains)  # now the new gain's
     assert smaller < room, (smaller, room)
     e = rig.loop.update.excitation
     assert not e.active and e.ended == (

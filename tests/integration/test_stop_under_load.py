@@ -132,9 +132,9 @@ def measure_stop_under_load(rig, observer) -> None:
         assert attackers.stdout is not None and attackers.stdin is not None
         assert attackers.stdout.readline() == "ready\n", "the attacking clients did not start"
         installer.start()
-        bounded_wait(lambda: rig.daemon._verifier is not None, 30,
+        bounded_wait(lambda: rig.daemon.installer.verifier is not None, 30,
                      "the install's verification subprocess")
-        verifier = rig.daemon._verifier
+        verifier = rig.daemon.installer.verifier
         assert verifier is not None, "the install's verification ended as soon as it began"
         verifier.send_signal(signal.SIGSTOP)
         spinner = subprocess.Popen(SPINNER)
@@ -154,7 +154,7 @@ def measure_stop_under_load(rig, observer) -> None:
         attackers.stdin.write("go\n")
         attackers.stdin.flush()
         stop = json.loads(attackers.stdout.readline())
-        verifying = rig.daemon._verifier is verifier
+        verifying = rig.daemon.installer.verifier is verifier
         verifier.send_signal(signal.SIGCONT)
         reply, t_asked, t_answered = stop["reply"], stop["t_asked"], stop["t_answered"]
         bounded_wait(lambda: rig.loop.sup.mode != Mode.RUNNING, 5,
