@@ -25,6 +25,39 @@ from rtctl_drivers.canopen_ids import (
 from rtctl_drivers.sync_pairing import NONE, ReplyCount, SyncLog
 from rtctl_drivers.units import Units
 
+# In lockstep the replies come as fast as the simulator makes them: a generous wait.
+LOCKSTEP_READ_TIMEOUT_S = 0.5
+
+
+@dataclass(frozen=True)
+class CycleTiming:
+    """How a cycle on the rig keeps time, the control loop's and commissioning's alike:
+    periods of plant time, each `slowdown` times as long on the wall (a slowed VM); the
+    TPDOs awaited `read_budget_fraction` of the wall period after SYNC (in lockstep, as long
+    as the simulator takes); the master's heartbeat every `heartbeat_ms`."""
+
+    rate_hz: float
+    heartbeat_ms: int
+    read_budget_fraction: float = 0.6
+    slowdown: float = 1.0
+    lockstep: bool = False
+
+    @property
+    def period_s(self) -> float:  # plant time
+        return 1.0 / self.rate_hz
+
+    @property
+    def wall_period_s(self) -> float:
+        return self.period_s * self.slowdown
+
+    @property
+    def read_budget_s(self) -> float:
+        return (LOCKSTEP_READ_TIMEOUT_S if self.lockstep
+                else self.read_budget_fraction * self.wall_period_s)
+
+    def heartbeat_due(self, k: int) -> bool:
+        return k % max(1, round(self.heartbeat_ms / 1000 / self.period_s)) == 0
+
 
 @dataclass(frozen=True)
 class RigIds:

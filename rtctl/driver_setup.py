@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 
 from rtctl_drivers import cia402, cia406
 from rtctl_drivers.device import Heartbeats, Identity
+from rtctl_drivers.rig import CycleTiming
 from rtctl_drivers.units import Units
 
 if TYPE_CHECKING:  # config imports this module for its checks
@@ -67,3 +68,9 @@ def driver_units(sensors: SensorParams, plant: PlantParams) -> Units:
         stick_zero_counts=sensors.stick_zero_counts,
         rated_torque_Nm=sensors.rated_torque_mNm / 1000.0,
     )
+
+
+def cycle_timing(cfg: RigConfig, lockstep: bool) -> CycleTiming:
+    """The loop's and commissioning's cycle, from [control], [bus] and [loop]."""
+    return CycleTiming(cfg.control.rate_hz, cfg.bus.heartbeat_ms, cfg.loop.read_budget_fraction,
+                       cfg.loop.slowdown, lockstep)

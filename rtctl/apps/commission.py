@@ -34,6 +34,7 @@ from typing import Protocol
 
 from rtctl.config import CommissioningParams, RigConfig
 from rtctl.design.plant import force_per_torque
+from rtctl.driver_setup import cycle_timing
 from rtctl.errors import ExitStatus, RtctlError
 from rtctl.runtime.commissioning import (
     Breakaway,
@@ -44,7 +45,6 @@ from rtctl.runtime.commissioning import (
     metres_per_count,
 )
 from rtctl.runtime.devices import Devices
-from rtctl.runtime.loop import LOCKSTEP_READ_TIMEOUT_S
 from rtctl_drivers import cia402
 from rtctl_drivers.cia402 import PowerState, controlword_toward, power_state
 from rtctl_drivers.rig import Reading
@@ -101,12 +101,8 @@ class Bench:
     def __init__(self, devices: Devices, cfg: RigConfig, lockstep: bool) -> None:
         self.rig = devices.rig(counts_units(cfg))
         self.cfg = cfg
-        self.period_s = 1.0 / cfg.control.rate_hz
-        self.wall_period_s = self.period_s * cfg.loop.slowdown
-        self.lockstep = lockstep
-        self.budget_s = LOCKSTEP_READ_TIMEOUT_S if lockstep else (
-            cfg.loop.read_budget_fraction * self.wall_period_s)
-        self.heartbeat_every = max(1, round(cfg.bus.heartbeat_ms / 1000 / self.period_s))
+        self.timing = cycle_timing(cfg, lockstep)  # the control loop's
+        self.period_s = self.timing.period_s
         self.limit_Nm = cfg.commissioning.torque_limit_Nm
         self.k = 0
         self._t0 = time.monotonic()
@@ -119,13 +115,13 @@ class Bench:
 
     def cycle(self, torque_Nm: float = 0.0, target: int = cia402.DISABLED) -> Reading:
         """One period: SYNC, both TPDOs, the RPDO with the torque (clamped) toward `target`."""
-        if not self.lockstep:
-            delay = self._t0 + self.k * self.wall_period_s - time.monotonic()
+        if not self.timing.lockstep:
+            delay = self._t0 + self.k * self.timing.wall_period_s - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
         t_sync = time.monotonic()
         self.rig.sync(self.k * self.period_s, self.k * self.period_s)  # plant time, its slot
-        r = self.rig.read(t_sync, self.budget_s, self.lockstep)
+        r = self.rig.read(t_sync, self.timing.read_budget_s, self.timing.lockstep)
         self._missing = 0 if r.got_drive and r.got_encoder else self._missing + 1
         if self._missing > MISSING_LIMIT:
             self.rig.write(cia402.CW_DISABLE_VOLTAGE, 0.0, heartbeat=False)
@@ -137,7 +133,7 @@ class Bench:
                                   "read its error code 0x603F, clear the cause, then again")
         torque = max(-self.limit_Nm, min(self.limit_Nm, torque_Nm))
         self.rig.write(controlword_toward(r.statusword, target), torque,
-                       heartbeat=self.k % self.heartbeat_every == 0)
+                       heartbeat=self.timing.heartbeat_due(self.k))
         self.cart.append(round(r.cart_m))
         self.k += 1
         return r

@@ -18,7 +18,7 @@ import can
 
 from rtctl.config import RigConfig, defaults_line
 from rtctl.design.plant import rig_polytope
-from rtctl.driver_setup import driver_units
+from rtctl.driver_setup import cycle_timing, driver_units
 from rtctl.errors import RtctlError
 from rtctl.lockstep import LockstepSchedule
 from rtctl.ring import Ring, RingWriter
@@ -104,15 +104,14 @@ class Daemon:
                 log.info("%s: its DCF's ParameterValues written: %s", dev.label, ", ".join(
                     f"0x{i:04X}:{sub:02X} = {v}" for i, sub, v in dev.dcf))
         b, c = self.cfg.bus, self.cfg.control
-        period, slowdown = 1.0 / self.rate, self.cfg.loop.slowdown
+        period = 1.0 / self.rate
         update = Update(
             units=rig.units, period_s=period, gains=self.installer.active(stored, limits),
             supervisor=Supervisor(self.cfg.supervisor, period, c.torque_limit_Nm,
                                   b.heartbeat_timeout_ms))
         self.loop = ControlLoop(
-            rig=rig, update=update, ring=RingWriter(self.ring), rate_hz=self.rate,
-            heartbeat_ms=b.heartbeat_ms, read_budget_fraction=self.cfg.loop.read_budget_fraction,
-            spin_us=self.cfg.loop.spin_us, lockstep=self.lockstep, slowdown=slowdown,
+            rig=rig, update=update, ring=RingWriter(self.ring),
+            timing=cycle_timing(self.cfg, self.lockstep), spin_us=self.cfg.loop.spin_us,
             schedule=self.schedule)
         self.loop.sup.arm_refusal = self.arm_refusal
         self.loop.watches = [DeviceWatch(devices.drive.node, self.loop.now, "drive"),

@@ -46,9 +46,8 @@ from rtctl.runtime.update import ActiveGains, Update
 from rtctl.vocabulary import DESCRIPTIONS, Cause, Mode
 from rtctl_drivers import cia402
 from rtctl_drivers.device import DeviceWatch
-from rtctl_drivers.rig import CanRig, Reading
+from rtctl_drivers.rig import CanRig, CycleTiming, Reading
 
-LOCKSTEP_READ_TIMEOUT_S = 0.5
 STATS_WINDOW = 1 << 16
 # The watchdog is fed by a loop that has met this many deadlines in a row (10 ms at 1 kHz):
 # a loop starved of the CPU meets one now and then, and that is no sign of health.
@@ -142,23 +141,17 @@ class ControlLoop:
     only through `request` (answered at a cycle boundary) and read `stats` and `slots`.
     """
 
-    def __init__(self, *, rig: CanRig, update: Update, ring: RingWriter, rate_hz: float,
-                 heartbeat_ms: int, read_budget_fraction: float = 0.6, spin_us: float = 200.0,
-                 lockstep: bool = False, slowdown: float = 1.0,
-                 schedule: LockstepSchedule | None = None) -> None:
+    def __init__(self, *, rig: CanRig, update: Update, ring: RingWriter, timing: CycleTiming,
+                 spin_us: float = 200.0, schedule: LockstepSchedule | None = None) -> None:
         self.rig = rig
         self.update = update
         self.ring = ring
-        self.period = 1.0 / rate_hz  # plant time
-        self.slowdown = slowdown
-        self.wall_period = self.period * slowdown
-        self.lockstep = lockstep
+        self.timing = timing
+        self.period, self.wall_period = timing.period_s, timing.wall_period_s
+        self.slowdown, self.lockstep = timing.slowdown, timing.lockstep
         # Lockstep's clock, shared with a simulator in this process (its timing faults).
         self.schedule = schedule or LockstepSchedule(self.period)
-        self.budget = LOCKSTEP_READ_TIMEOUT_S if lockstep else (
-            read_budget_fraction * self.wall_period)
         self.spin = spin_us * 1e-6
-        self.heartbeat_every = max(1, round(heartbeat_ms / 1000 / self.period))
         # The update's parts, by the names the daemon, the status and the tests use.
         self.sup, self.slots = update.sup, update.slots
         self.commands: queue.SimpleQueue[Command] = queue.SimpleQueue()
@@ -222,11 +215,11 @@ class ControlLoop:
         t_sync = time.monotonic()
         if not self.rig.bcm:
             self.rig.sync(self._plant_time(t_sync), self._due_time(k))
-        r = self.rig.read(t_sync, self.budget, self.lockstep)
+        r = self.rig.read(t_sync, self.timing.read_budget_s, self.lockstep)
         t_read = time.monotonic()
         torque_cmd, cw = self._update(r)
         t_update = time.monotonic()
-        self.rig.write(cw, torque_cmd, heartbeat=k % self.heartbeat_every == 0)
+        self.rig.write(cw, torque_cmd, heartbeat=self.timing.heartbeat_due(k))
         t_sent = time.monotonic()
         self._record(k, wake_error, t_sync, t_read, t_update, t_sent, r, torque_cmd, cw)
         self._take_commands()

@@ -33,7 +33,7 @@ from rtctl.runtime.update import ActiveGains, Update
 from rtctl.vocabulary import Cause, Mode
 from rtctl_drivers import cia402, cia406
 from rtctl_drivers.canopen_ids import SYNC_ID
-from rtctl_drivers.rig import CanRig, RigIds
+from rtctl_drivers.rig import CanRig, CycleTiming, RigIds
 from rtctl_drivers.units import Units
 
 RATE_HZ = 25.0
@@ -140,8 +140,8 @@ def make_loop(channel: str, ring: Ring) -> ControlLoop:
     update = Update(units=UNITS, period_s=T,
                     gains=ActiveGains.of(zeros, np.zeros((4, 4)), 0.1, 1, "zero"),
                     supervisor=Supervisor(params, T, 1.0))
-    return ControlLoop(rig=rig, update=update, ring=RingWriter(ring), rate_hz=RATE_HZ,
-                       heartbeat_ms=1000)
+    return ControlLoop(rig=rig, update=update, ring=RingWriter(ring),
+                       timing=CycleTiming(RATE_HZ, heartbeat_ms=1000))
 
 
 # Each script, and the loop counter it must move (so the script did what it says).
