@@ -1,10 +1,10 @@
 """`rtctl sim` and `rtctl run` as two processes on the host-local bus, as the README shows
 them: on the host's clock, the paper's whole 20 s scenario with K* and the observer, the
-default estimator (the HIL guest, 40x slower, runs its first 8 s on SocketCAN).
+default estimator (the HIL guest, 20x slower, runs its first 8 s on SocketCAN).
 
-Slowed 4x: at 1x this host's own wake-up latency (cyclictest p99 0.7 ms while the suite
+Slowed 2x: at 1x this host's own wake-up latency (cyclictest p99 0.7 ms while the suite
 runs) makes late cycles an OVERRUN; what is tested here is the two processes' bus. The
-host stalls the daemon now and then (24 ms seen: 6 periods of plant time, the drive
+host stalls the daemon now and then (24 ms seen: 12 periods of plant time, the drive
 holding its torque): with finite differences such a stall near the paper's x0 can send
 the cart at 0.7 m/s and rightly trip SOFT_TRACK; the observer holds 25 ms stalls every
 0.6 s of wall time."""
@@ -28,11 +28,11 @@ from ..steady_loop import wait_for_steady_loop
 pytestmark = pytest.mark.slow
 
 BALANCE_S = 20.0  # of plant time, after the arm: the paper's whole scenario
-SLOWDOWN = 4.0
+SLOWDOWN = 2.0
 START_S = 60.0  # two Python start-ups, the daemon's checks, on a loaded 2-core host
 
 
-def test_on_the_host_clock_rtctl_sim_and_rtctl_run_as_two_processes_balance_slowed_4x(
+def test_on_the_host_clock_rtctl_sim_and_rtctl_run_as_two_processes_balance_slowed_2x(
         tmp_path, host_clock):
     channel = f"two-{os.getpid()}"
     config = tmp_path / "local.toml"
