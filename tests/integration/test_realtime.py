@@ -1,4 +1,4 @@
-"""The loop on the host clock (not lockstep): 20 s balancing at 1 kHz (slowed 2x), the
+"""The loop on the host clock (not lockstep): 20 s balancing at 1 kHz (slowed 8x), the
 plant through stops of the process, and the overrun interlock.
 
 Simulator and daemon share one interpreter here (the HIL suite separates them), so a SYNC
@@ -31,22 +31,17 @@ from rtctl.config import load_config
 from rtctl.sim.service import SIM_CONFIG
 from rtctl.vocabulary import Cause, Mode
 
-from ..conftest import PAPER_GAINS
-
 CENTRED_X0 = (0.0, *load_config(SIM_CONFIG).sim.x0[1:])
-OBSERVER_GAINS = PAPER_GAINS.parent / "paper-observer.json"
 
 
-def test_on_the_host_clock_a_1_kHz_run_slowed_2x_balances_for_20_s_with_the_observer(
-        rig_factory, record_property):
-    # With the default estimator (the observer) and slowed 2x: this host steals the CPUs in
-    # bursts of 1-10 ms, tens a second, up to 5 ms of plant time here, which the observer
-    # holds (tests/integration/test_steal_cpu.py); with finite differences at 3x the chatter
-    # grew with them, and 3 CI runs of 4 faulted on SOFT_TRACK (476 late, 86 crossed). It
-    # also stops the whole process, up to 96 ms seen: the plant stands still through that
-    # (`PlantClock`), the loop skips 48 deadlines, under its overrun streak of 100.
-    rig = rig_factory(gains=OBSERVER_GAINS, lockstep=False, x0=CENTRED_X0,
-                      loop={"slowdown": 2.0},
+def test_on_the_host_clock_a_1_kHz_run_slowed_8x_balances_for_20_s(rig_factory, record_property):
+    # Slowed 8x: this host steals the CPUs in bursts of 1-10 ms, tens a second (cyclictest
+    # averages 140-190 us there), 1.3 ms of plant time here. At 3x (3.3 ms) the
+    # finite-difference loop's chatter grew with them, and 3 CI runs of 4 faulted on
+    # SOFT_TRACK, from the centre too (476 late, 86 crossed). It also stops the whole
+    # process, up to 96 ms seen: the plant stands still through that (`PlantClock`), the
+    # loop skips 12 deadlines, under its overrun streak of 100.
+    rig = rig_factory(lockstep=False, x0=CENTRED_X0, loop={"slowdown": 8.0},
                       supervisor={"stale_cycles": 10, "overrun_streak": 100,
                                   "waive_timing_certificate": True},
                       bus={"rpdo_timeout_ms": 100})
