@@ -10,6 +10,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 
 import can
 
@@ -42,21 +43,26 @@ class CycleTiming:
     slowdown: float = 1.0
     lockstep: bool = False
 
-    @property
+    # Derived once: the cycle reads them every period.
+    @cached_property
     def period_s(self) -> float:  # plant time
         return 1.0 / self.rate_hz
 
-    @property
+    @cached_property
     def wall_period_s(self) -> float:
         return self.period_s * self.slowdown
 
-    @property
+    @cached_property
     def read_budget_s(self) -> float:
         return (LOCKSTEP_READ_TIMEOUT_S if self.lockstep
                 else self.read_budget_fraction * self.wall_period_s)
 
+    @cached_property
+    def heartbeat_every(self) -> int:  # cycles
+        return max(1, round(self.heartbeat_ms / 1000 / self.period_s))
+
     def heartbeat_due(self, k: int) -> bool:
-        return k % max(1, round(self.heartbeat_ms / 1000 / self.period_s)) == 0
+        return k % self.heartbeat_every == 0
 
 
 @dataclass(frozen=True)
