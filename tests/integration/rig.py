@@ -21,6 +21,8 @@ from rtctl.sim.simulator import Simulator
 
 from ..host_clock import HostClock
 
+SIM_WAKE_WALL_S = 0.002
+
 
 def sim_config(channel: str, **tables) -> RigConfig:
     """configs/sim.toml on a host-local channel, with tables replaced field by field."""
@@ -53,9 +55,15 @@ class Rig:
             sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         assert lockstep or not timing, "the master's timing faults replay in lockstep"
         schedule = LockstepSchedule(1.0 / rate, timing) if lockstep else None
+        # The simulator's thread wakes every SIM_WAKE_WALL_S of wall time, however slowed: a
+        # stop of this whole process moves the plant through STALL_READS wakes of it (8 ms of
+        # wall time, 1 ms of plant at 8x) with the torque held, then the plant stands still.
+        # Woken every 2 ms of plant time instead, a stop at 8x ran it 8 ms open loop: a held
+        # 2.5 N*m of the finite-difference loop's chatter threw the cart to 1.1 m/s.
         self.sim = Simulator(cfg, can.Bus(interface="rtctl_local", channel=cfg.bus.channel),
                              lockstep=lockstep, scenario=[parse_step(f) for f in faults],
-                             x0=x0, tick_s=0.002, truth_capacity=int(40 * rate),
+                             x0=x0, tick_s=SIM_WAKE_WALL_S / cfg.loop.slowdown,
+                             truth_capacity=int(40 * rate),
                              slowdown=cfg.loop.slowdown, schedule=schedule)
         self.sim.start()
         self.daemon = Daemon(cfg, config_path=None, gains_file=gains, lockstep=lockstep,
