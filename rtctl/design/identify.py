@@ -71,10 +71,18 @@ LAGS = (0, -1, 1, 2, 3)  # cycles from 0x6077 to the motion it causes, tried in 
 # truth, 60 and more where friction the fit did not model made intervals miss it.
 ADEQUATE = 20.0
 NOISE_ABOVE_HZ = 100.0
-# Slower than this (filtered) the cart may be at rest, held by Coulomb friction; the fit
-# leaves such samples out with this much on either side, the low-pass's reach.
-MOVING_MPS = 0.02
-REST_GUARD_S = 0.1
+# Slower than this (filtered) the cart may be at rest or creeping stick-slip, held by
+# Coulomb friction, which the model does not describe: the fit leaves such samples out, at
+# the first of these speeds that leaves a fit. Seen on a drawn rig at its true parameters:
+# 43 times the noise floor at 0.02-0.04 m/s, 1.1 times at 0.04-0.08 m/s.
+MOVING_MPS = (0.02, 0.04, 0.08)
+# ... with this much on either side, the low-pass's reach (its zero-phase impulse response
+# is under 0.3 % of its peak 0.25 s out). At 0.1 s the rest leaked into what was kept: 50
+# times the noise floor at the true parameters, against 1.9 times at 0.25 s.
+REST_GUARD_S = 0.25
+# Of the cart's motion with the rest left out, over all recordings: less is refused (fits
+# to the 1-2 s of a release transient missed their truth on drawn rigs).
+MIN_MOVING_S = 5.0
 # Where the data show each parameter, for a refusal to say what is missing.
 SHOWS_IN = {"cart_mass_kg": "the cart accelerated by torque beyond the deadzone",
             "stick_mass_kg": "the stick's lean pushing on the cart, 3/4 m_s g theta: a "
@@ -132,7 +140,9 @@ class Identification:
     residual_rms: tuple[float, float]  # m/s^2, rad/s^2
     signal_rms: tuple[float, float]  # the filtered measured accelerations
     noise_floor: float  # m/s^2: what the cart encoder's noise leaves in the fit
-    at_rest_left_out: bool = False  # fitted to the cart's motion alone (Coulomb friction)
+    # Fitted to the cart's motion alone, slower than this (m/s) left out (Coulomb
+    # friction); 0: every sample fitted.
+    rest_below_mps: float = 0.0
     prediction_rms: tuple[float, float] = (math.nan, math.nan)  # m, rad, over PREDICTION_S
     fit_wall_s: float = 0.0
 
@@ -157,8 +167,8 @@ class Identification:
         out.append(f"fit residual RMS: cart {ra:.4g} m/s^2 of {sa:.4g} ({ra / sa:.1%}; "
                    f"{ra / self.noise_floor:.1f} times the encoder noise's), stick "
                    f"{rt:.4g} rad/s^2 of {st:.4g} ({rt / st:.1%}), below {LOWPASS_HZ:g} Hz"
-                   + ("; the cart at rest left out (Coulomb friction holds it there)"
-                      if self.at_rest_left_out else ""))
+                   + (f"; the cart slower than {self.rest_below_mps:g} m/s left out (at rest "
+                      "or creeping, Coulomb friction holds it)" if self.rest_below_mps else ""))
         if not math.isnan(self.prediction_rms[0]):
             out.append(f"prediction over {PREDICTION_S:g} s from the measured state: RMS error "
                        f"x_c {self.prediction_rms[0] * 1000:.3f} mm, theta "
@@ -187,10 +197,11 @@ def _lowpass(rate_hz: float):
     return lambda x: signal.sosfiltfilt(sos, x, axis=-1)
 
 
-def _prepare(seg: Segment, lag: int, rate_hz: float, without_rest: bool = False
+def _prepare(seg: Segment, lag: int, rate_hz: float, rest_below_mps: float = 0.0
              ) -> _Prepared:
     """The segment with its torque `lag` cycles later than its positions (earlier if < 0);
-    `without_rest`: the samples the filter mixes with the cart at rest or turning left out."""
+    `rest_below_mps`: the samples the filter mixes with the cart slower than this (at rest,
+    creeping or turning) left out."""
     dt = 1.0 / rate_hz
     lp = _lowpass(rate_hz)
     n = seg.cycles - abs(lag)
@@ -203,8 +214,8 @@ def _prepare(seg: Segment, lag: int, rate_hz: float, without_rest: bool = False
     keep[edge:-edge] = True
     xc_dot = np.diff(xc) / dt
     xc_dot_filtered = lp(xc_dot)
-    if without_rest:
-        slow = np.abs(0.5 * (xc_dot_filtered[1:] + xc_dot_filtered[:-1])) < MOVING_MPS
+    if rest_below_mps:
+        slow = np.abs(0.5 * (xc_dot_filtered[1:] + xc_dot_filtered[:-1])) < rest_below_mps
         keep &= ~ndimage.binary_dilation(slow, iterations=max(1, round(REST_GUARD_S * rate_hz)))
     return _Prepared(theta=0.5 * (th[1:] + th[:-1]), thetadot_filtered=lp(np.diff(th) / dt),
                      xc_dot=xc_dot, xc_dot_filtered=xc_dot_filtered, torque=tau[:-1],
@@ -261,20 +272,9 @@ def identify(segments: list[Segment], base: PlantParams, rate_hz: float,
     start = dataclasses.replace(base, **held)
     free = [n for n in PARAMETERS if n not in held]
     floor = cart_noise_floor(segments, rate_hz)
-    fit = _fit_lags(segments, start, free, rate_hz, without_rest=False)
+    fit = _fit_lags(segments, start, free, rate_hz)
     if fit.residual_rms[0] > ADEQUATE * floor:
-        # A cart at rest is held by whatever friction it takes, which no model of its
-        # motion predicts: fitted again to the motion alone.
-        fit = _fit_lags(segments, start, free, rate_hz, without_rest=True)
-        if fit.residual_rms[0] > ADEQUATE * floor:
-            raise IdentificationError(
-                f"the model does not explain the cart's motion: the fit leaves "
-                f"{fit.residual_rms[0]:.3g} m/s^2 RMS of its acceleration (below "
-                f"{LOWPASS_HZ:g} Hz), {fit.residual_rms[0] / floor:.0f} times what the "
-                f"encoders' noise accounts for ({floor:.3g} m/s^2; at most {ADEQUATE:g} "
-                "times is taken as a fit), with the cart at rest left out. Something it "
-                "lacks acts on the cart (friction other than Coulomb and viscous, backlash, "
-                "a platform that moves), or the recording is of another rig")
+        fit = _fit_motion(segments, start, free, rate_hz, floor, fit, seconds)
     estimates = {name: Estimate(name, v, v, v, held=True) for name, v in held.items()}
     for i, name in enumerate(free):
         v, half = float(fit.x[i]), SIGMAS * math.sqrt(max(float(fit.cov[i, i]), 0.0))
@@ -290,7 +290,7 @@ def identify(segments: list[Segment], base: PlantParams, rate_hz: float,
         segments=len(segments), sources=sorted({s.source for s in segments}),
         lag_cycles=fit.lag, command_delay_cycles=command_delay_cycles(segments),
         residual_rms=fit.residual_rms, signal_rms=fit.signal_rms,
-        at_rest_left_out=fit.without_rest, noise_floor=floor,
+        rest_below_mps=fit.rest_below_mps, noise_floor=floor,
         fit_wall_s=time.perf_counter() - t0)
     _check_determined(ident, segments)
     return ident
@@ -304,21 +304,54 @@ class _Fit:
     lag: int
     residual_rms: tuple[float, float]  # m/s^2, rad/s^2, the length as fitted here
     signal_rms: tuple[float, float]
-    without_rest: bool
+    rest_below_mps: float
+    kept_s: float  # of samples fitted
+
+
+def _fit_motion(segments: list[Segment], start: PlantParams, free: list[str], rate_hz: float,
+                floor: float, all_fitted: _Fit, seconds: float) -> _Fit:
+    """The fit to the cart's motion alone: a cart at rest or creeping is held by whatever
+    friction it takes, which no model of its motion predicts. The slowest speed of
+    MOVING_MPS below which leaving the samples out leaves a fit; refused when none does, or
+    when what is left is under MIN_MOVING_S (`all_fitted`, the fit to every sample, for
+    the refusal's figures)."""
+    for moving in MOVING_MPS:
+        fit = _fit_lags(segments, start, free, rate_hz, rest_below_mps=moving)
+        if fit.kept_s < MIN_MOVING_S:
+            raise IdentificationError(
+                f"too little motion: the cart moved faster than {moving:g} m/s (and "
+                f"{REST_GUARD_S:g} s or more from slower) for {fit.kept_s:.1f} s of the "
+                f"{seconds:.0f} s; the rest of the time it was at rest or creeping, held by "
+                "Coulomb friction, which the model does not describe (fitted to all of it, "
+                f"the cart's residual is {all_fitted.residual_rms[0] / floor:.0f} times the "
+                f"encoders' noise; at most {ADEQUATE:g} times is a fit). The fit needs "
+                f"{MIN_MOVING_S:g} s of motion: an excitation that moves the cart beyond the "
+                "band (deadzone and friction), larger (gains with more room, designed for "
+                "the band `rtctl commission` measures) or longer")
+        if fit.residual_rms[0] <= ADEQUATE * floor:
+            return fit
+    raise IdentificationError(
+        f"the model does not explain the cart's motion: the fit leaves "
+        f"{fit.residual_rms[0]:.3g} m/s^2 RMS of its acceleration (below {LOWPASS_HZ:g} Hz), "
+        f"{fit.residual_rms[0] / floor:.0f} times what the encoders' noise accounts for "
+        f"({floor:.3g} m/s^2; at most {ADEQUATE:g} times is taken as a fit), with the cart "
+        f"slower than {MOVING_MPS[-1]:g} m/s left out. Something it lacks acts on the cart "
+        "(friction other than Coulomb and viscous, backlash, a platform that moves), or the "
+        "recording is of another rig")
 
 
 def _fit_lags(segments: list[Segment], start: PlantParams, free: list[str], rate_hz: float,
-              without_rest: bool) -> _Fit:
+              rest_below_mps: float = 0.0) -> _Fit:
     """The fit at the torque's lag (of LAGS) that fits best, with its covariance."""
     lp = _lowpass(rate_hz)
     # Weights: each channel by its residual at no lag, so that the precise cart equation is
     # not drowned by the stick's rounding (10000 counts/rev: 0.2 rad/s^2 of noise here).
-    first = [_prepare(s, 0, rate_hz, without_rest) for s in segments]
+    first = [_prepare(s, 0, rate_hz, rest_below_mps) for s in segments]
     scale = _residual_rms(first, _fit(first, start, free, lp, _measured_rms(first)), start,
                           free, lp)
     fits = []
     for lag in LAGS:
-        preps = first if lag == 0 else [_prepare(s, lag, rate_hz, without_rest)
+        preps = first if lag == 0 else [_prepare(s, lag, rate_hz, rest_below_mps)
                                         for s in segments]
         fits.append((_fit(preps, start, free, lp, scale), lag, preps))
     result, lag, preps = min(fits, key=lambda f: f[0].cost)
@@ -330,7 +363,7 @@ def _fit_lags(segments: list[Segment], start: PlantParams, free: list[str], rate
     rms = lambda a: float(np.sqrt(np.mean(a**2)))  # noqa: E731
     return _Fit(x, _sandwich(jac, result.fun, preps, rate_hz), plant, lag,
                 (rms(residual[0]), rms(residual[1])), (rms(measured[0]), rms(measured[1])),
-                without_rest)
+                rest_below_mps, sum(int(p.keep.sum()) for p in preps) / rate_hz)
 
 
 def cart_noise_floor(segments: list[Segment], rate_hz: float) -> float:
@@ -497,7 +530,7 @@ def _check_determined(ident: Identification, segments: list[Segment]) -> None:
         theta = np.concatenate([s.theta_rad for s in segments])
         rms = float(np.sqrt(np.mean(torque**2)))
         rest = ("; the cart at rest left out, Coulomb friction holding it there"
-                if ident.at_rest_left_out else "")
+                if ident.rest_below_mps else "")
         figures = (f"the torque's RMS {rms:.4f} N*m against a deadzone of about "
                    f"{ident.plant.deadzone_Nm:.4f} N*m, the stick's angle RMS "
                    f"{float(np.sqrt(np.mean(theta**2))):.4f} rad over {ident.seconds:.0f} s"

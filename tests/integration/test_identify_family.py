@@ -19,16 +19,17 @@ from rtctl.apps.demo import balance
 from rtctl.apps.identify import load_segments
 from rtctl.apps.round_trip import SETTLE_S
 from rtctl.config import load_config
-from rtctl.design.identify import PARAMETERS, IdentificationError, identify
+from rtctl.design.identify import MIN_MOVING_S, PARAMETERS, IdentificationError, identify
 from rtctl.design.plant import force_per_torque
 from rtctl.design.workflow import encoder_counts
 from rtctl.sim.family import RANGES, Rig, draw
 from rtctl.sim.simulator import true_plant
 
 EXCITE_S = 30.0
-# What a refusal must name: a parameter the data do not pin down, or the motion the model
-# does not explain.
-REFUSAL = re.compile(r"do not determine (" + "|".join(PARAMETERS) + r")|does not explain")
+# What a refusal must name: a parameter the data do not pin down, the motion the model
+# does not explain, or too little of it (friction held the cart).
+REFUSAL = re.compile(r"do not determine (" + "|".join(PARAMETERS) + r")|does not explain|"
+                     r"too little motion: the cart moved faster than [0-9.]+ m/s")
 
 
 def noisy_rig() -> Rig:
@@ -87,3 +88,25 @@ def test_on_any_rig_of_the_family_every_interval_holds_the_truth_or_it_refuses(t
               for n, e in ident.estimates.items()
               if not e.held and not e.low <= getattr(truth, n) <= e.high]
     assert not missed, f"{rig.describe()}: confident and wrong: {missed}"
+
+
+def test_a_cart_that_friction_holds_is_refused_for_too_little_motion_naming_how_long_it_moved(
+        tmp_path):
+    """A drawn rig with the family's most Coulomb friction (0.02 N*m at the motor): K*'s
+    excitation moves the cart past 0.02 m/s for little more than the release from x0, too
+    little to fit (such fits missed their truth on drawn rigs); refused, saying how long it
+    moved and what would move it."""
+    rig = Rig(3, {**draw(3).sim, "coulomb_friction_Nm": 0.02})
+    cfg = load_config(rig.write_config(tmp_path / "rig.toml"))
+    run = balance(SETTLE_S + 15.0 + 0.5, None, quiet=True, silent=True,
+                  config=Path(cfg.source), record_dir=tmp_path,
+                  excite={"seconds": 15.0, "delay_s": SETTLE_S})
+    assert run.balanced and run.recording, rig.describe()
+    segments = load_segments([Path(run.recording)], cfg.control.rate_hz)
+    with pytest.raises(IdentificationError) as e:
+        identify(segments, cfg.plant, cfg.control.rate_hz, encoder_counts(cfg)[1])
+    said = str(e.value)
+    moved = re.search(r"too little motion: the cart moved faster than 0.02 m/s \(and 0.25 s or "
+                      r"more from slower\) for ([0-9.]+) s of the 1[89] s", said)
+    assert moved and float(moved.group(1)) < MIN_MOVING_S, said
+    assert "held by Coulomb friction" in said and "`rtctl commission`" in said, said
