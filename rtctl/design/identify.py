@@ -321,10 +321,10 @@ def _fit_motion(segments: list[Segment], start: PlantParams, free: list[str], ra
             raise IdentificationError(
                 f"too little motion: the cart moved faster than {moving:g} m/s (and "
                 f"{REST_GUARD_S:g} s or more from slower) for {fit.kept_s:.1f} s of the "
-                f"{seconds:.0f} s; the rest of the time it was at rest or creeping, held by "
-                "Coulomb friction, which the model does not describe (fitted to all of it, "
+                f"{seconds:.0f} s. Slower, it may be at rest or creeping stick-slip, held by "
+                "Coulomb friction, which the model does not describe: fitted to all of it, "
                 f"the cart's residual is {all_fitted.residual_rms[0] / floor:.0f} times the "
-                f"encoders' noise; at most {ADEQUATE:g} times is a fit). The fit needs "
+                f"encoders' noise (at most {ADEQUATE:g} times is a fit). The fit needs "
                 f"{MIN_MOVING_S:g} s of motion: an excitation that moves the cart beyond the "
                 "band (deadzone and friction), larger (gains with more room, designed for "
                 "the band `rtctl commission` measures) or longer")

@@ -110,3 +110,5 @@ def test_a_cart_that_friction_holds_is_refused_for_too_little_motion_naming_how_
                       r"more from slower\) for ([0-9.]+) s of the 1[89] s", said)
     assert moved and float(moved.group(1)) < MIN_MOVING_S, said
     assert "held by Coulomb friction" in said and "`rtctl commission`" in said, said
+    assert re.search(r"fitted to all of it, the cart's residual is [0-9]+ times the encoders' "
+                     r"noise \(at most 20 times is a fit\)", said), said
