@@ -30,7 +30,7 @@ FIELDS = (
     # `rtctl identify` fits, where x̂ above is the estimator's.
     ("x_c_measured_m", "d", np.float64),
     ("theta_measured_rad", "d", np.float64),
-    ("u_Nm", "d", np.float64),  # K x̂, plus the excitation
+    ("u_Nm", "d", np.float64),  # K x̂, plus the excitation and the deadzone's inverse
     ("excitation_Nm", "d", np.float64),  # `rtctl identify --excite`'s share of u
     ("torque_cmd_Nm", "d", np.float64),  # what went out, after the supervisor and the clamp
     ("torque_actual_Nm", "d", np.float64),  # 0x6077 as the drive reports it

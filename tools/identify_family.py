@@ -5,8 +5,10 @@ table of what came of it: recovered, refused or missed, and by parameter.
 
     tools/identify_family.py --seeds 30 --jobs 2 --out-dir family
 
-A draw is recovered when identification accepted it, every interval holds its truth, and
-the gain designed over them verified and balanced 20 s from the paper's x0. It is refused
+A draw is recovered when identification accepted it, every interval holds its truth at
++/-10 % or better (or a friction's is worth under 1 % of the paper's deadzone's force:
+rtctl/sim/family.py `too_wide`), and the gain designed over them verified and balanced 20 s from the
+paper's x0; identified when so but a later step failed (which, and why). It is refused
 when identification said what the data lack; missed when an interval misses the truth
 (the one outcome that must never happen). Each seed's output is in OUT/seed-N/log.txt.
 """
@@ -23,7 +25,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from rtctl.apps.round_trip import round_trip
-from rtctl.sim.family import draw
+from rtctl.runtime.excitation import CART_SPEED_MPS
+from rtctl.sim.family import draw, too_wide
 
 SHOWN = ("cart_mass_kg", "stick_mass_kg", "stick_half_length_m", "deadzone_Nm",
          "coulomb_friction_N", "viscous_friction_N_per_mps")
@@ -53,18 +56,24 @@ def one(seed: int, out: Path, seconds: float) -> Row:
             err = f"{(e.value - true) / true:+.1%}" if true else f"{e.value:+.2g}"
             rel = f"{half / abs(e.value):.1%}" if e.value else f"{half:.2g}"
             cells[name] = f"{err} ±{rel}" + (" MISSED" if name in done.missed else "")
+    wide = (too_wide(done.identification, CART_SPEED_MPS) if done.identification is not None
+            else [])
     if done.missed:
         outcome = "missed"
     elif done.refused:
         outcome = "refused"
+    elif done.identification is None:
+        outcome = "record failed"
+    elif wide:
+        outcome = "wide"  # accepted, but an interval wider than +/-10 %
     elif done.ok:
         outcome = "recovered"
     else:
-        outcome = next(step for step, ok in (("record", done.recorded),
-                                             ("synth", done.synthesized),
-                                             ("verify", done.verified), ("balance", False))
-                       if not ok) + " failed"
-    why = done.refused.split(":")[0] if done.refused else ""
+        outcome = "identified, " + next(step for step, ok in (
+            ("synth", done.synthesized), ("verify", done.verified), ("balance", False))
+            if not ok) + " failed"
+    why = (done.refused.split(":")[0] if done.refused else
+           "wider than promised: " + ", ".join(wide) if wide else done.stopped)
     return Row(seed, rig.describe().split(": ", 1)[1], outcome, cells, why)
 
 
@@ -87,9 +96,14 @@ def main() -> int:
     for r in rows:
         print(f"| {r.seed} | {r.outcome} | "
               + " | ".join(r.cells.get(n, "") for n in SHOWN) + " |")
-    counts = {o: sum(r.outcome == o for r in rows) for o in ("recovered", "refused", "missed")}
-    print(f"\n{len(rows)} rigs: " + ", ".join(f"{v} {k}" for k, v in counts.items())
-          + f", {len(rows) - sum(counts.values())} failed at a later step")
+    counts = {o: sum(r.outcome == o for r in rows) for o in ("recovered", "refused", "missed",
+                                                               "wide")}
+    identified = [r for r in rows if r.outcome.startswith("identified")]
+    print(f"\n{len(rows)} rigs: {counts['recovered']} recovered (identified to +/-10 %, the "
+          f"redesign verified and balanced), {len(identified)} identified to +/-10 % but not "
+          f"redesigned ({', '.join(sorted({r.outcome for r in identified})) or 'none'}), "
+          f"{counts['refused']} refused, {counts['missed']} missed, {counts['wide']} accepted "
+          "wider than +/-10 % (beyond a negligible friction)")
     print("cells: estimate's error against the truth, the interval's half-width (±3 sigma), "
           "both relative (absolute where the truth is 0)")
     for r in rows:

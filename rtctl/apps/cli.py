@@ -222,9 +222,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "intervals in [plant_intervals] (which `rtctl gains synth --config` "
                     "designs over), and a PNG of the measured state against the model's. "
                     "Recordings too short, or without excitation, are refused with what is "
-                    "missing. --excite asks the running daemon for a PRBS torque bounded by "
-                    "what its gains' certificate leaves; --round-trip does record, identify, "
-                    "synth, verify and balance on the embedded simulator.")
+                    "missing. --excite asks the running daemon for a cart reference its loop "
+                    "follows (so that friction does not hold the cart) and a PRBS torque, "
+                    "both bounded by what its gains' certificate leaves; --round-trip does "
+                    "record, identify, synth, verify and balance on the embedded simulator.")
     idf.add_argument("recordings", nargs="*", type=Path, metavar="RUN.mcap",
                      help="recordings of balancing runs (rtctl run records every run)")
     add_config(idf)
@@ -236,11 +237,19 @@ def build_parser() -> argparse.ArgumentParser:
     idf.add_argument("--cart-mass-kg", type=positive("kg"), metavar="KG",
                      help="the cart as weighed: the efficiency is then fitted instead")
     idf.add_argument("--excite", action="store_true",
-                     help="ask the running daemon (--socket) for a PRBS torque while it "
-                          "balances, for --seconds, and say where it is recorded")
+                     help="ask the running daemon (--socket) for a cart reference and a "
+                          "PRBS torque while it balances, for --seconds, and say where it "
+                          "is recorded")
     idf.add_argument("--amplitude-Nm", type=positive("N*m"), metavar="NM",
                      help="with --excite: the PRBS amplitude (default: 0.8 of what the "
-                          "running gains allow; more is refused)")
+                          "running gains allow beside the cart reference; more is refused)")
+    idf.add_argument("--cart-speed-mps", type=positive("m/s", zero_ok=True), metavar="MPS",
+                     help="with --excite: the cart reference's speed between its turns "
+                          "(default 0.08 m/s, less where the gains leave less room; 0: no "
+                          "reference, the PRBS alone)")
+    idf.add_argument("--cart-amplitude-m", type=positive("m"), metavar="M",
+                     help="with --excite: how far the cart reference goes each way (default "
+                          "0.05 m, less where the gains leave less room)")
     idf.add_argument("--bit-s", type=positive("s"), metavar="S",
                      help="with --excite: how long each PRBS level is held (default 0.1 s: "
                           "power up to ~4 Hz around the pendulum's ~1 Hz; longer holds "

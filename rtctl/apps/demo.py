@@ -78,7 +78,7 @@ class Summary:
         ]
         if self.excitation:
             e = self.excitation
-            out.append(f"excitation: +/-{e['amplitude_Nm']:.4f} N*m PRBS, {e['done_cycles']} of "
+            out.append(f"excitation: {e['what']}, {e['done_cycles']} of "
                        f"{e['cycles']} cycles, {e['ended'] or 'still running'}")
         for name in ("wake_error_us", "sync_to_tpdo_us", "compute_us", "send_us"):
             p = lp.get(name) or {}
@@ -133,13 +133,14 @@ def balance(seconds: float, gains: Path | None, lockstep: bool = True, quiet: bo
             encoder_noise_counts: float | None = None, record: bool = True,
             silent: bool = False, config: Path = SIM_CONFIG, record_dir: Path | None = None,
             excite: dict | None = None, sim_changes: dict | None = None,
-            timing: Iterable[TimingFault] = ()) -> Summary:
+            timing: Iterable[TimingFault] = (), design_config: Path | None = None) -> Summary:
     """One run of the paper's scenario on the embedded simulator: a live status line unless
     `quiet`, a summary unless `silent`; recorded to `record_dir` (./recordings) if `record`;
     `excite`: an excitation request (the control socket's "excite") from the first cycle;
     `sim_changes`: [sim] keys other than the config's (`encoder_noise_counts` one of them,
     None: the config's); `timing`: the master's stalls and late cycles, replayed in
-    lockstep."""
+    lockstep; `design_config`: a config whose [plant], [plant_intervals] and [control] the
+    daemon takes instead of `config`'s (an identified one: the simulator's truth stays)."""
     cfg, bus = on_local_bus(load_config(config), "rtctl-demo")
     changes = dict(sim_changes or {})
     if encoder_noise_counts is not None:
@@ -156,6 +157,10 @@ def balance(seconds: float, gains: Path | None, lockstep: bool = True, quiet: bo
     # The recording outlives the demo: in the current directory's recordings/.
     cfg = dataclasses.replace(cfg, telemetry=dataclasses.replace(
         cfg.telemetry, record_dir=str(record_dir or Path.cwd() / "recordings"), record=record))
+    if design_config is not None:
+        design = load_config(design_config)
+        cfg = dataclasses.replace(cfg, plant=design.plant, plant_intervals=design.plant_intervals,
+                                  control=design.control)
     daemon = Daemon(cfg, config_path=config, gains_file=gains or DEMO_GAINS,
                     lockstep=lockstep, state_dir=work / "state",
                     control_socket=work / "control.sock", realtime=True,

@@ -3,9 +3,9 @@
 RUN.mcap files in, their RUNNING stretches fitted (rtctl/design/identify.py), the estimates
 with their intervals printed, a config written ([plant] the estimates, [plant_intervals]
 the intervals) and a PNG of the measured state against the model's prediction (skipped,
-and said, without matplotlib). `--excite`
-asks a running daemon for a bounded PRBS torque to record; `--round-trip` does it all on
-the embedded simulator: record → identify → synth → verify → balance.
+and said, without matplotlib). `--excite` asks a running daemon for a bounded excitation
+to record (a cart reference and a PRBS); `--round-trip` does it all on the embedded
+simulator: record → identify → synth → verify → balance.
 """
 
 from __future__ import annotations
@@ -130,6 +130,10 @@ def write_config(ident: Identification, base: RigConfig, out: Path) -> None:
     for table, value in tables.items():
         if table not in NOT_COPIED:
             doc[table] = value
+    # The loop inverts the identified deadzone: the band a design must cover is then what
+    # the interval leaves of it, not the deadzone (beyond ~0.05 N*m problem (33) has no
+    # solution within 8 N*m on the round trip's rigs).
+    doc.setdefault("control", {})["deadzone_compensation_Nm"] = _round(ident.plant.deadzone_Nm)
     # Many near-alike corners: the solver's strict margin must stand above its accuracy
     # (~5e-7 here), or a certificate misses (10) at one of them by that much.
     design = doc.setdefault("design", {})
@@ -142,11 +146,14 @@ def write_config(ident: Identification, base: RigConfig, out: Path) -> None:
     header = [f"# rtctl identify, {when}: {ident.seconds:.1f} s of balancing in",
               *(f"#   {s}" for s in ident.sources),
               "# [plant]: the estimates; [plant_intervals]: what the data cannot rule out "
-              "(+/-3 sigma).",
+              "(+/-3 sigma);",
+              "# [control] deadzone_compensation_Nm: the identified deadzone, which the loop "
+              "inverts.",
               f"# The other tables are {base_path.name}'s ([sim] left out). Design for this "
               "rig with",
               f"#   rtctl gains synth --config {out.name} -o K.json",
-              "# or copy [plant] and [plant_intervals] into the rig's config.", ""]
+              "# or copy [plant], [plant_intervals] and deadzone_compensation_Nm into the rig's "
+              "config.", ""]
     try:
         out.write_text("\n".join(header) + tomli_w.dumps(doc))
     except OSError as exc:
@@ -279,7 +286,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def excite(args: argparse.Namespace, cfg: RigConfig) -> int:
-    """Ask the running daemon for a PRBS torque, follow it to its end, say where it is."""
+    """Ask the running daemon for an excitation, follow it to its end, say where it is."""
     from rtctl.runtime.control import call
 
     socket = args.socket or Path(cfg.paths.control_socket)
@@ -287,13 +294,15 @@ def excite(args: argparse.Namespace, cfg: RigConfig) -> int:
     request: dict[str, Any] = {"cmd": "excite", "seconds": seconds, "delay_s": 0.0}
     if args.amplitude_Nm is not None:
         request["amplitude_Nm"] = args.amplitude_Nm
-    if args.bit_s is not None:
-        request["bit_s"] = args.bit_s
+    for key in ("bit_s", "cart_speed_mps", "cart_amplitude_m"):
+        if getattr(args, key) is not None:
+            request[key] = getattr(args, key)
     reply = call(socket, request, timeout=120.0)
     if not reply.get("ok"):
         print(f"rtctl identify --excite: {reply.get('error')}")
         return ExitStatus.FAILED
-    print(f"{reply['message']} (the running gains allow +/-{reply['allowance_Nm']:.4f} N*m)")
+    print(f"{reply['message']} (the running gains allow +/-{reply['allowance_Nm']:.4f} N*m of "
+          "PRBS beside it)")
     status = call(socket, {"cmd": "status"}, timeout=10.0)
     # Plant seconds, slowed on a slow host: the excitation ends by then, or something is wrong.
     give_up = time.monotonic() + (seconds + 10.0) * float(status.get("slowdown", 1.0)) + 30.0

@@ -1,10 +1,11 @@
 """`rtctl identify --round-trip`: record → identify → synth → verify → balance, in one go.
 
 On the embedded simulator, whose [sim] makes the plant other than [plant] says
-(configs/sim-identify.toml): a run balanced by the paper's K* with a bounded PRBS torque
-added, recorded; the parameters identified from that recording and compared with the
-simulator's truth; a gain designed over their intervals and verified; then that gain
-balancing the simulated plant for 20 s from the paper's x0, the platform moving.
+(configs/sim-identify.toml): a run balanced by the paper's K* with a bounded excitation
+added (a cart reference and a PRBS torque), recorded; the parameters identified from that
+recording and compared with the simulator's truth; a gain designed over their intervals
+and verified; then that gain balancing the simulated plant for 20 s from the paper's x0,
+the platform moving (the daemon verifies it against the identified plant).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from pathlib import Path
 from rtctl.apps.demo import balance
 from rtctl.config import PlantParams, configs_dir, load_config
 from rtctl.design.identify import PARAMETERS, Identification, IdentificationError
+from rtctl.errors import RtctlError
 from rtctl.sim.simulator import true_plant
 
 ROUND_TRIP_CONFIG = configs_dir() / "sim-identify.toml"
@@ -31,6 +33,7 @@ class RoundTrip:
     identification: Identification | None = None
     refused: str = ""  # identification's reason, when it refused
     missed: list[str] = field(default_factory=list)  # estimates whose interval misses the truth
+    stopped: str = ""  # why a later step stopped it
     synthesized: bool = False
     verified: bool = False
     balanced: bool = False
@@ -88,11 +91,18 @@ def round_trip(config: Path | None, out_dir: Path, seconds: float) -> RoundTrip:
     print(f"== 3/5 synth over the identified intervals: {identified}")
     rig = load_config(identified)
     # The torque limit as a constraint: with twice the deadzone, (33) alone asks for more.
-    s = synth_for_rig(rig, "identified", torque_limit_Nm=cfg.control.torque_limit_Nm)
+    try:
+        s = synth_for_rig(rig, "identified", torque_limit_Nm=cfg.control.torque_limit_Nm)
+    except RtctlError as exc:
+        result.stopped = f"no design over the identified intervals: {exc}"
+        print(f"round trip: {result.stopped}; stopped")
+        return result
     print("\n".join(s.lines))
     if not s.passed:
-        print(format_judgement(s.judgement))
-        print("round trip: the design fails its checks; stopped")
+        print(format_judgement(s.judgement, every_check=False))
+        result.stopped = "the design fails its checks: " + "; ".join(
+            c.name for c in s.judgement.report.failed())
+        print(f"round trip: {result.stopped}; stopped")
         return result
     sha = gains.save(s.gain, gain)
     print(f"wrote {gain} (sha256 {sha[:12]})")
@@ -100,15 +110,23 @@ def round_trip(config: Path | None, out_dir: Path, seconds: float) -> RoundTrip:
 
     print(f"== 4/5 verify {gain} against {identified}")
     j = verify_for_rig(rig, s.model, gains.load(gain))
-    print(format_judgement(j))
+    print(format_judgement(j, every_check=False))
     if not j.report.passed:
+        result.stopped = "the design fails verification"
         return result
     result.verified = True
 
     print(f"== 5/5 balance: {gain} on the simulated plant, {BALANCE_S:g} s from the paper's x0,"
           " the platform moving")
-    final = balance(BALANCE_S, gain, quiet=True, silent=True, config=config, record=False,
-                    sim_changes={"platform_scale": 1.0})
+    # The daemon verifies the gain against the identified plant, as on a rig whose config
+    # took the identified [plant] and [plant_intervals]; the simulator runs the truth.
+    try:
+        final = balance(BALANCE_S, gain, quiet=True, silent=True, config=config, record=False,
+                        sim_changes={"platform_scale": 1.0}, design_config=identified)
+    except RtctlError as exc:
+        result.stopped = f"the daemon refused to balance with {gain}: {exc}"
+        print(f"round trip: {result.stopped}")
+        return result
     print("\n".join(final.lines(final.tau_inv)[:4] + final.lines(final.tau_inv)[-1:]))
     result.balanced = final.balanced and final.seconds >= 0.95 * BALANCE_S
     print("round trip: " + ("BALANCED" if result.balanced else "NOT BALANCED")

@@ -140,6 +140,8 @@ class ControlParams(Table):
     NAME, NUMBERS = "control", POSITIVE
     rate_hz: float = 1000.0
     torque_limit_Nm: float = 8.0
+    # The deadzone's inverse: u + this·sign(u) out; a design's band is |deadzone - this|.
+    deadzone_compensation_Nm: float = allowed(0.0, least=0, most=1.0)
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import signal
 from scipy.linalg import expm
 
 from rtctl.design.estimator_model import (
@@ -374,25 +375,47 @@ def sampled_bounds(model: Polytope, K: np.ndarray, rate_hz: float, est: Estimato
         G[n:n + ne, model.p:] = e.Be * half_count
         G[n + ne:, model.p:] = K @ e.De * half_count
         # Row 0 of z_{k+1} is x_c at k+1; its last row u_k, which sees y_k's rounding.
-        # Z^k G in chunks of 200 steps: one stacked product per chunk, not 200.
-        chunk = 200
-        powers = np.empty((chunk, *Z.shape))
-        powers[0] = np.eye(Z.shape[0])
-        for i in range(1, chunk):
-            powers[i] = Z @ powers[i - 1]
-        Z_chunk = Z @ powers[-1]
         sums = np.zeros((2, model.p + 2))
-        M = G
-        for _ in range(math.ceil(horizon_s * rate_hz / chunk)):
-            R = powers @ M
+        for R in _impulse_responses(Z, G, round(horizon_s * rate_hz)):
             sums[0] += np.abs(R[:, 0, :]).sum(axis=0)
             sums[1] += np.abs(R[:, -1, :]).sum(axis=0)
-            M = Z_chunk @ M
-            if np.max(np.abs(M)) < 1e-12:
-                break
         out.append(SampledBound(float(sums[0, :model.p].sum()), float(sums[0, model.p:].sum()),
                                 float(sums[1, :model.p].sum()), float(sums[1, model.p:].sum())))
     return out
+
+
+def forced_states(model: Polytope, K: np.ndarray, rate_hz: float, est: EstimatorSpec,
+                  torque_Nm: np.ndarray) -> list[np.ndarray]:
+    """Per vertex: the plant's state x_k (n × len(torque_Nm)) when `torque_Nm[k]` is added to
+    u_k = K x̂_k, from rest: the sampled loop's response to it, as a convolution."""
+    n, m = model.n, model.Bu.shape[2]
+    out = []
+    for j in range(model.q):
+        Z = closed_loop_matrix(model.A[j], model.Bu[j], K, rate_hz, est)
+        G = np.zeros((Z.shape[0], 1))
+        G[Z.shape[0] - m:, 0] = 1.0  # what is added to u_k enters z_{k+1} with it
+        h = np.concatenate([R[:, :n, 0] for R in _impulse_responses(Z, G, len(torque_Nm))])
+        # z_{k+1} = Z z_k + G v_k: x_k = Σ_i (Z^i G)_x v_{k-1-i}.
+        x = signal.fftconvolve(h.T, torque_Nm[None, :], axes=1)[:, :len(torque_Nm) - 1]
+        out.append(np.hstack([np.zeros((n, 1)), x]))
+    return out
+
+
+def _impulse_responses(Z: np.ndarray, G: np.ndarray, steps: int,
+                       chunk: int = 200) -> Iterator[np.ndarray]:
+    """Z^k G for k = 0, 1, ... in chunks of `chunk` (one stacked product per chunk, not
+    `chunk` of them), for at least `steps` steps or until it has died out."""
+    powers = np.empty((chunk, *Z.shape))
+    powers[0] = np.eye(Z.shape[0])
+    for i in range(1, chunk):
+        powers[i] = Z @ powers[i - 1]
+    Z_chunk = Z @ powers[-1]
+    M = G
+    for _ in range(math.ceil(steps / chunk)):
+        yield powers @ M
+        M = Z_chunk @ M
+        if np.max(np.abs(M)) < 1e-12:
+            break
 
 
 def saturation(K: np.ndarray, P: np.ndarray) -> np.ndarray:

@@ -57,8 +57,10 @@ LOWPASS_HZ = 8.0
 BLOCK_S = 0.2  # residuals further apart than this are taken as independent
 STICK_WINDOW_S = 0.3  # the stick's length is fitted to its angle over windows this long
 # Narrower intervals are widened to this (relative half-width): corners the LMI solver can
-# tell apart, and room for what the model leaves out.
-MIN_HALF_WIDTH = 0.002
+# tell apart, and room for what the model leaves out: on drawn rigs with next to no encoder
+# noise (the angle's rounding undithered) the stick's mass and length came out -0.4 to
+# -0.5 % against ±3 sigma of 0.4-0.5 %.
+MIN_HALF_WIDTH = 0.01
 SIGMAS = 3.0  # the intervals' half-width: 99.7 % for a normal estimate
 # A torque RMS this many deadzones is excitation enough: what it leaves undetermined is a
 # motion the model does not describe, not a lack of excitation (a run into an end stop
@@ -67,9 +69,10 @@ PLENTY_OF_TORQUE = 20.0
 MAX_LAG_CYCLES = 5
 LAGS = (0, -1, 1, 2, 3)  # cycles from 0x6077 to the motion it causes, tried in turn
 # A fit: the cart's residual at most this many times what its encoder's noise leaves.
-# Measured over seeded rigs (tools/identify_family.py): 2-10 where every interval held the
-# truth, 60 and more where friction the fit did not model made intervals miss it.
-ADEQUATE = 20.0
+# Measured over seeded rigs excited with the cart reference (tools/identify_family.py):
+# 1.0-3.8 where every interval held the truth; 17 where a fit to every sample took the
+# stops at the reference's turns for friction (Coulomb and viscous missed by 7 %).
+ADEQUATE = 5.0
 NOISE_ABOVE_HZ = 100.0
 # Slower than this (filtered) the cart may be at rest or creeping stick-slip, held by
 # Coulomb friction, which the model does not describe: the fit leaves such samples out, at
@@ -146,6 +149,11 @@ class Identification:
     prediction_rms: tuple[float, float] = (math.nan, math.nan)  # m, rad, over PREDICTION_S
     fit_wall_s: float = 0.0
 
+    @property
+    def rest_left_out(self) -> str:
+        return (f"the cart slower than {self.rest_below_mps:g} m/s left out (at rest or "
+                "creeping, Coulomb friction holds it)")
+
     def lines(self) -> list[str]:
         out = [f"identified from {self.seconds:.1f} s of balancing in {self.segments} "
                f"stretch(es) of {len(self.sources)} recording(s)"]
@@ -167,8 +175,7 @@ class Identification:
         out.append(f"fit residual RMS: cart {ra:.4g} m/s^2 of {sa:.4g} ({ra / sa:.1%}; "
                    f"{ra / self.noise_floor:.1f} times the encoder noise's), stick "
                    f"{rt:.4g} rad/s^2 of {st:.4g} ({rt / st:.1%}), below {LOWPASS_HZ:g} Hz"
-                   + (f"; the cart slower than {self.rest_below_mps:g} m/s left out (at rest "
-                      "or creeping, Coulomb friction holds it)" if self.rest_below_mps else ""))
+                   + (f"; {self.rest_left_out}" if self.rest_below_mps else ""))
         if not math.isnan(self.prediction_rms[0]):
             out.append(f"prediction over {PREDICTION_S:g} s from the measured state: RMS error "
                        f"x_c {self.prediction_rms[0] * 1000:.3f} mm, theta "
@@ -281,7 +288,7 @@ def identify(segments: list[Segment], base: PlantParams, rate_hz: float,
         estimates[name] = _estimate(name, v, half)  # half inf: the data do not move it
     # The length again, from the angle itself: 10x tighter than from θ's second difference.
     ls, sigma, allowance = stick_length(segments, rate_hz, base.gravity_mps2,
-                                        stick_rad_per_count)
+                                        stick_rad_per_count, fit.rest_below_mps)
     estimates["stick_half_length_m"] = _estimate("stick_half_length_m", ls,
                                                  SIGMAS * sigma + allowance)
     ident = Identification(
@@ -370,14 +377,21 @@ def cart_noise_floor(segments: list[Segment], rate_hz: float) -> float:
     """What the cart encoder's noise and rounding alone leave in the fit's filtered
     acceleration (m/s^2 RMS): their size from the second difference above 100 Hz (where the
     cart's motion has no power left), through the second difference and the fit's low-pass."""
-    hp = signal.butter(4, NOISE_ABOVE_HZ, fs=rate_hz, btype="high", output="sos")
-    d2 = np.concatenate([signal.sosfiltfilt(hp, np.diff(s.x_c_m, 2)) for s in segments])
-    # Δ² of white noise of σ has variance 6σ²; the high-pass keeps that share of it.
-    sigma_m = float(np.std(d2)) / math.sqrt(6.0 * _kept_share(hp, rate_hz))
+    sigma_m = encoder_noise([s.x_c_m for s in segments], rate_hz)
     impulse = np.zeros(int(4 * rate_hz) + 1)
     impulse[len(impulse) // 2] = 1.0
     response = _lowpass(rate_hz)(np.diff(impulse, 2)) * rate_hz**2
     return max(sigma_m * float(np.sqrt(np.sum(response**2))), 1e-12)
+
+
+def encoder_noise(positions: list[np.ndarray], rate_hz: float) -> float:
+    """The white noise (rounding included) on an encoder's readings, 1 sigma in their unit:
+    from their second difference above NOISE_ABOVE_HZ, where the rig's motion has no power
+    left."""
+    hp = signal.butter(4, NOISE_ABOVE_HZ, fs=rate_hz, btype="high", output="sos")
+    d2 = np.concatenate([signal.sosfiltfilt(hp, np.diff(x, 2)) for x in positions])
+    # Δ² of white noise of σ has variance 6σ²; the high-pass keeps that share of it.
+    return float(np.std(d2)) / math.sqrt(6.0 * _kept_share(hp, rate_hz))
 
 
 def _kept_share(sos: np.ndarray, rate_hz: float) -> float:
@@ -388,16 +402,24 @@ def _kept_share(sos: np.ndarray, rate_hz: float) -> float:
 
 
 def stick_length(segments: list[Segment], rate_hz: float, gravity_mps2: float,
-                 rad_per_count: float) -> tuple[float, float, float]:
+                 rad_per_count: float, moving_mps: float = 0.0) -> tuple[float, float, float]:
     """The stick's half-length from its angle itself, not its second difference: over each
     STICK_WINDOW_S window, θ + b·x_c obeys z̈ = a(z − b·x_c) with a = 3g/(4 l_s), b = 3/(4 l_s)
     (eq. 22, small angles; x_c as measured, the cart's encoder being 300 times finer); the
     window's start (z, ż) is fitted, l_s over all. Returns (l_s, sigma, allowance) in m: the
-    allowance is what the encoder's rounding can bias it by, q²/(12 var θ) of it (rounding
-    error is a sawtooth of θ itself, not noise independent of it)."""
+    allowance is what the angle encoder's errors can bias it by, σ²/var θ of it, σ² its
+    measured noise's variance, at least its rounding's q²/12. `moving_mps`: only the
+    windows where the cart (its speed filtered) is faster than this throughout: where
+    friction holds it, its stops need not obey the model (a simulated Karnopp stop biased
+    the length -2 % on exact states)."""
     dt, w = 1.0 / rate_hz, max(10, round(STICK_WINDOW_S * rate_hz))
-    windows = [(seg.theta_rad[i:i + w], seg.x_c_m[i:i + w]) for seg in segments
-               for i in range(0, seg.cycles - w + 1, w)]
+    lp = _lowpass(rate_hz)
+    windows = []
+    for seg in segments:
+        speed = np.abs(lp(np.diff(seg.x_c_m) * rate_hz)) if moving_mps else None
+        windows += [(seg.theta_rad[i:i + w], seg.x_c_m[i:i + w])
+                    for i in range(0, seg.cycles - w + 1, w)
+                    if speed is None or np.min(speed[i:i + w - 1]) >= moving_mps]
     theta = np.array([t for t, _ in windows])
     xc = np.array([x for _, x in windows])
 
@@ -414,15 +436,17 @@ def stick_length(segments: list[Segment], rate_hz: float, gravity_mps2: float,
             e = Ad @ e
         num, den = signal.ss2tf(Ad, Bd[:, None], np.array([[1.0, 0.0]]), np.zeros((1, 1)))
         u = 0.5 * (xc[:, 1:] + xc[:, :-1])
-        forced = np.zeros_like(theta)
-        forced[:, 1:] = signal.lfilter(num[0], den, u, axis=1)
+        # lfilter's output k is the response at sample k to intervals 0..k-1 (num[0] = 0):
+        # the last interval's input is not needed, so u is padded by one.
+        forced = signal.lfilter(num[0], den, np.hstack([u, u[:, -1:]]), axis=1)
         y = theta + b * xc - forced
         coef, *_ = np.linalg.lstsq(free.T, y.T, rcond=None)
         return (y - (free.T @ coef).T).ravel()
 
     if not windows:
-        raise IdentificationError("no stretch of the recordings is as long as "
-                                  f"{STICK_WINDOW_S:g} s")
+        raise IdentificationError(
+            f"no stretch of the recordings is as long as {STICK_WINDOW_S:g} s"
+            + (f" with the cart moving faster than {moving_mps:g} m/s" if moving_mps else ""))
     best = optimize.minimize_scalar(lambda ls: float(np.sum(residuals(ls) ** 2)),
                                     bounds=PARAMETERS["stick_half_length_m"][1:],
                                     method="bounded", options={"xatol": 1e-7})
@@ -433,8 +457,12 @@ def stick_length(segments: list[Segment], rate_hz: float, gravity_mps2: float,
     per_window = (jac * r0).reshape(len(windows), w).sum(axis=1)  # windows as clusters
     curvature = float(np.sum(jac**2))
     sigma = math.sqrt(float(np.sum(per_window**2))) / curvature if curvature > 0 else math.inf
+    # The angle's errors shorten the length by their variance over the angle's (attenuation:
+    # -1.4 % at 1.7 counts of noise on a drawn rig, every quarter of its run alike).
+    errors = max(encoder_noise([s.theta_rad for s in segments], rate_hz) ** 2,
+                 rad_per_count**2 / 12)
     spread = float(np.var(theta))
-    allowance = ls * rad_per_count**2 / (12 * spread) if spread > 0 else math.inf
+    allowance = ls * errors / spread if spread > 0 else math.inf
     return ls, sigma, allowance
 
 
@@ -529,8 +557,7 @@ def _check_determined(ident: Identification, segments: list[Segment]) -> None:
         torque = np.concatenate([s.torque_actual_Nm for s in segments])
         theta = np.concatenate([s.theta_rad for s in segments])
         rms = float(np.sqrt(np.mean(torque**2)))
-        rest = ("; the cart at rest left out, Coulomb friction holding it there"
-                if ident.rest_below_mps else "")
+        rest = f"; {ident.rest_left_out}" if ident.rest_below_mps else ""
         figures = (f"the torque's RMS {rms:.4f} N*m against a deadzone of about "
                    f"{ident.plant.deadzone_Nm:.4f} N*m, the stick's angle RMS "
                    f"{float(np.sqrt(np.mean(theta**2))):.4f} rad over {ident.seconds:.0f} s"

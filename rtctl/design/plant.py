@@ -101,9 +101,12 @@ def disturbance_matrix(plant: PlantParams) -> np.ndarray:
     return np.hstack([input_matrix(plant), np.array([[0.0], [1.0], [0.0], [0.0]])])
 
 
-def actuator_band_Nm(plant: PlantParams) -> float:
-    """The actuator band's half-width δ: the deadzone, and Coulomb friction as torque."""
-    return plant.deadzone_Nm + plant.coulomb_friction_N / force_per_torque(plant)
+def actuator_band_Nm(plant: PlantParams, compensation_Nm: float = 0.0) -> float:
+    """The actuator band's half-width δ: the deadzone (what `compensation_Nm`, its inverse
+    in the loop, leaves of it: |DZ_δ(u + δ̂ sign u) − u| ≤ |δ − δ̂| for every u), and
+    Coulomb friction as torque."""
+    return (abs(plant.deadzone_Nm - compensation_Nm)
+            + plant.coulomb_friction_N / force_per_torque(plant))
 
 
 def corner_plants(plant: PlantParams, intervals: PlantIntervals | None = None
@@ -120,27 +123,34 @@ BAND_KEYS = ("deadzone_Nm", "coulomb_friction_N")
 
 
 def polytope(plant: PlantParams, platform: PlatformMotion,
-             intervals: PlantIntervals | None = None) -> Polytope:
+             intervals: PlantIntervals | None = None, compensation_Nm: float = 0.0
+             ) -> Polytope:
     """The polytope of eq. (30) and the disturbance bounds of eq. (29): q = 2 vertices (the
     extremes of z̈_p) at each corner of the parameter intervals, and the actuator band at its
-    widest over them."""
+    widest over them (the deadzone at either end of its interval, less `compensation_Nm`,
+    the loop's inverse of it)."""
     zb = platform.z_accel_bound_mps2
     plants = corner_plants(plant, intervals)
     vertices = [(p, z) for p in plants for z in (-zb, zb)]
     A = np.stack([state_matrix(p, z) for p, z in vertices])
     Bu = np.stack([input_matrix(p) for p, _ in vertices])
     Bw = np.stack([disturbance_matrix(p) for p, _ in vertices])
-    widest = {n: iv[1] for n, iv in (intervals.given() if intervals else {}).items()
-              if n in BAND_KEYS}
-    band_Nm = max(actuator_band_Nm(dataclasses.replace(p, **widest)) for p in plants)
+    given = intervals.given() if intervals else {}
+    deadzones = given.get("deadzone_Nm", (plant.deadzone_Nm,))
+    coulomb = given.get("coulomb_friction_N", (plant.coulomb_friction_N,))[-1]
+    band_Nm = max(actuator_band_Nm(dataclasses.replace(p, deadzone_Nm=d,
+                                                       coulomb_friction_N=coulomb),
+                                   compensation_Nm) for p in plants for d in deadzones)
     w_upper = np.array([band_Nm, platform.x_accel_bound_mps2])
     return Polytope(A, Bu, Bw, w_upper, -w_upper, tuple(z for _, z in vertices),
                     plant.track_half_length_m)
 
 
 def rig_polytope(cfg: RigConfig) -> Polytope:
-    """The config's polytope: [plant] and [platform], over [plant_intervals] where given."""
-    return polytope(cfg.plant, cfg.platform, cfg.plant_intervals)
+    """The config's polytope: [plant] and [platform], over [plant_intervals] where given,
+    the band less [control] deadzone_compensation_Nm."""
+    return polytope(cfg.plant, cfg.platform, cfg.plant_intervals,
+                    cfg.control.deadzone_compensation_Nm)
 
 
 Derivative = Callable[[Sequence[float], float, float, float], tuple[float, float, float, float]]

@@ -194,6 +194,8 @@ def describe_polytope(cfg: RigConfig, model: Polytope) -> str:
     given = cfg.plant_intervals.given()
     shaping = [f"{n} [{lo:g}, {hi:g}]" for n, (lo, hi) in given.items() if n not in BAND_KEYS]
     band = f"; actuator band +/-{model.w_upper[0]:.4g} N*m"
+    if comp := cfg.control.deadzone_compensation_Nm:
+        band += f" (the deadzone less [control] deadzone_compensation_Nm = {comp:g} N*m)"
     if not shaping:
         return f"polytope: {model.q} vertices (the extremes of zdd_p, eq. 30){band}"
     return (f"polytope: {model.q} vertices (the 2 extremes of zdd_p at {model.q // 2} corners "
@@ -215,15 +217,21 @@ def checks_record(j: Judgement) -> dict:
     }
 
 
-def format_judgement(j: Judgement) -> str:
-    """A report a person reads: each check with its margin, then the rate and the margins."""
+def format_judgement(j: Judgement, every_check: bool = True) -> str:
+    """A report a person reads: each check with its margin (`every_check` False: the failed
+    ones and a line for the rest), then the rate and the margins."""
     r = j.report
     lines = []
     if j.searched_certificate:
         lines.append(f"no certificate in the file: searched one for this fixed K "
                      f"(tau_inv = {j.cert.tau_inv:.4g}, eps = {j.cert.eps:.4g})")
     width = max(len(c.name) for c in r.checks)
-    for c in r.checks:
+    passed = [c for c in r.checks if c.passed]
+    if not every_check and passed:
+        least = min(passed, key=lambda c: c.margin)
+        lines.append(f"  pass  {len(passed)} of {len(r.checks)} checks, the least margin "
+                     f"{least.margin:+.3e} ({least.name})")
+    for c in r.checks if every_check else [c for c in r.checks if not c.passed]:
         verdict = "pass" if c.passed else "FAIL"
         within = " (within printed rounding)" if c.passed and c.value > -c.tol else ""
         slack = f"  rounding allowance {c.slack:.3g}" if c.slack else ""
@@ -231,7 +239,10 @@ def format_judgement(j: Judgement) -> str:
         if not c.passed:
             lines.append(f"        {c.detail}")
     lines.append(f"estimator: {r.estimator.describe()}")
-    radii = ", ".join(f"{x:.6f}" for x in r.spectral_radius) or "not computed"
+    radii = (", ".join(f"{x:.6f}" for x in r.spectral_radius) if every_check
+             or len(r.spectral_radius) <= 2 else f"{min(r.spectral_radius):.6f} to "
+             f"{max(r.spectral_radius):.6f} over {len(r.spectral_radius)} vertices"
+             ) or "not computed"
     lines.append(f"discrete loop at {r.rate_hz:g} Hz: spectral radius per vertex {radii}")
     redesigned = " (the observer redesigned for each rate)" if r.estimator.observer else ""
     if not r.min_rate_scanned:

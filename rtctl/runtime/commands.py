@@ -13,7 +13,7 @@ class CommandName(StrEnum):
     GAINS_INSTALL = "gains_install"
     GAINS_LIST = "gains_list"
     GAINS_ROLLBACK = "gains_rollback"
-    EXCITE = "excite"  # `rtctl identify --excite`: a PRBS torque while balancing
+    EXCITE = "excite"  # `rtctl identify --excite`: a cart reference and PRBS while balancing
     SWAP_GAINS = "swap_gains"  # the daemon's to the loop, after a verified install
     START_EXCITATION = "start_excitation"  # the daemon's to the loop, once it is bounded
 

@@ -108,7 +108,8 @@ class Daemon:
         update = Update(
             units=rig.units, period_s=period, gains=self.installer.active(stored, limits),
             supervisor=Supervisor(self.cfg.supervisor, period, c.torque_limit_Nm,
-                                  b.heartbeat_timeout_ms))
+                                  b.heartbeat_timeout_ms),
+            deadzone_compensation_Nm=c.deadzone_compensation_Nm)
         self.loop = ControlLoop(
             rig=rig, update=update, ring=RingWriter(self.ring),
             timing=cycle_timing(self.cfg, self.lockstep), spin_us=self.cfg.loop.spin_us,

@@ -391,8 +391,8 @@ class ControlLoop:
                                           f"({running.status()['done_cycles']} of "
                                           f"{running.cycles} cycles); nothing changed"}
         self.update.excitation = e
-        return {"ok": True, "message": f"excitation +/-{e.amplitude_Nm:.4f} N*m PRBS for "
-                                       f"{e.cycles} cycles from cycle {self.k + 1 + e.delay_cycles}"
+        return {"ok": True, "message": f"excitation {e.describe()} for {e.cycles} cycles from "
+                                       f"cycle {self.k + 1 + e.delay_cycles}"
                                        + (" (once RUNNING)" if mode == Mode.ARMED else "")}
 
     def status(self) -> dict[str, Any]:

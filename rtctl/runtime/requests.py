@@ -58,7 +58,8 @@ class Requests:
         return reply
 
     def _excite(self, request: dict[str, Any], deadline: float) -> Reply:
-        """A PRBS torque while balancing (`Excitations.of`)."""
+        """A cart reference and a PRBS torque while balancing (`Excitations.of`); the
+        reply's allowance_Nm is the PRBS's, beside the reference when there is one."""
         loop, excitations = self.d.loop, self.d.excitations
         assert loop is not None
         try:
@@ -72,11 +73,11 @@ class Requests:
                                           "allowance was computed; nothing started"}
         reply = loop.request(CommandName.START_EXCITATION, timeout=left, excitation=e)
         if reply.get("ok"):
-            reply["allowance_Nm"] = excitations.last[1]
+            reply["allowance_Nm"] = e.limit_Nm
             if (telemetry := self.d.telemetry) is not None and telemetry.recording:
                 reply["recording"] = str(telemetry.recording)
-            self.d.event(f"excitation: {reply['message']} (allowed "
-                         f"+/-{excitations.last[1]:.4f} N*m)")
+            self.d.event(f"excitation: {reply['message']} (PRBS allowed "
+                         f"+/-{e.limit_Nm:.4f} N*m)")
         return reply
 
     def _gains_list(self, request: dict[str, Any], deadline: float) -> Reply:

@@ -1,13 +1,14 @@
 """The cycle's decision from its readings, with no I/O (DESIGN.md §3, step 4).
 
 estimate → control law → supervisor: the interlocks' motion inputs, x̂, x'Px, u = K x̂
-(plus an identification's excitation; zero without both fresh replies), the supervisor's
-update, and the controlword toward its target. Plain floats throughout; the unit tests
-drive it with Readings, no bus.
+(plus an identification's excitation and the deadzone's inverse; zero without both fresh
+replies), the supervisor's update, and the controlword toward its target. Plain floats
+throughout; the unit tests drive it with Readings, no bus.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,15 +59,16 @@ class Update:
     """
 
     def __init__(self, *, units: Units, period_s: float, gains: ActiveGains,
-                 supervisor: Supervisor) -> None:
+                 supervisor: Supervisor, deadzone_compensation_Nm: float = 0.0) -> None:
         self.units = units
+        self.compensation = deadzone_compensation_Nm  # [control]'s: u + it·sign(u) out
         self.period = period_s
         self._gains = gains
         self.estimator: Estimator | Observer = make_estimator(gains.estimator, period_s)
         self.sup = supervisor
         self._apply_limits(gains)
         self.slots = Slots()
-        self.excitation: Excitation | None = None  # `rtctl identify --excite`'s PRBS
+        self.excitation: Excitation | None = None  # `rtctl identify --excite`'s
         self._primed = False  # both devices have answered at least once
         # Each device's last reply: position (m or rad), plant time (s).
         self._last_cart: tuple[float, float] | None = None
@@ -107,7 +109,7 @@ class Update:
                            else (r.cart_t, r.stick_t))
         x = est.update(r.cart_m if r.got_drive else None,
                        r.stick_rad if r.got_encoder else None, t_cart, t_stick,
-                       self.sup.torque_Nm)
+                       self._applied(self.sup.torque_Nm))
         K, P = self.gains.K, self.gains.P
         xPx = 0.0
         for i in range(4):
@@ -117,6 +119,8 @@ class Update:
         e = (self.excitation.torque(self.sup.mode == Mode.RUNNING, xPx)
              if self.excitation is not None else 0.0)
         u = K[0] * x[0] + K[1] * x[1] + K[2] * x[2] + K[3] * x[3] + e
+        if self.compensation and u:
+            u += math.copysign(self.compensation, u)  # the deadzone's inverse
         if not (r.got_drive and r.got_encoder):
             # No whole fresh state, no torque: a half state or a held torque does worse
             # (DESIGN.md §3 has the runs); past stale_cycles the supervisor stops the drive.
@@ -130,6 +134,14 @@ class Update:
         s.late_streak = late_streak
         self.sup.update(s)
         return self.sup.torque_Nm, cia402.controlword_toward(r.statusword, self.sup.target)
+
+    def _applied(self, torque_Nm: float) -> float:
+        """What the drive applies of a command, the compensated deadzone taken out again:
+        the torque the estimator's model is driven by."""
+        c = self.compensation
+        if not c:
+            return torque_Nm
+        return math.copysign(max(abs(torque_Nm) - c, 0.0), torque_Nm)
 
     def _motion(self, r: Reading) -> None:
         """The implausibility check's speeds (zero for a device that did not answer)."""

@@ -14,7 +14,9 @@ from typing import Any
 import numpy as np
 import tomli_w
 
-from rtctl.config import configs_dir
+from rtctl.config import PlantParams, configs_dir
+from rtctl.design.identify import Identification
+from rtctl.design.plant import force_per_torque
 
 # What varies from rig to rig, and over what (uniform): the truth against [plant]'s values.
 RANGES: dict[str, tuple[float, float]] = {
@@ -58,3 +60,28 @@ class Rig:
 def draw(seed: int) -> Rig:
     rng = np.random.default_rng(seed)
     return Rig(seed, {name: float(rng.uniform(lo, hi)) for name, (lo, hi) in RANGES.items()})
+
+
+# The family's promise for a recovered draw: every interval within ±10 % of its estimate, or
+# (a friction next to none) worth less force than 1 % of the paper's deadzone's at the cart,
+# at the excitation's cart speed for the viscous one.
+WIDEST = 0.1
+NEGLIGIBLE_SHARE = 0.01
+
+
+def too_wide(ident: Identification, cart_speed_mps: float) -> list[str]:
+    """The estimates of `ident` wider than the family's promise, each with its width;
+    `cart_speed_mps`: the excitation's (what a viscous friction's interval is worth at)."""
+    paper = PlantParams()
+    negligible_N = NEGLIGIBLE_SHARE * paper.deadzone_Nm * force_per_torque(paper)
+    out = []
+    for name, e in ident.estimates.items():
+        half = (e.high - e.low) / 2
+        if e.held or half <= WIDEST * abs(e.value):
+            continue
+        force_N = {"coulomb_friction_N": half,
+                   "viscous_friction_N_per_mps": half * cart_speed_mps}.get(name)
+        if force_N is None or force_N > negligible_N:
+            out.append(f"{name} +/-{half:.3g} {e.unit} ({half / abs(e.value):.0%})"
+                       if e.value else f"{name} +/-{half:.3g} {e.unit}")
+    return out

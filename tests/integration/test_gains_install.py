@@ -150,7 +150,7 @@ def test_a_swap_to_gains_with_less_room_stops_the_running_excitation(rig_factory
     rig = running_rig(rig_factory, sim={"platform_scale": 0.0}, x0=(0.0, 0.0, 0.0, 0.0))
     room = rig.daemon.excitations.allowance_Nm(rig.daemon.loop.gains)
     started = rig.daemon.requests.handle({"cmd": "excite", "seconds": 600.0, "amplitude_Nm": room,
-                                 "deadline_s": time.monotonic() + 60})
+                                 "cart_speed_mps": 0.0, "deadline_s": time.monotonic() + 60})
     assert started["ok"], started
     reply = install(rig, little_room_gains.read_text())
     assert reply["ok"], reply
@@ -162,6 +162,26 @@ def test_a_swap_to_gains_with_less_room_stops_the_running_excitation(rig_factory
         f"+/-{room:.4f} N*m")
     assert any(ev.startswith("excitation stopped: the gains changed") for ev in rig.daemon.events)
     # And no torque of it after the swap.
+    time.sleep(0.3)
+    rig.stop.set()
+    records = rig.collect()
+    after = records[records["gains_version"] == 2]
+    assert len(after) > 100 and (after["excitation_Nm"] == 0.0).all()
+
+
+def test_a_swap_stops_an_excitation_with_a_cart_reference(rig_factory, little_room_gains):
+    # Its torque, -K x_r, and its bound are the replaced gains': any swap ends it.
+    rig = running_rig(rig_factory, sim={"platform_scale": 0.0}, x0=(0.0, 0.0, 0.0, 0.0))
+    started = rig.daemon.requests.handle({"cmd": "excite", "seconds": 600.0, "amplitude_Nm": 0.0,
+                                          "cart_amplitude_m": 0.01, "cart_speed_mps": 0.02,
+                                          "deadline_s": time.monotonic() + 60})
+    assert started["ok"] and "cart reference" in started["message"], started
+    reply = install(rig, little_room_gains.read_text())
+    assert reply["ok"], reply
+    e = rig.loop.update.excitation
+    assert not e.active and e.ended == (
+        f"the gains changed to {rig.loop.gains.id}: the cart reference's torque and bound were "
+        "those of the gains it replaced")
     time.sleep(0.3)
     rig.stop.set()
     records = rig.collect()

@@ -43,6 +43,12 @@ def test_the_round_trip_identifies_the_plant_and_its_gains_balance_it(tmp_path):
             low, high = intervals[name]
             assert low <= true <= high, (name, intervals[name], true)
     assert "ballscrew_efficiency" not in intervals  # held: only m/eta is identifiable
+    # The loop inverts the identified deadzone; the design covers what its interval leaves.
+    low, high = intervals["deadzone_Nm"]
+    assert low <= cfg["control"]["deadzone_compensation_Nm"] <= high
+    band = re.search(r"actuator band \+/-([0-9.e-]+) N\*m \(the deadzone less \[control\] "
+                     r"deadzone_compensation_Nm", out)
+    assert band and float(band[1]) < 0.2 * truth.deadzone_Nm, out
     assert "polytope: 32 vertices" in out and "VERIFIED" in out, out
     assert out.rstrip().endswith("round trip: BALANCED"), out
     assert (tmp_path / "identified.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -10,6 +10,7 @@ from scipy.integrate import solve_ivp
 
 from rtctl.design import certify
 from rtctl.design.certify import Certificate
+from rtctl.design.estimator_model import PAPER_ESTIMATOR
 
 
 def _names_failing(checks) -> set[str]:
@@ -63,6 +64,27 @@ def test_discrete_model_matches_a_continuous_simulation_with_delay(model, paper_
         x, y_prev, u_applied = sol.y[:, -1], y, u_next
         z = Z @ z
     assert z[:4] == pytest.approx(x, rel=1e-6, abs=1e-10)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_forced_response_is_the_sampled_loop_stepped_with_the_torque_added(model, paper_gain,
+                                                                                 seed):
+    """forced_states (a convolution) against z_{k+1} = Z z_k + G v_k stepped one by one,
+    for drawn torques added to u_k, at every vertex."""
+    rng = np.random.default_rng(seed)
+    rate, steps = 1000.0, 3000
+    v = rng.normal(0.0, 0.05, steps) * (rng.random(steps) < 0.3)
+    got = certify.forced_states(model, paper_gain.K, rate, PAPER_ESTIMATOR, v)
+    for j in range(model.q):
+        Z = certify.closed_loop_matrix(model.A[j], model.Bu[j], paper_gain.K, rate)
+        z, xs = np.zeros(Z.shape[0]), []
+        for k in range(steps):
+            xs.append(z[:4])
+            z = Z @ z
+            z[-1] += v[k]  # u_k = K x̂_k + v_k
+        want = np.array(xs).T
+        assert got[j].shape == want.shape
+        assert np.max(np.abs(got[j] - want)) < 1e-9 * max(np.max(np.abs(want)), 1e-12)
 
 
 def test_saturation_is_the_max_over_the_ellipsoid(paper_gain):

@@ -6,6 +6,8 @@ import dataclasses
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from rtctl.config import PlantParams, PlatformMotion
 from rtctl.design.plant import nonlinear_derivative, polytope, state_matrix
@@ -73,3 +75,26 @@ def test_nonlinear_model_is_nonlinear_at_large_angle():
     x = np.array([0.0, 0.0, 0.5, 2.0])
     lin = state_matrix(plant, 0.0) @ x
     assert abs(nonlinear_derivative(plant, x, 0.0, 0.0, 0.0)[3] - lin[3]) > 1.0
+
+
+@settings(max_examples=80, deadline=None)
+@given(low=st.floats(1e-4, 0.1), width=st.floats(0.0, 0.05), inverse=st.floats(0.0, 0.2),
+       coulomb_N=st.floats(1e-3, 10.0))
+def test_the_band_covers_what_the_deadzone_s_inverse_leaves_of_any_deadzone_in_its_interval(
+        low, width, inverse, coulomb_N):
+    """For every deadzone δ in [plant_intervals] and every torque u, the drive's output for
+    u + δ̂·sign(u) is within the polytope's band of u (less Coulomb friction's share), and
+    the band is no wider than the worst of them."""
+    from rtctl.config import PlantIntervals
+    from rtctl.design.plant import deadzone, force_per_torque
+
+    plant = PlantParams(deadzone_Nm=low + width / 2, coulomb_friction_N=coulomb_N)
+    intervals = PlantIntervals(deadzone_Nm=(low, low + width),
+                               coulomb_friction_N=(coulomb_N / 2, coulomb_N))
+    band = polytope(plant, PlatformMotion(), intervals, inverse).w_upper[0]
+    u = np.concatenate([np.linspace(-0.5, 0.5, 2001), [-1e-9, 1e-9]])
+    worst = max(float(np.max(np.abs(deadzone(u + inverse * np.sign(u), d) - u)))
+                for d in np.linspace(low, low + width, 11))
+    friction = coulomb_N / force_per_torque(plant)
+    assert worst <= band - friction + 1e-12
+    assert band - friction <= worst + 1e-9

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from rtctl.config import PlantParams, SensorParams, SupervisorParams
+from rtctl.design.estimator_model import PAPER_ESTIMATOR
 from rtctl.driver_setup import driver_units
 from rtctl.runtime.supervisor import Request, Supervisor
 from rtctl.runtime.update import ActiveGains, Update
@@ -23,10 +24,11 @@ ENABLED_SW = cia402.STATUS_BITS[cia402.PowerState.ENABLED] | 0x0200
 K = np.array([2.0, 3.0, 5.0, 0.7])  # |K x| stays below the 3 N*m limit here
 
 
-def make_update() -> Update:
+def make_update(compensation_Nm: float = 0.0, estimator=PAPER_ESTIMATOR) -> Update:
     return Update(units=UNITS, period_s=T,
-                  gains=ActiveGains.of(K, 1e-3 * np.eye(4), 0.1, 1, "test"),
-                  supervisor=Supervisor(SupervisorParams(), T, 3.0))
+                  gains=ActiveGains.of(K, 1e-3 * np.eye(4), 0.1, 1, "test", estimator),
+                  supervisor=Supervisor(SupervisorParams(), T, 3.0),
+                  deadzone_compensation_Nm=compensation_Nm)
 
 
 def reading(k: int, cart_counts: int | None, stick_counts: int | None,
@@ -62,6 +64,45 @@ def test_torque_is_k_times_the_estimate_from_finite_differences():
     x = np.array([UNITS.cart_m(1), dx / T, UNITS.stick_rad(1), dth / T])
     assert torque == pytest.approx(float(K @ x))
     assert cw == cia402.CW_ENABLE and u.slots.u == pytest.approx(torque)
+
+
+@pytest.mark.parametrize("counts", [5, -5, 20, -20])
+def test_the_deadzone_s_inverse_adds_its_torque_in_u_s_sign_and_the_estimator_sees_it_not(
+        counts):
+    """u + δ̂·sign(u) is commanded; the estimator is driven by the command with δ̂ taken out
+    again (what the drive applies through its deadzone), so the same readings give the same
+    x̂ with and without it (the observer's, which the torque drives)."""
+    from rtctl.config import RigConfig
+    from rtctl.design.plant import rig_polytope
+    from rtctl.design.workflow import design_estimator
+
+    cfg = RigConfig()
+    observer = design_estimator(cfg, rig_polytope(cfg), "observer")
+    plain, inverted = make_update(0.0, observer), make_update(0.05, observer)
+
+    def on_schedule(k: int, n: int) -> Reading:
+        r = reading(k, n, n)
+        r.cart_due_t = r.stick_due_t = k * T  # the SYNC each answers, as the observer reads
+        return r
+
+    for u in (plain, inverted):
+        assert u.sup.request(Request.ARM, u.slots)[0]
+    for k in range(10):
+        torques = [step(u, on_schedule(k, counts * k // 3))[0] for u in (plain, inverted)]
+        if torques[0]:
+            assert torques[1] == pytest.approx(torques[0] + np.sign(torques[0]) * 0.05)
+        assert inverted.slots.xc_dot == pytest.approx(plain.slots.xc_dot, rel=1e-9, abs=1e-15)
+        assert inverted.slots.theta == pytest.approx(plain.slots.theta, rel=1e-9, abs=1e-15)
+    assert plain.sup.mode == inverted.sup.mode == Mode.RUNNING
+    assert abs(torques[0]) > 0.01 and abs(plain.slots.xc_dot) > 0, torques
+
+
+def test_no_torque_stays_no_torque_with_the_inverse():
+    u = make_update(0.05)
+    running(u)
+    step(u, reading(3, 0, 0))
+    torque, _ = step(u, reading(4, 0, 0))  # at rest, upright: K x̂ = 0
+    assert torque == 0.0 and u.slots.u == 0.0
 
 
 def test_a_cycle_without_both_fresh_replies_commands_zero_torque():
