@@ -19,7 +19,8 @@ PAPER_GAINS = ROOT / "configs" / "gains" / "paper.json"
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """A test the host's timing can spoil says so in its name (on_the_host_clock): it is
-    a `realtime` test too, which tools/test runs alone, not beside another test."""
+    a `realtime` test too, which tools/test runs beside nothing but the lockstep tests, at
+    nice 19."""
     for item in items:
         if "on_the_host_clock" in item.name:
             item.add_marker(pytest.mark.realtime)

@@ -1,6 +1,7 @@
 """What the host's clock did while a test ran on it: cyclictest in the background (rt-tests),
 asked for its figures so far when a test needs them for its message, and the load average.
-A test whose result depends on the host's timing prints these when it fails."""
+A test whose result depends on the host's timing prints these when it fails; and the priority
+its simulated devices run at."""
 
 from __future__ import annotations
 
@@ -11,6 +12,14 @@ import signal
 import subprocess
 import time
 from pathlib import Path
+
+
+def as_a_device() -> list[str]:
+    """The command prefix that runs a simulated device's process at SCHED_FIFO 70, below the
+    loop's 80, where this host lets us (root, chrt): a rig's devices answer a SYNC within
+    microseconds whatever else the host runs, and so must theirs here, beside other work."""
+    return ["chrt", "-f", "70"] if os.geteuid() == 0 and shutil.which("chrt") else []
+
 
 # cyclictest's status line, as it prints it on SIGUSR1 or at its end.
 STATUS = re.compile(r"T:\s*0 .*C:\s*(\d+) Min:\s*(\d+) Act:\s*(\d+) Avg:\s*(\d+) Max:\s*(\d+)")

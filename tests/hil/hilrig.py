@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import shutil
 import signal
 import subprocess
 import sys
@@ -24,7 +23,7 @@ import pytest
 
 from rtctl.runtime import control
 
-from ..host_clock import HostClock
+from ..host_clock import HostClock, as_a_device
 from ..steady_loop import wait_for_steady_loop
 
 ROOT = Path(__file__).resolve().parent.parent.parent
@@ -106,13 +105,11 @@ class HilRig:
         self.config.write_text(for_a_slow_guest(sim_toml, x0) + tele)
         self.sim_log, self.daemon_log = work / "sim.log", work / "daemon.log"
         self._logs = [open(self.sim_log, "w"), open(self.daemon_log, "w")]  # noqa: SIM115
-        # The simulated devices answer a SYNC within microseconds on a rig: real-time
-        # priority (below the loop's 80) where we may, so the CLI's and the gain
-        # verifier's seconds of numpy do not delay them.
-        rt = ["chrt", "-f", "70"] if os.geteuid() == 0 and shutil.which("chrt") else []
+        # Real-time priority, so the CLI's and the gain verifier's seconds of numpy do not
+        # delay the simulated devices.
         self.sim = subprocess.Popen(
-            [*rt, *rtctl("sim", "--config", str(self.config), "--slowdown", repr(SLOWDOWN),
-                         "--faults-from-stdin")],
+            [*as_a_device(), *rtctl("sim", "--config", str(self.config), "--slowdown",
+                                    repr(SLOWDOWN), "--faults-from-stdin")],
             cwd=ROOT, stdin=subprocess.PIPE, text=True, stdout=self._logs[0],
             stderr=subprocess.STDOUT)
         self.daemon = self._start_daemon()

@@ -23,6 +23,7 @@ from rtctl.runtime import control
 from rtctl.sim.localbus import INTERFACE
 
 from ..conftest import ROOT
+from ..host_clock import as_a_device
 from ..steady_loop import wait_for_steady_loop
 
 pytestmark = pytest.mark.slow
@@ -47,9 +48,10 @@ def test_on_the_host_clock_rtctl_sim_and_rtctl_run_as_two_processes_balance_slow
                       "waive_timing_certificate = true\n")
     env = {**os.environ, "RTCTL_CAN_DIR": str(tmp_path / "can")}
     logs = {name: open(tmp_path / f"{name}.log", "w") for name in ("sim", "daemon")}  # noqa: SIM115
-    sim = subprocess.Popen([sys.executable, "-m", "rtctl", "sim", "--interface", INTERFACE,
-                            "--channel", channel, "--slowdown", str(SLOWDOWN)], cwd=ROOT,
-                           env=env, stdout=logs["sim"], stderr=subprocess.STDOUT)
+    # tools/test runs this beside the lockstep tests (at nice 19): the devices as on a rig.
+    sim = subprocess.Popen([*as_a_device(), sys.executable, "-m", "rtctl", "sim", "--interface",
+                            INTERFACE, "--channel", channel, "--slowdown", str(SLOWDOWN)],
+                           cwd=ROOT, env=env, stdout=logs["sim"], stderr=subprocess.STDOUT)
     daemon = None
     sock = tmp_path / "c.sock"
     try:
