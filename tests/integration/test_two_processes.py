@@ -26,7 +26,10 @@ from ..conftest import ROOT
 from ..host_clock import as_a_device
 from ..steady_loop import wait_for_steady_loop
 
-pytestmark = pytest.mark.slow
+# Alone: beside the nice-19 lockstep workers, with the devices at SCHED_FIFO 70, one CI run
+# of two still tripped MODEL_MISMATCH (11 replies missing, 2 deadlines skipped in 3,153
+# cycles: the observer's innovations 0.043 mm against 0.03 mm).
+pytestmark = [pytest.mark.slow, pytest.mark.alone]
 
 BALANCE_S = 20.0  # of plant time, after the arm: the paper's whole scenario
 SLOWDOWN = 2.0
@@ -48,7 +51,7 @@ def test_on_the_host_clock_rtctl_sim_and_rtctl_run_as_two_processes_balance_slow
                       "waive_timing_certificate = true\n")
     env = {**os.environ, "RTCTL_CAN_DIR": str(tmp_path / "can")}
     logs = {name: open(tmp_path / f"{name}.log", "w") for name in ("sim", "daemon")}  # noqa: SIM115
-    # tools/test runs this beside the lockstep tests (at nice 19): the devices as on a rig.
+    # The devices as on a rig: they answer a SYNC whatever else the host runs.
     sim = subprocess.Popen([*as_a_device(), sys.executable, "-m", "rtctl", "sim", "--interface",
                             INTERFACE, "--channel", channel, "--slowdown", str(SLOWDOWN)],
                            cwd=ROOT, env=env, stdout=logs["sim"], stderr=subprocess.STDOUT)
