@@ -116,8 +116,9 @@ class Observer:
     cycle: correct the prediction with each reading that answers a newer SYNC than the last
     one used (first predicting through any SYNCs skipped in between, counted on the SYNCs'
     own times, with the torque the drive held through them); then predict one period on
-    with the torque the drive now applies (sent last cycle). A missing reading, or one
-    answering an older SYNC, corrects nothing. On even SYNCs with no misses this is exactly
+    with the torque the drive now applies (sent last cycle). A missing reading, one
+    answering an older SYNC, or one older than the SYNC x̂ predicts for (a reply that came
+    a cycle or more late) corrects nothing. On even SYNCs with no misses this is exactly
     `linear_estimator`.
 
     Its times are the SYNCs' slots on the schedule, not their samples' own: a model
@@ -183,10 +184,15 @@ class Observer:
         new_s = th is not None and t_stick > newer
         dc = ds = 0.0
         self.innovation_m = self.innovation_rad = 0.0
-        if new_c or new_s:
-            newest = max(t_cart if new_c else newer, t_stick if new_s else newer)
-            for _ in range(round((newest - self._anchor) / T) - self._steps):
-                self._predict(held)  # SYNCs skipped since the last prediction
+        newest = max(t_cart if new_c else newer, t_stick if new_s else newer)
+        # SYNCs skipped since the last prediction (> 0), or how far the reading lags the
+        # SYNC x̂ is for (< 0: a reply late past its own cycle). Corrected with such a
+        # reading x̂ would go on a period ahead of its bookkeeping for good, and each late
+        # reply one more: lost instead, as the timing certificate counts it.
+        skipped = round((newest - self._anchor) / T) - self._steps
+        if (new_c or new_s) and skipped >= 0:
+            for _ in range(skipped):
+                self._predict(held)
             self._anchor, self._steps = newest, 0
             # Only readings of that SYNC; both innovations against the prediction:
             # x̂ = x̂⁻ + L (y − C x̂⁻).

@@ -177,3 +177,37 @@ def test_through_a_master_stall_the_prediction_uses_the_torque_the_drive_held(ob
         for _ in range((slots[k + 1] if k + 1 < len(slots) else slot + 1) - slot):
             x = A @ x + B * applied
     assert worst < 1e-12, f"x̂ off the plant by {worst:.3g} after {stalled} skipped SYNC(s)"
+
+
+# The SYNC each cycle's readings answer (None: no reply in hand), by cycle: on time but in
+# these patterns, each then on time again.
+LATE_REPLIES = {
+    "one reply a cycle late": {50: None, 51: 50},
+    "a burst after a device's 20 silent cycles": {**dict.fromkeys(range(100, 120)), 120: 114,
+                                                  121: 119},
+    "late again and again": {c: (None if c % 7 == 0 else c - 1) for k in range(60, 140, 7)
+                             for c in (k, k + 1)},
+}
+
+
+@pytest.mark.parametrize("pattern", LATE_REPLIES.values(), ids=LATE_REPLIES.keys())
+def test_a_reply_late_past_its_cycle_keeps_the_prediction_on_the_plant(observed, pattern):
+    """Replies that come a cycle or more late (a device held off, then its backlog): on a
+    plant that is the observer's own model, read exactly, x̂ stays exact. Corrected with
+    such a reply as if it were the cycle's own, x̂ ran a period ahead of the plant for good."""
+    o = observed.estimator.observer
+    A, B = o.A_matrix, o.B_matrix[:, 0]
+    obs = Observer(o, T)
+    x, pending, states = np.zeros(4), 0.0, []
+    worst = 0.0
+    for k in range(200):
+        states.append(x.copy())
+        applied = pending
+        j = pattern.get(k, k)
+        y = (None, None) if j is None else (float(states[j][0]), float(states[j][2]))
+        t = (j if j is not None else k) * T
+        xhat = obs.update(*y, t, t, applied)
+        x = A @ x + B * applied
+        worst = max(worst, float(np.max(np.abs(np.array(xhat) - x))))
+        pending = 0.3 * math.sin(0.1 * k)
+    assert worst < 1e-9, f"x̂ off the plant by {worst:.3g}"  # rounding: 1e-11 seen
