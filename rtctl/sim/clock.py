@@ -1,5 +1,5 @@
 """The simulator's clock in real time: plant seconds from the wall clock, slowed `slowdown`
-times, that stand still while the simulator could not run.
+times, that stand still while neither the simulator nor the master could run.
 
 A simulator cannot compute its plant while the host holds its process off the CPUs (a VM's
 stolen time, SIGSTOP, another thread keeping the GIL). Catching up afterwards would be a
@@ -7,7 +7,10 @@ jump no plant makes: the held torque integrated over the whole stall at once, an
 open-loop transient that the loop, stalled with it, could never have answered. As other
 real-time simulators run below their real-time factor when they fall behind, this clock
 stops for such a stall instead. A stall of the master alone, in a process or thread of its
-own that leaves the simulator running, is not one: the plant moves on through it.
+own that leaves the simulator running, is not one: the plant moves on through it. Nor is
+a stall of the simulator alone: the SYNCs the master sent meanwhile, stamped on the bus,
+show that it ran, and a plant standing still under a running master is a slipping
+coupling to its observer (MODEL_MISMATCH).
 """
 
 from __future__ import annotations
@@ -22,7 +25,8 @@ class PlantClock:
     """now() in plant seconds. Every thread of the simulator reads it (its clock thread at
     least every `wake_s` of wall time), so a gap between two readings of more than
     `STALL_READS` wake periods is time the whole simulator lost; the plant moves through
-    the first `stall_s` of it, as through any shorter delay, and then stands still."""
+    the first `stall_s` of it, as through any shorter delay, and then stands still, but
+    for what a frame stamped inside the gap (`at_stamp`) shows the master ran through."""
 
     def __init__(self, slowdown: float, wake_s: float) -> None:
         self.slowdown = slowdown
@@ -33,17 +37,34 @@ class PlantClock:
         self._lock = threading.Lock()
         self.lost_s = 0.0  # wall seconds the plant stood still
         self.stalls = 0
+        # The last stall (monotonic s): quiet from `_stall_from` (a reading, or the newest
+        # frame stamped inside it) to `_stall_to`; `_stall_lost` of it in lost_s.
+        self._stall_from = self._stall_to = self._t0
+        self._stall_lost = 0.0
 
     def now(self) -> float:
         with self._lock:
             t = time.monotonic()
             gap = t - self._last_read
             if gap > self.stall_s:
-                self.lost_s += gap - self.stall_s
+                self._stall_from, self._stall_to = self._last_read, t
+                self._stall_lost = gap - self.stall_s
+                self.lost_s += self._stall_lost
                 self.stalls += 1
             self._last_read = t
             return (t - self._t0 - self.lost_s) / self.slowdown
 
     def at_stamp(self, timestamp: float) -> float:
-        """The plant time of a frame stamped `timestamp` (time.time(), s) by python-can."""
-        return (timestamp - self._wall0 - self.lost_s) / self.slowdown
+        """The plant time of a frame stamped `timestamp` (time.time(), s) by python-can. A
+        frame sent inside the last stall proves the master ran until then, and the plant
+        with it: the stall is counted from the stamp on."""
+        with self._lock:
+            t = timestamp - self._wall0 + self._t0
+            if t >= self._stall_to:
+                return (t - self._t0 - self.lost_s) / self.slowdown
+            if t > self._stall_from:
+                kept = max(0.0, self._stall_to - t - self.stall_s)
+                self.lost_s -= self._stall_lost - kept
+                self._stall_from, self._stall_lost = t, kept
+            # What the stall lost lies after the stamp.
+            return (t - self._t0 - self.lost_s + self._stall_lost) / self.slowdown

@@ -52,9 +52,12 @@ def run_simulator(args: argparse.Namespace) -> int:
                 break
         with sim.lock:
             t, x, syncs = sim.now(), sim.physics.x.copy(), sim.sync_count
-    log.info("stopped at t=%.3f s after %d SYNC(s): x_c=%+.4f m theta=%+.4f rad%s%s",
+    held = "" if args.lockstep else (
+        f"; the plant stood still {sim.clock.lost_s / sim.clock.slowdown:.3f} s of plant time "
+        f"over {sim.clock.stalls} stall(s) of this process")
+    log.info("stopped at t=%.3f s after %d SYNC(s): x_c=%+.4f m theta=%+.4f rad%s%s%s",
              t, syncs, x[0], x[2], " CRASHED" if sim.crashed else "",
-             " FALLEN" if sim.fallen else "")
+             " FALLEN" if sim.fallen else "", held)
     return 0
 
 

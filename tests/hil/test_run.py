@@ -209,6 +209,9 @@ def test_the_drive_answers_every_sync_and_follows_the_rpdos(run):
 def test_sigkill_the_drive_stops_the_torque_on_its_own(run):
     """No daemon, no RPDO, no SYNC: the drive's own deadline (0x1400:5, 20 ms of plant time)
     quick-stops it; it says so by EMCY, and its torque is zero."""
+    assert run.end["mode"] == "RUNNING", (
+        f"the run ended in {run.end['mode']} ({run.end.get('cause')}) before the kill: the "
+        "drive was stopped already, and its RPDO deadline watches an enabled drive only")
     emcy = [t for t, cob, _ in run.frames if cob == EMCY_DRIVE and t > run.killed_at]
     assert emcy, "no EMCY from the drive after the daemon died"
     reaction_s = emcy[0] - run.killed_at

@@ -7,11 +7,14 @@ runs) makes late cycles an OVERRUN; what is tested here is the two processes' bu
 host stalls the daemon now and then (24 ms seen: 12 periods of plant time, the drive
 holding its torque): with finite differences such a stall near the paper's x0 can send
 the cart at 0.7 m/s and rightly trip SOFT_TRACK; the observer holds 25 ms stalls every
-0.6 s of wall time."""
+0.6 s of wall time. The simulator is stopped alone too (SIGSTOP, as a host that takes its
+CPU): the daemon's SYNCs meanwhile keep its plant moving (`PlantClock.at_stamp`); a plant
+that stood still instead is a slipping coupling, and MODEL_MISMATCH trips."""
 
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -26,13 +29,15 @@ from ..conftest import ROOT
 from ..host_clock import as_a_device
 from ..steady_loop import wait_for_steady_loop
 
-# Alone: beside the nice-19 lockstep workers, with the devices at SCHED_FIFO 70, one CI run
-# of two still tripped MODEL_MISMATCH (11 replies missing, 2 deadlines skipped in 3,153
-# cycles: the observer's innovations 0.043 mm against 0.03 mm).
-pytestmark = [pytest.mark.slow, pytest.mark.alone]
+pytestmark = pytest.mark.slow
 
 BALANCE_S = 20.0  # of plant time, after the arm: the paper's whole scenario
 SLOWDOWN = 2.0
+# The simulator stopped alone, at these cycles after the arm, for SIM_STOP_S of wall time
+# each: 20 periods without a reply (stale_cycles is 60 here), 12 ms of plant time past the
+# simulator's own stall detection (4 ticks of 2 ms, slowed 2x).
+SIM_STOPS = (3000, 7000, 11000, 15000)
+SIM_STOP_S = 0.04
 START_S = 60.0  # two Python start-ups, the daemon's checks, on a loaded 2-core host
 
 
@@ -45,9 +50,10 @@ def test_on_the_host_clock_rtctl_sim_and_rtctl_run_as_two_processes_balance_slow
                       "[telemetry]\nenabled = false\n"
                       # As the slowed HIL guest (tests/hil/hilrig.py): this host stalls a
                       # process for ms now and then, in bursts; streaks of 100 late or 10
-                      # missing cycles, not 5 and 3, before an OVERRUN or a stale encoder:
-                      # looser than the gains' timing certificate, so waived.
-                      "[supervisor]\noverrun_streak = 100\nstale_cycles = 10\n"
+                      # (here: 60, the simulator's stops) missing cycles, not 5 and 3,
+                      # before an OVERRUN or a stale encoder: looser than the gains' timing
+                      # certificate, so waived.
+                      "[supervisor]\noverrun_streak = 100\nstale_cycles = 60\n"
                       "waive_timing_certificate = true\n")
     env = {**os.environ, "RTCTL_CAN_DIR": str(tmp_path / "can")}
     logs = {name: open(tmp_path / f"{name}.log", "w") for name in ("sim", "daemon")}  # noqa: SIM115
@@ -81,11 +87,19 @@ def test_on_the_host_clock_rtctl_sim_and_rtctl_run_as_two_processes_balance_slow
         wait_for_steady_loop(status, window_s=2.0, first_s=2.0, limit_s=60.0)
         assert control.call(sock, {"cmd": "arm"}, timeout=10)["ok"]
         armed_at = status()["cycle"]
+        stops = list(SIM_STOPS)
         while (now := status())["mode"] in ("ARMED", "RUNNING") and (
                 now["cycle"] - armed_at < BALANCE_S * 1000):
             assert daemon.poll() is None, (tmp_path / "daemon.log").read_text()[-3000:]
             assert time.monotonic() < end + SLOWDOWN * BALANCE_S + 60, f"stuck: {now}"
-            time.sleep(0.2)
+            if stops and now["cycle"] - armed_at >= stops[0]:
+                stops.pop(0)
+                sim.send_signal(signal.SIGSTOP)
+                try:
+                    time.sleep(SIM_STOP_S)
+                finally:
+                    sim.send_signal(signal.SIGCONT)
+            time.sleep(0.05)
         assert now["mode"] == "RUNNING", (
             f"{now['mode']} ({now['cause']}: {now['cause_text']}; {now['cause_figures']}) "
             f"{now['cycle'] - armed_at} cycles after the arm; loop {now['loop']}; host: "
@@ -102,5 +116,15 @@ def test_on_the_host_clock_rtctl_sim_and_rtctl_run_as_two_processes_balance_slow
         for f in logs.values():
             f.close()
     assert daemon.returncode == 0, (tmp_path / "daemon.log").read_text()[-2000:]
+    sim_log = (tmp_path / "sim.log").read_text()
+    held = re.search(r"the plant stood still ([0-9.]+) s of plant time over (\d+) stall", sim_log)
+    assert held, sim_log[-2000:]
+    # Each stop seen, and next to nothing lost: the master's SYNCs ran through them. (What
+    # the plant may lose is where the host held both processes at once.)
+    would_lose_s = len(SIM_STOPS) * (SIM_STOP_S - 4 * 0.002 * SLOWDOWN) / SLOWDOWN
+    assert int(held[2]) >= len(SIM_STOPS), sim_log[-2000:]
+    assert float(held[1]) < 0.25 * would_lose_s, (
+        f"the plant stood still {held[1]} s of plant time, of the {would_lose_s:.3f} s the "
+        f"simulator's stops alone would lose; host: {host_clock.figures()}")
     left = tmp_path / "can" / channel
     assert not left.exists() or not any(left.iterdir()), list(left.iterdir())  # both shut down
