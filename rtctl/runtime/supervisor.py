@@ -193,8 +193,11 @@ class Supervisor:
             return f"|x_c| = {abs(s.xc):.4f} m >= soft limit {p.soft_track_m} m"
         if c == Cause.STICK_ANGLE and abs(s.theta) >= p.stick_angle_rad:
             return f"|theta| = {abs(s.theta):.3f} rad >= {p.stick_angle_rad} rad"
-        if c == Cause.ENCODER_STALE and (s.drive_missing or s.encoder_missing):
-            return "TPDOs still missing"
+        # Stale as the interlock counts it: a reply missed now and then is a working device.
+        stale = max(s.drive_missing, s.encoder_missing) >= self.stale_cycles
+        if c == Cause.ENCODER_STALE and stale:
+            return (f"{s.drive_missing} drive and {s.encoder_missing} encoder TPDOs missing in "
+                    f"a row (limit {self.stale_cycles})")
         if c == Cause.HEARTBEAT_LOST and s.heartbeat_age_s > self.heartbeat_timeout_s:
             return f"no heartbeat for {s.heartbeat_age_s * 1000:.0f} ms"
         return ""

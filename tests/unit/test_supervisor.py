@@ -93,6 +93,17 @@ def test_fault_latches_and_reset_waits_for_the_cause():
     assert s.mode == Mode.IDLE and s.cause == Cause.NONE and s.cause_figures == ""
 
 
+def test_a_stale_device_refuses_the_reset_until_it_answers_again_as_the_interlock_counts():
+    s, slots = running()
+    slots.encoder_missing = s.stale_cycles
+    s.update(slots)
+    assert s.cause == Cause.ENCODER_STALE
+    ok, why = s.request(Request.RESET, slots)
+    assert not ok and f"{s.stale_cycles} encoder TPDOs missing in a row" in why, why
+    slots.encoder_missing = 1  # answering again, one reply missed in this cycle
+    assert s.request(Request.RESET, slots)[0]
+
+
 def test_one_late_cycle_or_one_miss_is_not_a_fault():
     s, slots = running()
     slots.late_streak, slots.encoder_missing = 4, 2
