@@ -194,10 +194,8 @@ class Supervisor:
         if c == Cause.STICK_ANGLE and abs(s.theta) >= p.stick_angle_rad:
             return f"|theta| = {abs(s.theta):.3f} rad >= {p.stick_angle_rad} rad"
         # Stale as the interlock counts it: a reply missed now and then is a working device.
-        stale = max(s.drive_missing, s.encoder_missing) >= self.stale_cycles
-        if c == Cause.ENCODER_STALE and stale:
-            return (f"{s.drive_missing} drive and {s.encoder_missing} encoder TPDOs missing in "
-                    f"a row (limit {self.stale_cycles})")
+        if c == Cause.ENCODER_STALE and self._stale(s):
+            return self._figures(c, s)
         if c == Cause.HEARTBEAT_LOST and s.heartbeat_age_s > self.heartbeat_timeout_s:
             return f"no heartbeat for {s.heartbeat_age_s * 1000:.0f} ms"
         return ""
@@ -254,7 +252,7 @@ class Supervisor:
         # First: a loop that is behind also misses frames; the overrun is the root cause.
         if s.late_streak >= self.overrun_streak:
             return Cause.OVERRUN
-        if s.drive_missing >= self.stale_cycles or s.encoder_missing >= self.stale_cycles:
+        if self._stale(s):
             return Cause.ENCODER_STALE
         if (s.cart_speed_mps > p.max_cart_speed_mps
                 or s.stick_rate_radps > p.max_stick_rate_radps):
@@ -289,6 +287,9 @@ class Supervisor:
                 # The same stop, named for its root: an estimate off its model already.
                 return Cause.MODEL_MISMATCH if self._mismatch_streak else Cause.SOFT_TRACK
         return Cause.NONE
+
+    def _stale(self, s: Slots) -> bool:
+        return max(s.drive_missing, s.encoder_missing) >= self.stale_cycles
 
     def _figures(self, cause: Cause, s: Slots) -> str:
         """The measurements behind a trip, for its event and the status: what a reader

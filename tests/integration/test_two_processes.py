@@ -23,6 +23,7 @@ import time
 import pytest
 
 from rtctl.runtime import control
+from rtctl.sim.clock import STALL_READS
 from rtctl.sim.localbus import INTERFACE
 
 from ..conftest import ROOT
@@ -38,6 +39,7 @@ SLOWDOWN = 2.0
 # simulator's own stall detection (4 ticks of 2 ms, slowed 2x).
 SIM_STOPS = (3000, 7000, 11000, 15000)
 SIM_STOP_S = 0.04
+SIM_TICK_S = 0.002  # rtctl sim's clock thread wakes this often (wall s, before the slowdown)
 START_S = 60.0  # two Python start-ups, the daemon's checks, on a loaded 2-core host
 
 
@@ -121,7 +123,7 @@ def test_on_the_host_clock_rtctl_sim_and_rtctl_run_as_two_processes_balance_slow
     assert held, sim_log[-2000:]
     # Each stop seen, and next to nothing lost: the master's SYNCs ran through them. (What
     # the plant may lose is where the host held both processes at once.)
-    would_lose_s = len(SIM_STOPS) * (SIM_STOP_S - 4 * 0.002 * SLOWDOWN) / SLOWDOWN
+    would_lose_s = len(SIM_STOPS) * (SIM_STOP_S - STALL_READS * SIM_TICK_S * SLOWDOWN) / SLOWDOWN
     assert int(held[2]) >= len(SIM_STOPS), sim_log[-2000:]
     assert float(held[1]) < 0.25 * would_lose_s, (
         f"the plant stood still {held[1]} s of plant time, of the {would_lose_s:.3f} s the "
