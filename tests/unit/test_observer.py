@@ -190,6 +190,24 @@ LATE_REPLIES = {
 }
 
 
+def drawn_late_replies(seed: int) -> dict[int, int | None]:
+    """A seeded draw: now and then a silence of 1-20 cycles, then a reply up to 5 SYNCs
+    behind the cycle's own (the backlog's), in one cycle of 200 and onwards."""
+    rng = np.random.default_rng(seed)
+    pattern: dict[int, int | None] = {}
+    k = 20
+    while k < 190:
+        silent = int(rng.integers(1, 21))
+        pattern.update(dict.fromkeys(range(k, k + silent)))
+        k += silent
+        pattern[k] = k - int(rng.integers(0, 6))
+        k += int(rng.integers(2, 30))
+    return pattern
+
+
+LATE_REPLIES.update({f"drawn, seed {seed}": drawn_late_replies(seed) for seed in range(8)})
+
+
 @pytest.mark.parametrize("pattern", LATE_REPLIES.values(), ids=LATE_REPLIES.keys())
 def test_a_reply_late_past_its_cycle_keeps_the_prediction_on_the_plant(observed, pattern):
     """Replies that come a cycle or more late (a device held off, then its backlog): on a
