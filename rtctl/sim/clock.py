@@ -26,7 +26,8 @@ class PlantClock:
     least every `wake_s` of wall time), so a gap between two readings of more than
     `STALL_READS` wake periods is time the whole simulator lost; the plant moves through
     the first `stall_s` of it, as through any shorter delay, and then stands still, but
-    for what a frame stamped inside the gap (`at_stamp`) shows the master ran through."""
+    for what frames stamped inside the gap, none more than `stall_s` after the one before
+    (`at_stamp`), show the master ran through."""
 
     def __init__(self, slowdown: float, wake_s: float) -> None:
         self.slowdown = slowdown
@@ -56,15 +57,19 @@ class PlantClock:
 
     def at_stamp(self, timestamp: float) -> float:
         """The plant time of a frame stamped `timestamp` (time.time(), s) by python-can. A
-        frame sent inside the last stall proves the master ran until then, and the plant
-        with it: the stall is counted from the stamp on."""
+        frame sent inside the last stall, within `stall_s` of its start (or of the frame
+        before), proves the master ran until then, and the plant with it: the stall is
+        counted from the stamp on. A frame stamped later in it came after a gap the master
+        was quiet through too (the whole process stopped, resumed before this clock was
+        read again): the stall stands."""
         with self._lock:
             t = timestamp - self._wall0 + self._t0
             if t >= self._stall_to:
                 return (t - self._t0 - self.lost_s) / self.slowdown
-            if t > self._stall_from:
+            if self._stall_from < t <= self._stall_from + self.stall_s:
                 kept = max(0.0, self._stall_to - t - self.stall_s)
                 self.lost_s -= self._stall_lost - kept
                 self._stall_from, self._stall_lost = t, kept
-            # What the stall lost lies after the stamp.
+            # What the stall lost lies after the stamp: the plant stands from stall_s into it.
+            t = min(t, self._stall_from + self.stall_s)
             return (t - self._t0 - self.lost_s + self._stall_lost) / self.slowdown

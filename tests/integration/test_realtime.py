@@ -64,7 +64,7 @@ def test_on_the_host_clock_a_1_kHz_run_slowed_8x_balances_for_20_s(rig_factory, 
 def test_on_the_host_clock_the_plant_stands_still_while_this_process_is_stopped(rig_factory):
     """Four stops of this whole process (SIGSTOP, 250 ms each: 31 ms of plant time, as the
     host's worst seen is at 3x) while it balances slowed 8x: the plant runs open loop
-    through 1 ms of each (the simulator's stall detection, `Rig`), not 31, and the loop,
+    through 1 ms of each (the simulator's stall detection, `PlantClock`), not 31, and the loop,
     which skips 31 deadlines each time, balances on."""
     stall_s, stops = 0.25, 4
     rig = rig_factory(lockstep=False, x0=CENTRED_X0, loop={"slowdown": 8.0},

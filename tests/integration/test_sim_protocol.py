@@ -72,11 +72,15 @@ def test_boot_up_and_nmt_transitions(sim_factory, master, raw_bus):
     hb = [m.data[0] for m in frames(raw_bus, 0.1) if m.arbitration_id == 0x701]
     assert hb and set(hb) == {0x04}
     # Reset communication: comm objects back to defaults (no heartbeat), application kept.
-    # Frames stamped before the reset (a STOPPED heartbeat just sent) are not its answer.
+    # A STOPPED heartbeat can still leave between the command and the drive taking it; after
+    # the boot-up, nothing (the heartbeat is off again).
     t_reset = time.time()
     raw_bus.send(can.Message(arbitration_id=0, data=[0x82, 1], is_extended_id=False))
     boot = [m for m in frames(raw_bus, 0.2) if m.timestamp >= t_reset]
-    assert [bytes(m.data) for m in boot if m.arbitration_id == 0x701] == [b"\x00"]
+    hb = [bytes(m.data) for m in boot if m.arbitration_id == 0x701]
+    assert b"\x00" in hb, f"no boot-up after reset communication: {hb}"
+    first = hb.index(b"\x00")
+    assert set(hb[:first]) <= {b"\x04"} and hb[first:] == [b"\x00"], hb
     assert drive.sdo[0x1017].raw == 0 and drive.sdo[0x6072].raw == 1234
     # Reset node: everything back to the EDS defaults, and a boot-up again.
     t_reset = time.time()

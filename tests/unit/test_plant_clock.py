@@ -24,14 +24,14 @@ class Gap:
     sent meanwhile: `first`..`start` holds the last reading, `end`..`after` the next."""
 
     def __init__(self, clock: PlantClock, stamp_every_s: float | None,
-                 stamp_for_s: float = GAP_S) -> None:
+                 stamp_for_s: float = GAP_S, stamp_from_s: float = 0.0) -> None:
         self.first = time.monotonic()
         clock.now()
         self.start = time.monotonic()
         self.stamps: list[float] = []  # time.time(), as python-can stamps
         self.stamped_at: list[float] = []  # the same instants, monotonic
         while (now := time.monotonic()) - self.start < GAP_S:
-            if stamp_every_s is not None and now - self.start < stamp_for_s:
+            if stamp_every_s is not None and stamp_from_s <= now - self.start < stamp_for_s:
                 self.stamps.append(time.time())
                 self.stamped_at.append(time.monotonic())
                 time.sleep(stamp_every_s)
@@ -77,6 +77,19 @@ def test_a_master_that_stops_inside_the_gap_moves_the_plant_only_until_its_last_
         clock.at_stamp(s)
     last = gap.stamped_at[-1]
     assert gap.end - last - clock.stall_s <= clock.lost_s <= gap.after - last - clock.stall_s
+
+
+def test_frames_stamped_only_late_in_a_gap_leave_it_lost():
+    """The whole process stopped: the master sends again the moment it resumes, before the
+    simulator reads its clock. Those frames follow a gap the master was quiet through too."""
+    clock = PlantClock(SLOWDOWN, WAKE_S)
+    gap = Gap(clock, 0.01, stamp_from_s=GAP_S - 0.05)
+    lost = clock.lost_s
+    assert lost >= gap.end - gap.start - clock.stall_s
+    stood = clock.now()
+    times = [clock.at_stamp(s) for s in gap.stamps]
+    assert clock.lost_s >= lost
+    assert times and max(times) <= stood  # sampled from the plant standing still
 
 
 def test_a_frame_stamped_before_a_stall_keeps_the_plant_time_it_was_sent_at():
