@@ -3,6 +3,8 @@ and what is wrong, a non-zero exit, never a traceback, nothing written."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import subprocess
 import sys
@@ -13,6 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from mcap.writer import Writer
 
+from rtctl.apps.cli import main
 from rtctl.errors import ExitStatus
 
 from ..conftest import ROOT
@@ -88,15 +91,27 @@ def test_no_recording_at_all_says_what_to_give(tmp_path):
     refused(rtctl(cwd=tmp_path), ExitStatus.BAD_INPUT, "give the recordings to identify from")
 
 
+def rtctl_here(*args: str, cwd: Path) -> tuple[int, str]:
+    """`rtctl identify` in this process (its main(), as the console script calls it): the
+    exit status and what it printed. A fuzzer's examples, without an interpreter each."""
+    out = io.StringIO()
+    with contextlib.chdir(cwd), contextlib.redirect_stdout(out), \
+            contextlib.redirect_stderr(out):
+        status = main(["identify", *args, "--config", str(ROOT / "configs/sim-identify.toml")])
+    said = out.getvalue()
+    assert status != ExitStatus.BUG and "Traceback" not in said, said
+    return status, said
+
+
 @settings(max_examples=25, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(tail=st.binary(min_size=0, max_size=400))
 def test_mcap_magic_then_anything_is_a_clear_refusal(tmp_path, tail):
     bad = tmp_path / "fuzz.mcap"
     bad.write_bytes(b"\x89MCAP0\r\n" + tail)
-    r = rtctl(str(bad), cwd=tmp_path)
-    assert r.returncode in (ExitStatus.BAD_INPUT, ExitStatus.FAILED), (r.stdout, r.stderr)
-    assert "fuzz.mcap" in r.stdout + r.stderr
+    status, said = rtctl_here(str(bad), cwd=tmp_path)
+    assert status in (ExitStatus.BAD_INPUT, ExitStatus.FAILED), said
+    assert "fuzz.mcap" in said
     assert not (tmp_path / "identified.toml").exists()
 
 
