@@ -194,7 +194,7 @@ class Supervisor:
         if c == Cause.STICK_ANGLE and abs(s.theta) >= p.stick_angle_rad:
             return f"|theta| = {abs(s.theta):.3f} rad >= {p.stick_angle_rad} rad"
         # Stale as the interlock counts it: a reply missed now and then is a working device.
-        if c == Cause.ENCODER_STALE and self._stale(s):
+        if c == Cause.ENCODER_STALE and self.stale(s):
             return self._figures(c, s)
         if c == Cause.HEARTBEAT_LOST and s.heartbeat_age_s > self.heartbeat_timeout_s:
             return f"no heartbeat for {s.heartbeat_age_s * 1000:.0f} ms"
@@ -252,7 +252,7 @@ class Supervisor:
         # First: a loop that is behind also misses frames; the overrun is the root cause.
         if s.late_streak >= self.overrun_streak:
             return Cause.OVERRUN
-        if self._stale(s):
+        if self.stale(s):
             return Cause.ENCODER_STALE
         if (s.cart_speed_mps > p.max_cart_speed_mps
                 or s.stick_rate_radps > p.max_stick_rate_radps):
@@ -288,7 +288,8 @@ class Supervisor:
                 return Cause.MODEL_MISMATCH if self._mismatch_streak else Cause.SOFT_TRACK
         return Cause.NONE
 
-    def _stale(self, s: Slots) -> bool:
+    def stale(self, s: Slots) -> bool:
+        """A device has missed `stale_cycles` replies in a row: ENCODER_STALE."""
         return max(s.drive_missing, s.encoder_missing) >= self.stale_cycles
 
     def _figures(self, cause: Cause, s: Slots) -> str:

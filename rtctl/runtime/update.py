@@ -98,9 +98,11 @@ class Update:
         self._motion(r)
         s.drive_missing = 0 if r.got_drive else s.drive_missing + 1
         s.encoder_missing = 0 if r.got_encoder else s.encoder_missing + 1
-        # A missing reading is held by the estimator. Until both devices have answered
-        # once there is nothing to hold: it starts afresh then.
-        if not self._primed:
+        # A missing reading is held by the estimator, while the interlock counts it as
+        # missing; stale (it has stopped the drive), it is no estimate: the model's unstable
+        # pole took an observer's x̂ to inf within 2 min of a lost encoder, for good. Then,
+        # and until both devices have answered once, it starts afresh from a cycle with both.
+        if not self._primed or self.sup.stale(s):
             self.estimator.reset()
             self._primed = self._last_cart is not None and self._last_stick is not None
         # The supervisor's torque is still last cycle's: the command sent then.

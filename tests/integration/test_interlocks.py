@@ -9,12 +9,16 @@ with its cause, and what reset does.
 
 from __future__ import annotations
 
+import random
+
 import numpy as np
 import pytest
 
-from rtctl.ring import FLAG_ENCODER_MISSING
+from rtctl.ring import FLAG_DRIVE_MISSING, FLAG_ENCODER_MISSING
 from rtctl.vocabulary import Cause, Mode
 from rtctl_drivers import cia402
+
+from ..conftest import PAPER_GAINS
 
 QUICK_STOP, DISABLE = cia402.CW_QUICK_STOP, cia402.CW_DISABLE_VOLTAGE
 
@@ -109,6 +113,41 @@ def test_encoder_stale_quick_stops_and_reset_works_once_it_is_back(rig_factory):
     assert rig.request("reset")["ok"]
     records = rig.run(5)
     assert records["mode"][-1] == Mode.IDLE
+
+
+OBSERVER_GAINS = PAPER_GAINS.parent / "paper-observer.json"
+
+
+def lost_device(seed: int) -> tuple[str, int, float]:
+    """A drawn outage: which device, how many replies in a row (past any stale limit, up
+    to 2.5 s), from when (s)."""
+    r = random.Random(seed)
+    return r.choice(["drive", "encoder"]), r.randint(20, 2500), round(r.uniform(0.1, 0.5), 3)
+
+
+@pytest.mark.parametrize("gains", [PAPER_GAINS, OBSERVER_GAINS], ids=["differences", "observer"])
+@pytest.mark.parametrize("seed", range(3))
+def test_a_device_lost_for_seconds_leaves_the_estimate_where_the_rig_is(rig_factory, gains,
+                                                                         seed):
+    """Stale, a device's readings are no longer held: the estimate stands where they left
+    it, and starts afresh from both once they come back (predicted on, an observer's x̂
+    grew 6 e-folds a second and reached inf within 2 min, for good)."""
+    node, count, at = lost_device(seed)
+    rig = rig_factory(gains=gains, faults=(f"drop@{at}:node={node},count={count}",))
+    assert rig.request("arm")["ok"]
+    records = rig.run(4000)
+    assert Cause(int(records["cause"][-1])) == Cause.ENCODER_STALE
+    x = np.column_stack([records[k] for k in ("x_c_m", "xdot_c_mps", "theta_rad",
+                                              "thetadot_radps")])
+    assert np.isfinite(x).all()
+    what = f"{node} lost for {count} cycles from {at} s"
+    # Within the end stops and a fallen stick, and the observer's overshoot as one lands.
+    assert np.abs(x[:, 0]).max() < 0.2, f"{what}: x_c^ beyond the end stops"
+    assert np.abs(x[:, 2]).max() < 2.0, f"{what}: theta^ beyond a fallen stick"
+    back = records[-500:]  # both devices answer again
+    assert not (back["flags"] & (FLAG_DRIVE_MISSING | FLAG_ENCODER_MISSING)).any()
+    assert np.abs(back["x_c_m"] - back["x_c_measured_m"]).max() < 1e-3, what
+    assert np.abs(back["theta_rad"] - back["theta_measured_rad"]).max() < 0.02, what
 
 
 def test_encoder_implausible_jump_quick_stops(rig_factory):
