@@ -100,9 +100,8 @@ def named_file_problems(cfg: RigConfig) -> list[str]:
               MAX_PLATFORM_PROFILE_BYTES)] if profile != "sinusoid" else []
     z = cfg.telemetry.zenoh_config
     if cfg.telemetry.enabled and z and not z.lstrip().startswith("{"):
-        base = Path(cfg.source).parent if cfg.source else Path.cwd()
-        named.append(("[telemetry] zenoh_config", z, base / z, "a Zenoh config (JSON5)",
-                      MAX_ZENOH_CONFIG_BYTES))
+        named.append(("[telemetry] zenoh_config", z, Path(beside_config(cfg, z)),
+                      "a Zenoh config (JSON5)", MAX_ZENOH_CONFIG_BYTES))
     problems = []
     for key, value, path, what, limit in named:
         if not path.exists() and not path.is_symlink():

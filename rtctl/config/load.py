@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any, get_type_hints
 
 from rtctl.config.checks import check_config, eds_problem, named_file_problems
-from rtctl.config.rules import ConfigError, _is_number, unit_of
+from rtctl.config.rules import ConfigError, is_number, unit_of
 from rtctl.config.schema import DEFAULT_CONFIG, MAX_CONFIG_BYTES, NOT_KEYS, RigConfig
 from rtctl.files import read_bounded
 
@@ -60,7 +60,7 @@ def _build(cls: type, table: dict[str, Any], where: str, defaulted: list[tuple[s
                 raise ConfigError(f"{where}: [{name}] must be a table")
             kwargs[name] = _build(expected, value, f"{where} [{name}]", defaulted, name)
         elif expected is float:
-            if not _is_number(value) or not math.isfinite(value):
+            if not is_number(value) or not math.isfinite(value):
                 raise ConfigError(f"{where}: {name} must be a finite number, got {value!r}")
             kwargs[name] = float(value)
         elif expected is int:
@@ -69,7 +69,7 @@ def _build(cls: type, table: dict[str, Any], where: str, defaulted: list[tuple[s
             kwargs[name] = value
         elif expected == tuple[float, ...]:
             if not isinstance(value, list) or not all(
-                    _is_number(v) and math.isfinite(v) for v in value):
+                    is_number(v) and math.isfinite(v) for v in value):
                 raise ConfigError(f"{where}: {name} must be a list of finite numbers, got "
                                   f"{value!r}")
             kwargs[name] = tuple(float(v) for v in value)

@@ -44,7 +44,7 @@ class Allowed:
     def holds(self, value: Any) -> bool:
         if self.one_of:
             return value in self.one_of
-        if not _is_number(value):
+        if not is_number(value):
             return True  # _build refuses a wrong type, naming the type
         return (math.isfinite(value)
                 and (self.above is None or value > self.above)
@@ -81,7 +81,8 @@ def _shown(value: Any) -> str:
     return str(value) if isinstance(value, int) else repr(value)
 
 
-def _is_number(value: Any) -> bool:
+def is_number(value: Any) -> bool:
+    """A TOML number: int or float, not a bool (which Python counts as an int)."""
     return isinstance(value, int | float) and not isinstance(value, bool)
 
 

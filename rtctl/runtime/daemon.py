@@ -18,7 +18,7 @@ import can
 
 from rtctl.config import RigConfig, defaults_line
 from rtctl.design.plant import rig_polytope
-from rtctl.driver_setup import cycle_timing, driver_units
+from rtctl.driver_setup import beside_config, cycle_timing, driver_units
 from rtctl.errors import RtctlError
 from rtctl.lockstep import LockstepSchedule
 from rtctl.ring import Ring, RingWriter
@@ -192,8 +192,8 @@ class Daemon:
             args += ["--config", str(self.config_path)]
         if t.zenoh_config:
             inline = t.zenoh_config.lstrip().startswith("{")
-            base = Path(self.cfg.source).parent if self.cfg.source else Path.cwd()
-            args += ["--zenoh-config", t.zenoh_config if inline else str(base / t.zenoh_config)]
+            args += ["--zenoh-config",
+                     t.zenoh_config if inline else beside_config(self.cfg, t.zenoh_config)]
         if t.record:
             args += ["--record-dir", t.record_dir or str(self.state_dir / "recordings")]
         proc = TelemetryProcess(args).start()
