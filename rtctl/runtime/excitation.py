@@ -57,12 +57,18 @@ class ExcitationError(RtctlError):
     """An excitation the running gain cannot take; the message gives the allowance."""
 
 
+def room_m(b: SampledBound, soft_track_m: float, taken_m: float = 0.0) -> float:
+    """|x_c| (m) a vertex's sampled loop leaves under the soft track limit, past the
+    encoders' rounding and `taken_m`; 0 if none."""
+    return max(soft_track_m - b.xc_from_rounding_m - taken_m, 0.0)
+
+
 def allowance_Nm(bounds: list[SampledBound], band_Nm: float, soft_track_m: float,
                  taken_m: np.ndarray | float = 0.0) -> float:
     """The largest PRBS amplitude (N*m) the gain's sampled loop keeps within the soft track
     limit on top of the model's disturbance bounds (`band_Nm` the actuator's) and `taken_m`
     of |x_c| per vertex (a reference's); 0 if they leave none."""
-    alpha = min(max(soft_track_m - b.xc_from_rounding_m - taken, 0.0) / b.xc_from_w_m
+    alpha = min(room_m(b, soft_track_m, taken) / b.xc_from_w_m
                 for b, taken in zip(bounds, np.broadcast_to(taken_m, len(bounds)), strict=True))
     return max(alpha - 1.0, 0.0) * band_Nm
 
@@ -260,8 +266,7 @@ class Excitations:
         peaks = np.array([float(np.max(np.abs(x[0]))) for x in states])
         P = np.reshape(g.P, (4, 4))
         in_set = max(float(np.max(np.einsum("ik,ij,jk->k", x, P, x))) for x in states)
-        room = np.array([max(self._soft_m - b.xc_from_rounding_m - b.xc_from_w_m, 0.0)
-                         for b in self._bounds])
+        room = np.array([room_m(b, self._soft_m, b.xc_from_w_m) for b in self._bounds])
         fits = min(float(np.min(room / peaks)), math.sqrt(REFERENCE_SET / in_set))
         if asked:
             if fits < 1.0:
