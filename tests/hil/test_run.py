@@ -65,6 +65,7 @@ class Run:
     recording: Path | None = None
     log: str = ""  # the daemon's and the simulator's last lines, for a failure's message
     guest: str = ""  # the guest's clock and load at the balance's end
+    phases: str = ""  # where the fixture's wall time went
 
 
 def bad_gain_file(path: Path) -> Path:
@@ -88,9 +89,26 @@ def install_good_and_bad(rig: HilRig, work: Path) -> Installs:
     return Installs(good, bad, after_good, rig.status())
 
 
+class Phases:
+    """Wall seconds between the marks a run makes, for its report."""
+
+    def __init__(self) -> None:
+        self.t = time.monotonic()
+        self.marks: list[str] = []
+
+    def __call__(self, what: str) -> None:
+        now = time.monotonic()
+        self.marks.append(f"{what} +{now - self.t:.0f} s")
+        self.t = now
+
+    def __str__(self) -> str:
+        return ", ".join(self.marks)
+
+
 @pytest.fixture(scope="module")
 def run(tmp_path_factory, host_clock) -> Run:
     work = tmp_path_factory.mktemp("run")
+    took = Phases()
     port = free_port()
     dump = Candump(work / "candump.log")
     # The good file comes from our own synthesis (its default estimator, the observer),
@@ -103,21 +121,27 @@ def run(tmp_path_factory, host_clock) -> Run:
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
         assert listener.stdout.readline().strip() == "ready"
+        took("rig started")
         synth_out, _ = synth.communicate(timeout=START_S)
         assert synth.returncode == 0, synth_out
+        took("gains synth done")
         time.sleep(2.0)  # the subscription reaches the rig's Zenoh peer
         # Once, from the paper's x0. The guest's timing can spoil it (a stall of the whole
         # guest trips OVERRUN or ENCODER_STALE): the tests then fail with its figures.
         armed = rig.command("arm")
         assert armed["ok"], f"arm refused: {armed.get('error')}; {rig.figures()}\n{rig.tail()}"
         running = rig.wait(lambda s: s["mode"] != "ARMED", 60 * SLOWDOWN, "RUNNING")
+        took("armed, RUNNING")
         start = running["cycle"]
         installs = None
         if rig.wait_plant(2.0, "2 s of balancing")["mode"] == "RUNNING":
+            took("2 s of plant")
             installs = install_good_and_bad(rig, work)
+            took("two installs")
         end = rig.wait(lambda s: s["cycle"] - start >= BALANCE_S * 1000
                        or s["mode"] != "RUNNING",
                        BALANCE_S * SLOWDOWN * 3 + 120, f"{BALANCE_S:g} s of plant time")
+        took(f"{BALANCE_S:g} s of plant")
         guest = rig.figures()
         listener.stdin.close()
         listener.wait(timeout=120)
@@ -129,8 +153,9 @@ def run(tmp_path_factory, host_clock) -> Run:
         time.sleep(max(2.0, 0.5 * SLOWDOWN))  # the drive's 20 ms (plant) deadline, and more
         after_kill = drive_word()  # asked by SDO, once the master is gone
         dump.stop()
+        took("SIGKILL and the drive asked")
         yield Run(running, end, installs, heard, dump.frames(), killed_at, after_kill,
-                  recording, rig.tail(40), guest)
+                  recording, rig.tail(40), guest, str(took))
     finally:
         listener.kill()
         if dump.proc.poll() is None:
@@ -159,6 +184,7 @@ def test_on_the_guest_clock_balances_8_s_from_x0_inside_the_track_and_the_ellips
           f"into the next cycle, {lp['replies_discarded']} discarded, "
           f"{lp['drive_tpdo_missing']}/{lp['encoder_tpdo_missing']} missing (drive/encoder); "
           f"{lp['late']} cycles late, {lp['skipped_deadlines']} deadlines skipped; {run.guest}")
+    print(f"the run's wall time: {run.phases}")
 
 
 def test_a_good_gain_file_goes_in_while_running_and_a_bad_one_changes_nothing(run):
