@@ -25,7 +25,6 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import signal
 from scipy.linalg import expm
 
 from rtctl.design.estimator_model import (
@@ -388,6 +387,10 @@ def forced_states(model: Polytope, K: np.ndarray, rate_hz: float, est: Estimator
                   torque_Nm: np.ndarray) -> list[np.ndarray]:
     """Per vertex: the plant's state x_k (n × len(torque_Nm)) when `torque_Nm[k]` is added to
     u_k = K x̂_k, from rest: the sampled loop's response to it, as a convolution."""
+    # Here, not at the top: importing scipy.signal takes a second (17 in the TCG guest), and
+    # the verifier and the daemon start-up, which import this module, never convolve.
+    from scipy import signal
+
     n, m = model.n, model.Bu.shape[2]
     out = []
     for j in range(model.q):
