@@ -59,6 +59,14 @@ def entered_at(t: np.ndarray, xPx: np.ndarray, bound: float) -> float | None:
     return float(t[outside[-1] + 1]) if outside[-1] + 1 < len(t) else None
 
 
+def from_release_s(state: list[dict[str, Any]]) -> np.ndarray:
+    """Each /state message's time (s) from the first RUNNING one, the release, as the demo's
+    summary counts it; from the first message where none ran."""
+    t = np.array([m["t_s"] for m in state])
+    running = [m["t_s"] for m in state if m.get("mode") == "RUNNING"]
+    return t - (running[0] if running else t[0])
+
+
 def plot(path: str | Path, out: str | Path, limits: SupervisorParams | None = None) -> Path:
     """Cart position, stick angle, torque and x'Px against time, as in Figure 4.
 
@@ -78,8 +86,8 @@ def plot(path: str | Path, out: str | Path, limits: SupervisorParams | None = No
     cmd = [m for _, m in data.get("/command", [])]
     if not state:
         raise RecordingError(f"{path}: no /state messages to plot")
-    t = np.array([m["t_s"] for m in state])
-    t = t - t[0]
+    t = from_release_s(state)
+    t0 = state[0]["t_s"] - t[0]
     gains = [m for _, m in data.get("/gains", [])]
     tau_inv = gains[-1]["tau_inv"] if gains else None
     fig, ax = plt.subplots(4, 1, figsize=(10, 10), sharex=True)
@@ -95,7 +103,7 @@ def plot(path: str | Path, out: str | Path, limits: SupervisorParams | None = No
                       label="angle limit" if s > 0 else None)
     ax[1].set_ylabel("stick angle theta (rad)")
     if cmd:
-        tc = np.array([m["t_s"] for m in cmd]) - state[0]["t_s"]
+        tc = np.array([m["t_s"] for m in cmd]) - t0
         ax[2].plot(tc, [m["torque_cmd_Nm"] for m in cmd], lw=0.5, label="torque command")
         ax[2].plot(tc, [m["torque_actual_Nm"] for m in cmd], lw=0.5, alpha=0.7,
                    label="torque actual (0x6077)")
@@ -109,7 +117,7 @@ def plot(path: str | Path, out: str | Path, limits: SupervisorParams | None = No
         ax[3].axhline(tau_inv, color="g", ls="--", lw=0.8,
                       label=f"ultimate bound {tau_inv:.3g} (estimate inside {when})")
     ax[3].set_ylabel("x'Px (estimate)")
-    ax[3].set_xlabel("time (s)")
+    ax[3].set_xlabel("time from the release, the first RUNNING cycle (s)")
     for a in ax:
         a.grid(alpha=0.3)
         a.legend(loc="upper right", fontsize=7)

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 
-from rtctl.telemetry.report import info
+import numpy as np
+
+from rtctl.telemetry.report import PLOT_NEEDS, entered_at, from_release_s, info, load
 
 
 def test_demo_balances_and_records(tmp_path):
@@ -18,6 +21,14 @@ def test_demo_balances_and_records(tmp_path):
     recordings = list((tmp_path / "recordings").glob("sim-*.mcap"))
     assert len(recordings) == 1 and str(recordings[0]) in out
     assert "faults: 0" in info(recordings[0])
+    # The estimate's entry into the ultimate bound, as `rtctl plot` shows it: on the
+    # recording's /state, timed from the release.
+    said = float(re.search(r"estimate x\^ \(as rtctl plot shows it\) ([0-9.]+) s", out)[1])
+    data = load(recordings[0], PLOT_NEEDS)
+    state = [m for _, m in data["/state"]]
+    entered = entered_at(from_release_s(state), np.array([m["xPx"] for m in state]),
+                         data["/gains"][-1][1]["tau_inv"])
+    assert entered is not None and round(entered, 2) == said, (entered, said)
 
 
 def test_demo_with_a_gain_that_cannot_balance_exits_non_zero(tmp_path):
