@@ -59,12 +59,10 @@ def entered_at(t: np.ndarray, xPx: np.ndarray, bound: float) -> float | None:
     return float(t[outside[-1] + 1]) if outside[-1] + 1 < len(t) else None
 
 
-def from_release_s(state: list[dict[str, Any]]) -> np.ndarray:
-    """Each /state message's time (s) from the first RUNNING one, the release, as the demo's
-    summary counts it; from the first message where none ran."""
-    t = np.array([m["t_s"] for m in state])
-    running = [m["t_s"] for m in state if m.get("mode") == "RUNNING"]
-    return t - (running[0] if running else t[0])
+def release_s(state: list[dict[str, Any]]) -> float:
+    """The time (s) of the first RUNNING /state message, the release, from which the demo's
+    summary counts; the first message's where none ran."""
+    return next((m["t_s"] for m in state if m.get("mode") == "RUNNING"), state[0]["t_s"])
 
 
 def plot(path: str | Path, out: str | Path, limits: SupervisorParams | None = None) -> Path:
@@ -86,8 +84,8 @@ def plot(path: str | Path, out: str | Path, limits: SupervisorParams | None = No
     cmd = [m for _, m in data.get("/command", [])]
     if not state:
         raise RecordingError(f"{path}: no /state messages to plot")
-    t = from_release_s(state)
-    t0 = state[0]["t_s"] - t[0]
+    t0 = release_s(state)
+    t = np.array([m["t_s"] for m in state]) - t0
     gains = [m for _, m in data.get("/gains", [])]
     tau_inv = gains[-1]["tau_inv"] if gains else None
     fig, ax = plt.subplots(4, 1, figsize=(10, 10), sharex=True)

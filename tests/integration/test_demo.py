@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 
-from rtctl.telemetry.report import PLOT_NEEDS, entered_at, from_release_s, info, load
+from rtctl.telemetry.report import PLOT_NEEDS, entered_at, info, load, release_s
 
 
 def test_demo_balances_and_records(tmp_path):
@@ -26,8 +26,8 @@ def test_demo_balances_and_records(tmp_path):
     said = float(re.search(r"estimate x\^ \(as rtctl plot shows it\) ([0-9.]+) s", out)[1])
     data = load(recordings[0], PLOT_NEEDS)
     state = [m for _, m in data["/state"]]
-    entered = entered_at(from_release_s(state), np.array([m["xPx"] for m in state]),
-                         data["/gains"][-1][1]["tau_inv"])
+    t = np.array([m["t_s"] for m in state]) - release_s(state)
+    entered = entered_at(t, np.array([m["xPx"] for m in state]), data["/gains"][-1][1]["tau_inv"])
     assert entered is not None and round(entered, 2) == said, (entered, said)
 
 
